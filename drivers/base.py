@@ -1,0 +1,194 @@
+"""Interfaces every device family implements, the sample type and the driver errors.
+
+``benchctl`` reaches hardware only through this module. An interface is small on purpose (as python-can's
+``BusABC``): one module per device family implements it, and the emulated devices in ``sim/`` speak the real
+bytes so that tests run the real drivers.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Iterator
+
+log = logging.getLogger(__name__)
+
+
+# ----------------------------------------------------------------------------------------------- errors
+class DriverError(Exception):
+    """Base of every driver error. The message says which port, what was expected and what came."""
+
+
+class DriverTimeout(DriverError):
+    """The device did not answer (or stopped streaming) within the bounded time."""
+
+
+class ProtocolError(DriverError):
+    """Bytes arrived that do not follow the protocol (bad frame, unexpected reply)."""
+
+
+class Disconnected(DriverError):
+    """The port or bus went away (cable pulled, device reset, adapter removed)."""
+
+
+class DeviceError(DriverError):
+    """The device reported an error of its own (Xbus Error message, drive axis error)."""
+
+
+class TableFault(DeviceError):
+    """The turntable drive is in a fault state, or its heartbeat was lost."""
+
+
+# ----------------------------------------------------------------------------------------------- IMU
+@dataclass(frozen=True, slots=True)
+class ImuSample:
+    """One raw IMU sample, in the IMU's own nominal units.
+
+    t: s, from the IMU's own sample clock (unwrapped, monotonic). accel: raw f' (m/s^2). gyro: raw w' (rad/s).
+    temperature: deg C or None. counter: the device's packet counter or None. status: device status word
+    (clipping flags etc.) or None.
+    """
+
+    t: float
+    accel: tuple[float, float, float]
+    gyro: tuple[float, float, float]
+    temperature: float | None = None
+    counter: int | None = None
+    status: int | None = None
+
+
+@dataclass(frozen=True)
+class DeviceInfo:
+    """Identity of a connected IMU: serial (the DUT serial in results), model and firmware strings."""
+
+    serial: str
+    model: str = ""
+    firmware: str = ""
+    extra: dict = field(default_factory=dict)
+
+
+@dataclass
+class StreamStats:
+    """What a driver saw on the wire; reported to the technician after a recording."""
+
+    samples: int = 0
+    gaps: int = 0  # number of discontinuities in the packet counter
+    lost_samples: int = 0  # samples missing according to the packet counter
+    checksum_errors: int = 0
+    discarded_bytes: int = 0
+    clipped_samples: int = 0
+
+
+class ImuDriver(ABC):
+    """A raw IMU stream. Usable as a context manager (``close`` on exit, whatever happened)."""
+
+    stats: StreamStats
+
+    @abstractmethod
+    def open(self) -> None:
+        """Open the port or bus and bring the device to a known (configuration) state."""
+
+    @abstractmethod
+    def device_info(self) -> DeviceInfo:
+        """Identity of the device (serial, model, firmware)."""
+
+    @abstractmethod
+    def configure(self, rate_hz: float) -> None:
+        """Request raw accelerations, rates, temperature, counters and status at ``rate_hz``."""
+
+    @abstractmethod
+    def start(self) -> None:
+        """Start streaming (measurement state)."""
+
+    @abstractmethod
+    def read(self, timeout_s: float = 1.0) -> ImuSample:
+        """The next sample; raises DriverTimeout after ``timeout_s`` s without one, Disconnected, ..."""
+
+    def samples(self, timeout_s: float = 1.0) -> Iterator[ImuSample]:
+        """Samples for as long as the caller iterates."""
+        while True:
+            yield self.read(timeout_s)
+
+    @abstractmethod
+    def stop(self) -> None:
+        """Stop streaming (back to the configuration state)."""
+
+    @abstractmethod
+    def close(self) -> None:
+        """Release the port or bus. Safe to call twice."""
+
+    def __enter__(self):
+        self.open()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# ----------------------------------------------------------------------------------------------- turntable
+@dataclass(frozen=True)
+class TableState:
+    """Turntable feedback. t: s (driver clock); angle_rad and rate_rad_s about the shaft (positive: right-handed
+    about s1); enabled: closed loop; fault: the drive's error in words, or None."""
+
+    t: float
+    angle_rad: float
+    rate_rad_s: float
+    enabled: bool
+    fault: str | None = None
+
+
+class TurntableDriver(ABC):
+    """A rate-controlled turntable motor."""
+
+    @abstractmethod
+    def connect(self) -> None:
+        """Open the bus and check that the drive answers (heartbeat)."""
+
+    @abstractmethod
+    def enable(self) -> None:
+        """Clear errors and enter closed-loop velocity control at zero rate."""
+
+    @abstractmethod
+    def set_rate(self, rate_rad_s: float, accel_rad_s2: float) -> None:
+        """Command a table rate (rad/s), reached with an acceleration limit (rad/s^2). Returns at once."""
+
+    @abstractmethod
+    def stop(self, accel_rad_s2: float | None = None, timeout_s: float = 30.0) -> None:
+        """Controlled stop: ramp to zero rate and wait until the rate feedback is near zero."""
+
+    @abstractmethod
+    def disable(self) -> None:
+        """Leave closed loop (motor idle, unpowered)."""
+
+    @abstractmethod
+    def emergency_stop(self) -> None:
+        """Stop now by the fastest means the drive has (estop / disable); never raises."""
+
+    @abstractmethod
+    def state(self) -> TableState:
+        """Latest feedback; raises TableFault when the drive faulted or its heartbeat is missing."""
+
+    @abstractmethod
+    def close(self) -> None:
+        """Release the bus. Safe to call twice."""
+
+
+@contextlib.contextmanager
+def table_safe_state(table: TurntableDriver, log_fn=log.warning):
+    """Yield ``table``; on leaving, whatever happened inside, bring it to rest and disable it.
+
+    A controlled stop is tried first; if that fails (fault, lost bus) the emergency stop is used. The context
+    never swallows the original exception.
+    """
+    try:
+        yield table
+    finally:
+        try:
+            table.stop()
+            table.disable()
+        except BaseException as exc:  # noqa: BLE001 - the last line must run whatever the failure
+            log_fn(f"controlled stop failed ({exc}); emergency stop")
+            table.emergency_stop()
