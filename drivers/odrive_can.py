@@ -1,0 +1,492 @@
+"""Turntable motor on an ODrive (firmware 0.6.x) speaking CAN Simple, over python-can.
+
+Wire facts: protocols.md section 5. Every frame has the 11-bit id ``node << 5 | cmd``; payloads are little-endian,
+floats f32 in motor turns (rev) and rev/s. The table angle is ``pos_rev * 2 pi / gear_ratio``.
+
+Safety design (issue 6): the drive's own watchdog is configured (over USB, ``axis.config.watchdog_timeout``) to
+disarm the axis when Set_Input_* stops arriving. This driver re-sends Set_Input_Vel every ``feed_period_s`` from a
+supervision thread, so a dead benchctl (SIGKILL, crash, cable) stops the motor within the drive's timeout. The same
+thread supervises the heartbeat: an axis error, an unexpected fall out of closed loop, or no heartbeat for
+``heartbeat_timeout_s`` latches a fault; the driver then stops feeding, commands zero and idle, and every later
+call raises :class:`TableFault`.
+
+Acceleration limit: CAN Simple has no message for ``controller.config.vel_ramp_rate``. When the firmware's endpoint
+id of that property is given (``vel_ramp_rate_endpoint``, from the firmware's flat_endpoints.json), it is written
+with RxSdo and the drive ramps by itself (exact). Otherwise the driver ramps the setpoint on the host, advancing it
+by ``accel * dt`` at every feed; the drive's VEL_RAMP rate then only caps the steps.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+import threading
+import time
+from dataclasses import dataclass
+
+import can
+
+from drivers.base import DriverError, DriverTimeout, TableFault, TableState, TurntableDriver
+
+TWO_PI = 2.0 * math.pi
+
+# ----------------------------------------------------------------------------------------------- protocol
+CMD_GET_VERSION = 0x00
+CMD_HEARTBEAT = 0x01
+CMD_ESTOP = 0x02
+CMD_GET_ERROR = 0x03
+CMD_RX_SDO = 0x04
+CMD_SET_AXIS_STATE = 0x07
+CMD_GET_ENCODER_ESTIMATES = 0x09
+CMD_SET_CONTROLLER_MODE = 0x0B
+CMD_SET_INPUT_VEL = 0x0D
+CMD_CLEAR_ERRORS = 0x18
+
+AXIS_STATE_IDLE = 1
+AXIS_STATE_CLOSED_LOOP_CONTROL = 8
+AXIS_STATE_NAMES = {0: "UNDEFINED", 1: "IDLE", 2: "STARTUP_SEQUENCE", 3: "FULL_CALIBRATION_SEQUENCE",
+                    4: "MOTOR_CALIBRATION", 6: "ENCODER_INDEX_SEARCH", 7: "ENCODER_OFFSET_CALIBRATION",
+                    8: "CLOSED_LOOP_CONTROL", 9: "LOCKIN_SPIN", 10: "ENCODER_DIR_FIND", 11: "HOMING",
+                    12: "ENCODER_HALL_POLARITY_CALIBRATION", 13: "ENCODER_HALL_PHASE_CALIBRATION"}
+CONTROL_MODE_VELOCITY = 2
+INPUT_MODE_VEL_RAMP = 2
+SDO_OPCODE_WRITE = 1
+
+# ODriveError bits (firmware 0.6, ODriveEnums.h)
+ODRIVE_ERRORS = {
+    0x1: "INITIALIZING", 0x2: "SYSTEM_LEVEL", 0x4: "TIMING_ERROR", 0x8: "MISSING_ESTIMATE", 0x10: "BAD_CONFIG",
+    0x20: "DRV_FAULT", 0x40: "MISSING_INPUT", 0x100: "DC_BUS_OVER_VOLTAGE", 0x200: "DC_BUS_UNDER_VOLTAGE",
+    0x400: "DC_BUS_OVER_CURRENT", 0x800: "DC_BUS_OVER_REGEN_CURRENT", 0x1000: "CURRENT_LIMIT_VIOLATION",
+    0x2000: "MOTOR_OVER_TEMP", 0x4000: "INVERTER_OVER_TEMP", 0x8000: "VELOCITY_LIMIT_VIOLATION",
+    0x10000: "POSITION_LIMIT_VIOLATION", 0x1000000: "WATCHDOG_TIMER_EXPIRED", 0x2000000: "ESTOP_REQUESTED",
+    0x4000000: "SPINOUT_DETECTED", 0x8000000: "BRAKE_RESISTOR_DISARMED", 0x10000000: "THERMISTOR_DISCONNECTED",
+    0x40000000: "CALIBRATION_ERROR",
+}
+
+
+def error_names(bits: int) -> str:
+    """ODriveError bit field in words, e.g. ``CURRENT_LIMIT_VIOLATION|WATCHDOG_TIMER_EXPIRED``."""
+    names = [name for bit, name in ODRIVE_ERRORS.items() if bits & bit]
+    unknown = bits & ~sum(ODRIVE_ERRORS)
+    if unknown:
+        names.append(f"0x{unknown:08x}")
+    return "|".join(names) or "none"
+
+
+def arbitration_id(node: int, cmd: int) -> int:
+    """11-bit CAN Simple id ``node << 5 | cmd`` (protocols.md 5)."""
+    if not 0 <= node <= 63:
+        raise ValueError(f"ODrive node id must be 0..63, got {node}")
+    if not 0 <= cmd <= 31:
+        raise ValueError(f"ODrive command id must be 0..31, got {cmd}")
+    return node << 5 | cmd
+
+
+def split_id(arb_id: int) -> tuple[int, int]:
+    """(node, cmd) of an 11-bit CAN Simple id."""
+    return arb_id >> 5, arb_id & 0x1F
+
+
+def encode_set_input_vel(vel_rev_s: float, torque_ff_nm: float = 0.0) -> bytes:
+    return struct.pack("<ff", vel_rev_s, torque_ff_nm)
+
+
+def encode_set_controller_mode(control_mode: int, input_mode: int) -> bytes:
+    return struct.pack("<II", control_mode, input_mode)
+
+
+def encode_set_axis_state(state: int) -> bytes:
+    # DLC 8 as in ODrive's generated message definitions; the drive reads the first u32
+    return struct.pack("<II", state, 0)
+
+
+def encode_clear_errors(identify: bool = False) -> bytes:
+    return bytes([1 if identify else 0])
+
+
+def encode_rx_sdo_write_f32(endpoint_id: int, value: float) -> bytes:
+    return struct.pack("<BHBf", SDO_OPCODE_WRITE, endpoint_id, 0, value)
+
+
+@dataclass(frozen=True)
+class Heartbeat:
+    axis_error: int
+    axis_state: int
+    procedure_result: int
+    trajectory_done: bool
+
+
+def decode_heartbeat(data: bytes) -> Heartbeat:
+    if len(data) < 5:
+        raise ValueError(f"ODrive heartbeat needs >= 5 data bytes, got {len(data)}: {bytes(data).hex(' ')}")
+    axis_error, axis_state = struct.unpack_from("<IB", data)
+    procedure_result = data[5] if len(data) > 5 else 0
+    trajectory_done = bool(data[6] & 1) if len(data) > 6 else False
+    return Heartbeat(axis_error, axis_state, procedure_result, trajectory_done)
+
+
+def decode_encoder_estimates(data: bytes) -> tuple[float, float]:
+    """(pos rev, vel rev/s) from Get_Encoder_Estimates."""
+    if len(data) < 8:
+        raise ValueError(f"ODrive encoder estimates need 8 data bytes, got {len(data)}: {bytes(data).hex(' ')}")
+    pos, vel = struct.unpack_from("<ff", data)
+    return pos, vel
+
+
+class _MonotonicClock:
+    """Wall clock (``drivers`` never imports ``benchctl.clock``; any object with now()/sleep() will do)."""
+
+    def now(self) -> float:
+        return time.monotonic()
+
+    def sleep(self, seconds: float) -> None:
+        if seconds > 0:
+            time.sleep(seconds)
+
+
+# ----------------------------------------------------------------------------------------------- driver
+class ODriveCanTable(TurntableDriver):
+    """Rate-controlled turntable on one ODrive axis.
+
+    interface/channel/bitrate: python-can bus (ignored when ``bus`` is given; then the caller owns the bus).
+    node: CAN node id of the axis. gear_ratio: motor turns per table turn. clock: ``now()``/``sleep()`` in s
+    (a virtual clock makes every period and timeout below virtual seconds). heartbeat_timeout_s: longest
+    silence accepted from the drive (its heartbeat comes every 0.1 s by default). feed_period_s: re-send
+    period of Set_Input_Vel; must be well below the drive's watchdog timeout. rest_rate_rad_s: |rate| under
+    which the table counts as at rest. max_rate_rad_s: refuse faster commands (None: no host limit).
+    stop_accel_rad_s2: deceleration of a stop when no acceleration was ever commanded (e.g. taking over a
+    drive another process left spinning).
+    vel_ramp_rate_endpoint: firmware endpoint id of ``axis0.controller.config.vel_ramp_rate`` (see module doc).
+    bus_kwargs: extra keyword arguments for ``can.Bus`` (e.g. ``sleep_after_open`` for slcan).
+    """
+
+    def __init__(self, interface: str = "virtual", channel: str = "bench", bitrate: int | None = None,
+                 node: int = 0, gear_ratio: float = 1.0, bus: can.BusABC | None = None, clock=None,
+                 heartbeat_timeout_s: float = 0.35, feed_period_s: float = 0.05, connect_timeout_s: float = 1.0,
+                 estimate_max_age_s: float = 0.1, rest_rate_rad_s: float = 0.01,
+                 max_rate_rad_s: float | None = None, stop_accel_rad_s2: float = 1.0,
+                 vel_ramp_rate_endpoint: int | None = None, bus_kwargs: dict | None = None):
+        arbitration_id(node, 0)  # validates the node id
+        if not gear_ratio or not math.isfinite(gear_ratio):
+            raise ValueError(f"gear_ratio must be a finite non-zero number of motor turns per table turn, "
+                             f"got {gear_ratio}")
+        if feed_period_s <= 0 or heartbeat_timeout_s <= 0:
+            raise ValueError("feed_period_s and heartbeat_timeout_s must be > 0 s")
+        self.interface, self.channel, self.bitrate = interface, channel, bitrate
+        self.node = node
+        self.gear_ratio = float(gear_ratio)
+        self.heartbeat_timeout_s = float(heartbeat_timeout_s)
+        self.feed_period_s = float(feed_period_s)
+        self.connect_timeout_s = float(connect_timeout_s)
+        self.estimate_max_age_s = float(estimate_max_age_s)
+        self.rest_rate_rad_s = float(rest_rate_rad_s)
+        self.max_rate_rad_s = max_rate_rad_s
+        self.stop_accel_rad_s2 = float(stop_accel_rad_s2)
+        self.vel_ramp_rate_endpoint = vel_ramp_rate_endpoint
+        self._bus_kwargs = dict(bus_kwargs or {})
+        self._clock = clock or _MonotonicClock()
+        self._bus = bus
+        self._own_bus = bus is None
+        self._notifier: can.Notifier | None = None
+        self._lock = threading.RLock()
+        self._send_lock = threading.Lock()
+        self._stop_event = threading.Event()
+        self._thread: threading.Thread | None = None
+        # drive feedback
+        self._heartbeat: Heartbeat | None = None
+        self._heartbeat_t: float | None = None
+        self._estimate: tuple[float, float] | None = None  # pos rev, vel rev/s
+        self._estimate_t: float | None = None
+        self._seen_closed_loop = False
+        # command state (table frame, rad/s)
+        self._feeding = False
+        self._target_rad_s = 0.0
+        self._setpoint_rad_s = 0.0
+        self._setpoint_t = 0.0
+        self._accel_rad_s2: float | None = None
+        self._sent_ramp_rate: float | None = None
+        self._fault: str | None = None
+        self._closed = False
+
+    # ------------------------------------------------------------------ plumbing
+    @property
+    def where(self) -> str:
+        return f"ODrive node {self.node} on {self.interface}:{self.channel}"
+
+    def _send(self, cmd: int, data: bytes = b"", remote: bool = False) -> None:
+        msg = can.Message(arbitration_id=arbitration_id(self.node, cmd), is_extended_id=False,
+                          data=b"" if remote else data, dlc=8 if remote else len(data), is_remote_frame=remote)
+        with self._send_lock:
+            try:
+                self._bus.send(msg, timeout=0.2)
+            except can.CanError as exc:
+                raise DriverError(f"{self.where}: sending cmd 0x{cmd:02x} failed: {exc}") from exc
+
+    def _on_message(self, msg: can.Message) -> None:
+        if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
+            return
+        node, cmd = split_id(msg.arbitration_id)
+        if node != self.node:
+            return
+        now = self._clock.now()
+        try:
+            if cmd == CMD_HEARTBEAT:
+                hb = decode_heartbeat(msg.data)
+                with self._lock:
+                    self._heartbeat, self._heartbeat_t = hb, now
+                    self._check_heartbeat(hb)
+            elif cmd == CMD_GET_ENCODER_ESTIMATES:
+                est = decode_encoder_estimates(msg.data)
+                with self._lock:
+                    self._estimate, self._estimate_t = est, now
+        except ValueError as exc:
+            self._latch_fault(f"{self.where}: malformed frame 0x{msg.arbitration_id:03x}: {exc}")
+
+    def _check_heartbeat(self, hb: Heartbeat) -> None:
+        if hb.axis_error:
+            self._latch_fault(f"{self.where}: axis error {error_names(hb.axis_error)} "
+                              f"(0x{hb.axis_error:08x}), axis state {AXIS_STATE_NAMES.get(hb.axis_state, hb.axis_state)}")
+        elif self._feeding:
+            if hb.axis_state == AXIS_STATE_CLOSED_LOOP_CONTROL:
+                self._seen_closed_loop = True
+            elif self._seen_closed_loop:
+                self._latch_fault(f"{self.where}: drive left closed loop without an error "
+                                  f"(now {AXIS_STATE_NAMES.get(hb.axis_state, hb.axis_state)})")
+
+    def _latch_fault(self, text: str) -> None:
+        """Record the first fault, stop feeding the watchdog and command zero and idle (best effort)."""
+        with self._lock:
+            if self._fault is None:
+                self._fault = text
+            was_feeding, self._feeding = self._feeding, False
+        if was_feeding:
+            self._halt_quietly()
+
+    def _halt_quietly(self) -> None:
+        for cmd, data in ((CMD_SET_INPUT_VEL, encode_set_input_vel(0.0)),
+                          (CMD_SET_AXIS_STATE, encode_set_axis_state(AXIS_STATE_IDLE))):
+            try:
+                self._send(cmd, data)
+            except DriverError:
+                pass
+
+    def _to_motor(self, rad_s: float) -> float:
+        return rad_s / TWO_PI * self.gear_ratio
+
+    def _to_table(self, rev: float) -> float:
+        return rev * TWO_PI / self.gear_ratio
+
+    def _supervise(self) -> None:
+        """Feed the drive's watchdog with the (ramped) setpoint and watch the heartbeat."""
+        while not self._stop_event.is_set():
+            now = self._clock.now()
+            with self._lock:
+                if self._heartbeat_t is not None and now - self._heartbeat_t > self.heartbeat_timeout_s \
+                        and self._fault is None:
+                    silent = now - self._heartbeat_t
+                    fault = f"{self.where}: no heartbeat for {silent:.3f} s (limit {self.heartbeat_timeout_s} s)"
+                else:
+                    fault = None
+                feeding = self._feeding
+                if feeding:
+                    setpoint = self._advance_setpoint(now)
+            if fault:
+                self._latch_fault(fault)
+            elif feeding:
+                try:
+                    self._send(CMD_SET_INPUT_VEL, encode_set_input_vel(self._to_motor(setpoint)))
+                except DriverError as exc:
+                    self._latch_fault(str(exc))
+            self._clock.sleep(self.feed_period_s)
+
+    def _advance_setpoint(self, now: float) -> float:
+        """Host-side ramp toward the target (the whole step when the drive ramps by itself)."""
+        if self.vel_ramp_rate_endpoint is not None or self._accel_rad_s2 is None:
+            self._setpoint_rad_s = self._target_rad_s
+        else:
+            step = self._accel_rad_s2 * max(0.0, now - self._setpoint_t)
+            delta = self._target_rad_s - self._setpoint_rad_s
+            self._setpoint_rad_s += max(-step, min(step, delta))
+        self._setpoint_t = now
+        return self._setpoint_rad_s
+
+    def _wait_for(self, predicate, timeout_s: float, what: str):
+        deadline = self._clock.now() + timeout_s
+        poll = min(self.feed_period_s, timeout_s / 10)
+        while True:
+            with self._lock:
+                value = predicate()
+            if value:
+                return value
+            if self._clock.now() >= deadline:
+                raise DriverTimeout(f"{self.where}: {what} within {timeout_s} s")
+            self._clock.sleep(poll)
+
+    def _raise_if_fault(self) -> None:
+        with self._lock:
+            fault = self._fault
+        if fault:
+            raise TableFault(fault)
+
+    # ------------------------------------------------------------------ TurntableDriver
+    def connect(self) -> None:
+        if self._bus is None:
+            kwargs = dict(self._bus_kwargs)
+            if self.bitrate is not None:
+                kwargs["bitrate"] = self.bitrate
+            try:
+                self._bus = can.Bus(interface=self.interface, channel=self.channel, **kwargs)
+            except (can.CanError, OSError, ValueError) as exc:
+                raise DriverError(f"cannot open CAN bus {self.interface}:{self.channel}: {exc}") from exc
+        self._notifier = can.Notifier(self._bus, [self._on_message], timeout=0.05)
+        self._send(CMD_HEARTBEAT, remote=True)
+        self._wait_for(lambda: self._heartbeat is not None, self.connect_timeout_s, "no heartbeat")
+        self._send(CMD_GET_ENCODER_ESTIMATES, remote=True)
+        self._thread = threading.Thread(target=self._supervise, name=f"odrive-{self.node}-supervisor", daemon=True)
+        self._thread.start()
+
+    def enable(self) -> None:
+        if self._heartbeat is None:
+            raise DriverError(f"{self.where}: enable() before connect()")
+        with self._lock:
+            self._feeding = False
+        t_clear = self._clock.now()
+        self._send(CMD_CLEAR_ERRORS, encode_clear_errors())
+        self._send(CMD_HEARTBEAT, remote=True)
+        self._wait_for(lambda: self._heartbeat_t > t_clear and self._heartbeat.axis_error == 0,
+                       self.connect_timeout_s, "axis errors did not clear")
+        with self._lock:
+            self._fault = None  # faults latched before the clear are history now
+        self._send(CMD_SET_CONTROLLER_MODE, encode_set_controller_mode(CONTROL_MODE_VELOCITY, INPUT_MODE_VEL_RAMP))
+        with self._lock:
+            self._target_rad_s = self._setpoint_rad_s = 0.0
+            self._setpoint_t = self._clock.now()
+            self._accel_rad_s2 = None
+            self._sent_ramp_rate = None
+        self._send(CMD_SET_INPUT_VEL, encode_set_input_vel(0.0))
+        self._send(CMD_SET_AXIS_STATE, encode_set_axis_state(AXIS_STATE_CLOSED_LOOP_CONTROL))
+        with self._lock:
+            self._seen_closed_loop = False
+            self._feeding = True
+            self._enable_t = self._clock.now()
+        try:
+            self._wait_for(lambda: self._fault or (self._heartbeat.axis_state == AXIS_STATE_CLOSED_LOOP_CONTROL
+                                                    and self._heartbeat_t >= self._enable_t),
+                           self.connect_timeout_s, "drive did not enter CLOSED_LOOP_CONTROL")
+        except DriverTimeout:
+            self._latch_fault(f"{self.where}: drive did not enter CLOSED_LOOP_CONTROL "
+                              f"(state {AXIS_STATE_NAMES.get(self._heartbeat.axis_state)})")
+        self._raise_if_fault()
+
+    def set_rate(self, rate_rad_s: float, accel_rad_s2: float) -> None:
+        if not (math.isfinite(rate_rad_s) and math.isfinite(accel_rad_s2)) or accel_rad_s2 <= 0:
+            raise ValueError(f"set_rate needs a finite rate (rad/s) and an acceleration limit > 0 rad/s^2, "
+                             f"got {rate_rad_s}, {accel_rad_s2}")
+        if self.max_rate_rad_s is not None and abs(rate_rad_s) > self.max_rate_rad_s:
+            raise ValueError(f"{self.where}: rate {rate_rad_s} rad/s exceeds the limit {self.max_rate_rad_s} rad/s")
+        self._raise_if_fault()
+        with self._lock:
+            if not self._feeding:
+                raise DriverError(f"{self.where}: set_rate() needs enable() first")
+        if self.vel_ramp_rate_endpoint is not None and accel_rad_s2 != self._sent_ramp_rate:
+            self._send(CMD_RX_SDO, encode_rx_sdo_write_f32(self.vel_ramp_rate_endpoint,
+                                                           abs(self._to_motor(accel_rad_s2))))
+            self._sent_ramp_rate = accel_rad_s2
+        with self._lock:
+            now = self._clock.now()
+            self._advance_setpoint(now)  # settle the ramp so far under the old limit
+            self._target_rad_s = float(rate_rad_s)
+            self._accel_rad_s2 = float(accel_rad_s2)
+            setpoint = self._advance_setpoint(now)
+        self._send(CMD_SET_INPUT_VEL, encode_set_input_vel(self._to_motor(setpoint)))
+
+    def stop(self, accel_rad_s2: float | None = None, timeout_s: float = 30.0) -> None:
+        self._raise_if_fault()
+        with self._lock:
+            feeding = self._feeding
+            hb = self._heartbeat
+        if not feeding:
+            if hb is not None and hb.axis_state == AXIS_STATE_CLOSED_LOOP_CONTROL:
+                self._take_over()  # another process left it running (or its watchdog is about to stop it)
+            else:
+                return  # idle: nothing drives the table
+        accel = accel_rad_s2 or self._accel_rad_s2 or self.stop_accel_rad_s2
+        self.set_rate(0.0, accel)
+        t_cmd = self._clock.now()
+        self._wait_for(lambda: self._fault or (self._setpoint_rad_s == 0.0 and self._estimate_t is not None
+                                               and self._estimate_t > t_cmd
+                                               and abs(self._to_table(self._estimate[1])) <= self.rest_rate_rad_s),
+                       timeout_s, f"table not at rest (|rate| <= {self.rest_rate_rad_s} rad/s)")
+        self._raise_if_fault()
+
+    def _take_over(self) -> None:
+        """Start feeding from the measured rate so that the ramp to zero starts where the table is."""
+        with self._lock:
+            rate = self._to_table(self._estimate[1]) if self._estimate else 0.0
+            self._target_rad_s = self._setpoint_rad_s = rate
+            self._setpoint_t = self._clock.now()
+            self._seen_closed_loop = True
+            self._feeding = True
+
+    def disable(self) -> None:
+        with self._lock:
+            self._feeding = False
+            t_cmd = self._clock.now()
+        self._send(CMD_SET_INPUT_VEL, encode_set_input_vel(0.0))
+        self._send(CMD_SET_AXIS_STATE, encode_set_axis_state(AXIS_STATE_IDLE))
+        self._wait_for(lambda: self._heartbeat_t is not None and self._heartbeat_t > t_cmd
+                       and self._heartbeat.axis_state == AXIS_STATE_IDLE,
+                       self.heartbeat_timeout_s + self.connect_timeout_s, "drive did not report IDLE")
+
+    def emergency_stop(self) -> None:
+        with self._lock:
+            self._feeding = False
+        try:
+            self._send(CMD_ESTOP)
+        except Exception:  # noqa: BLE001 - never raises; the watchdog is the last line
+            pass
+        self._halt_quietly()
+
+    def state(self) -> TableState:
+        self._raise_if_fault()
+        now = self._clock.now()
+        with self._lock:
+            hb_t, est_t = self._heartbeat_t, self._estimate_t
+        if hb_t is None or now - hb_t > self.heartbeat_timeout_s:
+            self._latch_fault(f"{self.where}: no heartbeat for "
+                              f"{'ever' if hb_t is None else f'{now - hb_t:.3f} s'} (limit {self.heartbeat_timeout_s} s)")
+            self._raise_if_fault()
+        if est_t is None or now - est_t > self.estimate_max_age_s:
+            self._send(CMD_GET_ENCODER_ESTIMATES, remote=True)
+            self._wait_for(lambda: self._estimate_t is not None and self._estimate_t > now,
+                           self.heartbeat_timeout_s, "no encoder estimates")
+        with self._lock:
+            pos, vel = self._estimate
+            hb = self._heartbeat
+            t = self._estimate_t
+        return TableState(t=t, angle_rad=self._to_table(pos), rate_rad_s=self._to_table(vel),
+                          enabled=hb.axis_state == AXIS_STATE_CLOSED_LOOP_CONTROL,
+                          fault=error_names(hb.axis_error) if hb.axis_error else None)
+
+    def heartbeat(self) -> Heartbeat | None:
+        """The latest heartbeat (None before the first)."""
+        with self._lock:
+            return self._heartbeat
+
+    @property
+    def fault(self) -> str | None:
+        """The latched fault in words, or None."""
+        with self._lock:
+            return self._fault
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._stop_event.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        if self._notifier is not None:
+            self._notifier.stop(timeout=1.0)
+        if self._own_bus and self._bus is not None:
+            self._bus.shutdown()
