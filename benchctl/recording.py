@@ -1,0 +1,633 @@
+"""The run directory, format ``benchctl-recording/1`` (DESIGN.md section 4): writer and reader.
+
+A run directory *is* the recording and is written while the run happens::
+
+    RUN/run.yaml       metadata and segments, replaced atomically (tmp + os.replace) whenever it changes
+    RUN/imu.csv        t, ax, ay, az, gx, gy, gz[, optional columns]; appended and flushed per batch
+    RUN/table.csv      t, angle_rad, rate_rad_s (optional)
+    RUN/journal.jsonl  one JSON object per event, flushed
+
+Floats are written with Python's shortest round-trip ``repr``, so a recording reads back bit for bit.
+The reader refuses malformed input with ``file:line`` (and the column or key) and what was expected; it never
+refuses a missing optional key or an unknown extra key or column.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import math
+import os
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import yaml
+
+from benchctl.yamlpos import YamlDocument
+
+FORMAT = "benchctl-recording/1"
+REQUIRED_COLUMNS = ("t", "ax", "ay", "az", "gx", "gy", "gz")
+TABLE_COLUMNS = ("t", "angle_rad", "rate_rad_s")
+INTEGER_COLUMNS = ("counter", "status")  # optional columns read back as int64 when every value is integral
+SEGMENT_KINDS = ("stop", "spin")
+
+
+class RecordingError(ValueError):
+    """A run directory that does not follow ``benchctl-recording/1``; the message says where and what."""
+
+
+@dataclass(frozen=True)
+class Segment:
+    """A steady interval of one mounting on the IMU clock: the table at rest (stop) or at a rate (spin).
+
+    start, end: s; rate: commanded table rate (rad/s) for a spin, None for a stop.
+    """
+
+    mounting: int
+    kind: str
+    start: float
+    end: float
+    rate: float | None = None
+
+    def to_yaml(self) -> dict:
+        out: dict[str, Any] = {"mounting": int(self.mounting), "kind": self.kind,
+                               "start": float(self.start), "end": float(self.end)}
+        if self.rate is not None:
+            out["rate"] = float(self.rate)
+        return out
+
+
+@dataclass(frozen=True)
+class Site:
+    """Where the bench stands: gravity (m/s^2), latitude (deg), shaft azimuth (deg clockwise from North of s1),
+    and whether solvers model the Earth rate (DESIGN.md section 3)."""
+
+    gravity: float = 9.81
+    latitude_deg: float | None = None
+    shaft_azimuth_deg: float | None = None
+    earth_rate: bool = False
+
+
+@dataclass
+class Recording:
+    """A run directory loaded into arrays. t: (N,) s; accel: (N,3) raw f' (m/s^2); gyro: (N,3) raw w' (rad/s)."""
+
+    path: Path
+    meta: dict
+    t: np.ndarray
+    accel: np.ndarray
+    gyro: np.ndarray
+    extra: dict[str, np.ndarray]
+    segments: list[Segment]
+    sample_rate_hz: float
+    site: Site = field(default_factory=Site)
+    table: np.ndarray | None = None  # (M,3): t, angle_rad, rate_rad_s from table.csv, when present
+
+    def segment_samples(self, seg: Segment) -> slice:
+        """Indices of the samples with ``seg.start <= t <= seg.end``."""
+        lo = int(np.searchsorted(self.t, seg.start, side="left"))
+        hi = int(np.searchsorted(self.t, seg.end, side="right"))
+        return slice(lo, hi)
+
+    def mounting_samples(self, mounting: int) -> slice:
+        """All samples of one mounting, from its first segment's start to its last segment's end (ramps
+        included)."""
+        segs = [s for s in self.segments if s.mounting == mounting]
+        if not segs:
+            raise KeyError(f"{self.path}: no segments of mounting {mounting}; mountings are "
+                           f"{sorted({s.mounting for s in self.segments})}")
+        lo = int(np.searchsorted(self.t, min(s.start for s in segs), side="left"))
+        hi = int(np.searchsorted(self.t, max(s.end for s in segs), side="right"))
+        return slice(lo, hi)
+
+    @property
+    def mountings(self) -> list[int]:
+        """Mounting numbers in order of first appearance."""
+        return list(dict.fromkeys(s.mounting for s in self.segments))
+
+
+# ============================================================================================== reader
+def read_recording(path: str | os.PathLike) -> Recording:
+    """Load a run directory (or the path of its ``run.yaml``), validating it fully."""
+    path = Path(path)
+    run_dir = path.parent if path.name == "run.yaml" else path
+    yaml_path = run_dir / "run.yaml"
+    if not yaml_path.is_file():
+        raise RecordingError(f"{yaml_path}: no such file; expected a {FORMAT} run directory with run.yaml")
+    doc = YamlDocument(yaml_path.read_text(encoding="utf-8"), str(yaml_path), RecordingError)
+    meta = doc.data
+    if not isinstance(meta, dict):
+        raise doc.error((), f"expected a mapping with keys format, sample_rate_hz, segments, got "
+                            f"{type(meta).__name__}")
+    _check_format(doc, meta)
+    rate = _number(doc, meta, ("sample_rate_hz",), positive=True)
+    site = _site(doc, meta)
+    if "segments" not in meta:
+        raise doc.error((), "missing required key 'segments' (a list of {mounting, kind, start, end[, rate]})")
+    segments = _segments(doc, meta["segments"])
+
+    imu_path = run_dir / "imu.csv"
+    if not imu_path.is_file():
+        raise RecordingError(f"{imu_path}: no such file; expected the IMU samples ({', '.join(REQUIRED_COLUMNS)})")
+    columns, data, text_columns = _read_csv(imu_path, REQUIRED_COLUMNS)
+    t = data[:, 0].copy()
+    _check_time(imu_path, t)
+    extra: dict[str, np.ndarray] = {}
+    for j, name in enumerate(columns[len(REQUIRED_COLUMNS):], start=len(REQUIRED_COLUMNS)):
+        if name in text_columns:
+            extra[name] = text_columns[name]
+            continue
+        col = data[:, j].copy()
+        if name in INTEGER_COLUMNS and np.all(np.isfinite(col)) and np.all(col == np.round(col)):
+            col = col.astype(np.int64)
+        extra[name] = col
+    _check_segments_in_data(doc, segments, t, imu_path)
+
+    table = None
+    table_path = run_dir / "table.csv"
+    if table_path.is_file():
+        _, tdata, _ = _read_csv(table_path, TABLE_COLUMNS)
+        table = tdata[:, :3].copy()
+    return Recording(path=run_dir, meta=meta, t=t, accel=data[:, 1:4].copy(), gyro=data[:, 4:7].copy(),
+                     extra=extra, segments=segments, sample_rate_hz=rate, site=site, table=table)
+
+
+def _check_format(doc: YamlDocument, meta: dict) -> None:
+    if "format" not in meta:
+        raise doc.error((), f"missing required key 'format' (expected {FORMAT!r})")
+    if meta["format"] != FORMAT:
+        raise doc.error(("format",), f"unknown format {meta['format']!r}; expected {FORMAT!r}")
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _number(doc: YamlDocument, mapping: dict, path: tuple, *, positive: bool = False,
+            required: bool = True, default: float | None = None) -> float | None:
+    key = path[-1]
+    if key not in mapping:
+        if required:
+            raise doc.error(path[:-1], f"missing required key {key!r} (a number)")
+        return default
+    value = mapping[key]
+    if value is None and not required:
+        return default
+    if not _is_number(value) or not math.isfinite(value):
+        raise doc.error(path, f"expected a finite number, got {value!r}")
+    if positive and value <= 0:
+        raise doc.error(path, f"expected a number > 0, got {value!r}")
+    return float(value)
+
+
+def _site(doc: YamlDocument, meta: dict) -> Site:
+    site = meta.get("site")
+    if site is None:
+        return Site()
+    if not isinstance(site, dict):
+        raise doc.error(("site",), f"expected a mapping (gravity, latitude_deg, shaft_azimuth_deg, earth_rate), "
+                                   f"got {site!r}")
+    gravity = _number(doc, site, ("site", "gravity"), positive=True, required=False, default=9.81)
+    latitude = _number(doc, site, ("site", "latitude_deg"), required=False)
+    if latitude is not None and not -90.0 <= latitude <= 90.0:
+        raise doc.error(("site", "latitude_deg"), f"expected a latitude in [-90, 90] deg, got {latitude!r}")
+    azimuth = _number(doc, site, ("site", "shaft_azimuth_deg"), required=False)
+    earth_rate = site.get("earth_rate", False)
+    if earth_rate is None:
+        earth_rate = False
+    if not isinstance(earth_rate, bool):
+        raise doc.error(("site", "earth_rate"), f"expected true or false, got {earth_rate!r}")
+    if earth_rate:
+        # The Earth rate in the stand frame needs both angles; guessing one would bias the gyro solution.
+        for key, value in (("latitude_deg", latitude), ("shaft_azimuth_deg", azimuth)):
+            if value is None:
+                raise doc.error(("site",), f"earth_rate is true but {key!r} is missing; expected it (deg) "
+                                           "to model the Earth rate")
+    return Site(gravity=gravity, latitude_deg=latitude, shaft_azimuth_deg=azimuth, earth_rate=earth_rate)
+
+
+def _segments(doc: YamlDocument, raw: Any) -> list[Segment]:
+    if raw is None:
+        raw = []
+    if not isinstance(raw, list):
+        raise doc.error(("segments",), f"expected a list of segments, got {raw!r}")
+    segments = []
+    for i, item in enumerate(raw):
+        path = ("segments", i)
+        if not isinstance(item, dict):
+            raise doc.error(path, f"expected a mapping {{mounting, kind, start, end[, rate]}}, got {item!r}")
+        for key in ("mounting", "kind", "start", "end"):
+            if key not in item:
+                raise doc.error(path, f"missing required key {key!r}")
+        mounting = item["mounting"]
+        if not isinstance(mounting, int) or isinstance(mounting, bool):
+            raise doc.error(path + ("mounting",), f"expected an integer mounting number, got {mounting!r}")
+        kind = item["kind"]
+        if kind not in SEGMENT_KINDS:
+            raise doc.error(path + ("kind",), f"expected 'stop' or 'spin', got {kind!r}")
+        start = _number(doc, item, path + ("start",))
+        end = _number(doc, item, path + ("end",))
+        if not end > start:
+            raise doc.error(path + ("end",), f"end = {end!r} s is not after start = {start!r} s; "
+                                             "expected end > start")
+        rate = None
+        if kind == "spin":
+            if item.get("rate") is None:
+                raise doc.error(path, "a spin needs 'rate' (the commanded table rate, rad/s)")
+            rate = _number(doc, item, path + ("rate",))
+        elif item.get("rate") is not None:
+            rate = _number(doc, item, path + ("rate",))
+        segments.append(Segment(mounting=mounting, kind=kind, start=start, end=end, rate=rate))
+    order = sorted(range(len(segments)), key=lambda k: segments[k].start)
+    for prev, cur in zip(order, order[1:]):
+        if segments[cur].start < segments[prev].end:
+            raise doc.error(("segments", cur, "start"),
+                            f"segment starting at {segments[cur].start!r} s overlaps segments[{prev}] "
+                            f"({segments[prev].start!r} to {segments[prev].end!r} s); expected disjoint segments")
+    return segments
+
+
+def _check_segments_in_data(doc: YamlDocument, segments: list[Segment], t: np.ndarray, imu_path: Path) -> None:
+    for i, seg in enumerate(segments):
+        if t.size == 0:
+            raise doc.error(("segments", i), f"segment lies outside the data: {imu_path.name} has no samples")
+        if seg.start < t[0]:
+            raise doc.error(("segments", i, "start"),
+                            f"start = {seg.start!r} s is before the first sample (t = {float(t[0])!r} s in "
+                            f"{imu_path.name}); expected segments within the data")
+        if seg.end > t[-1]:
+            raise doc.error(("segments", i, "end"),
+                            f"end = {seg.end!r} s is after the last sample (t = {float(t[-1])!r} s in "
+                            f"{imu_path.name}); expected segments within the data")
+
+
+def _read_csv(path: Path, required: Sequence[str]) -> tuple[list[str], np.ndarray, dict[str, np.ndarray]]:
+    """Header check, then numpy's C parser for the body; a Python scan runs only to explain a failure."""
+    with open(path, "rb") as fh:
+        header_line = fh.readline().decode("utf-8", errors="replace")
+    columns = [c.strip() for c in header_line.rstrip("\r\n").split(",")]
+    expected = ", ".join(required)
+    if columns == [""]:
+        raise RecordingError(f"{path}:1: empty header; expected the columns {expected}")
+    for j, name in enumerate(required):
+        if j >= len(columns):
+            raise RecordingError(f"{path}:1: missing column {name!r} (column {j + 1}); expected the columns "
+                                 f"{expected} first, in this order")
+        if columns[j] != name:
+            what = "misordered column" if name in columns else "missing column"
+            raise RecordingError(f"{path}:1, column {j + 1}: {what}: expected {name!r}, got {columns[j]!r} "
+                                 f"(required columns: {expected}, in this order)")
+    dupes = sorted({c for c in columns if columns.count(c) > 1})
+    if dupes:
+        raise RecordingError(f"{path}:1: duplicate column {dupes[0]!r}; expected each column once")
+    ncol = len(columns)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "input contained no data" for a header-only file
+            data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2, comments=None, dtype=np.float64)
+        text_columns: dict[str, np.ndarray] = {}
+        if data.shape[0] and data.shape[1] != ncol:
+            raise ValueError("column count")
+    except ValueError:
+        data, text_columns = _scan_csv(path, columns, len(required))
+    if data.shape[0] == 0:
+        data = np.empty((0, ncol))
+    bad = ~np.isfinite(data[:, : len(required)])
+    if bad.any():
+        row, col = np.argwhere(bad)[0]
+        raise RecordingError(f"{path}:{_line_of_row(path, int(row))}, column {col + 1} ({columns[col]}): expected "
+                             f"a finite number, got {float(data[row, col])!r}")
+    return columns, data, text_columns
+
+
+def _scan_csv(path: Path, columns: list[str], n_required: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Slow path: find the first malformed row; optional columns that are not numbers are kept as text."""
+    ncol = len(columns)
+    rows: list[list[str]] = []
+    with open(path, encoding="utf-8", errors="replace") as fh:
+        next(fh)
+        for lineno, line in enumerate(fh, start=2):
+            if not line.strip():
+                continue
+            fields = line.rstrip("\r\n").split(",")
+            if len(fields) != ncol:
+                raise RecordingError(f"{path}:{lineno}: expected {ncol} comma-separated values (as in the header: "
+                                     f"{', '.join(columns)}), got {len(fields)}")
+            for j in range(n_required):
+                try:
+                    float(fields[j])
+                except ValueError:
+                    raise RecordingError(f"{path}:{lineno}, column {j + 1} ({columns[j]}): expected a number, "
+                                         f"got {fields[j].strip()!r}") from None
+            rows.append(fields)
+    numeric = np.empty((len(rows), ncol))
+    text_columns = {}
+    for j in range(ncol):
+        values = [r[j] for r in rows]
+        try:
+            numeric[:, j] = np.array(values, dtype=np.float64)
+        except ValueError:
+            numeric[:, j] = np.nan
+            text_columns[columns[j]] = np.array([v.strip() for v in values])
+    return numeric, text_columns
+
+
+def _line_of_row(path: Path, row: int) -> int:
+    """File line (1-based) of data row ``row``, allowing for blank lines (error path only)."""
+    with open(path, encoding="utf-8", errors="replace") as fh:
+        next(fh)
+        seen = -1
+        for lineno, line in enumerate(fh, start=2):
+            if line.strip():
+                seen += 1
+                if seen == row:
+                    return lineno
+    return row + 2
+
+
+def _check_time(path: Path, t: np.ndarray) -> None:
+    if t.size < 2:
+        return
+    bad = np.flatnonzero(np.diff(t) <= 0)
+    if bad.size:
+        i = int(bad[0])
+        raise RecordingError(f"{path}:{_line_of_row(path, i + 1)}, column 1 (t): t = {float(t[i + 1])!r} s is not after "
+                             f"the previous sample's t = {float(t[i])!r} s; expected t strictly increasing (the IMU's "
+                             "sample clock)")
+
+
+# ============================================================================================== writer
+def _plain(value: Any) -> Any:
+    """numpy scalars/arrays and Paths -> plain Python for yaml.safe_dump and json."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, Segment):
+        return value.to_yaml()
+    return value
+
+
+def utc_now_iso() -> str:
+    """Wall-clock time, ISO 8601 UTC with milliseconds (journal and ``created`` stamps)."""
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+class _SegmentDumper(yaml.SafeDumper):
+    """Segments one per line (flow style), the rest block style, as in DESIGN.md."""
+
+
+def _represent_dict(dumper: yaml.SafeDumper, data: dict):
+    flow = set(data) <= {"mounting", "kind", "start", "end", "rate"} and "kind" in data
+    return dumper.represent_mapping("tag:yaml.org,2002:map", data.items(), flow_style=flow or None)
+
+
+_SegmentDumper.add_representer(dict, _represent_dict)
+
+
+def _format_rows(columns: Sequence[np.ndarray]) -> str:
+    """CSV rows with repr-exact floats (shortest round-trip) and plain integers."""
+    texts = [list(map(repr, np.asarray(c).tolist())) for c in columns]
+    return "".join(",".join(row) + "\n" for row in zip(*texts))
+
+
+class RecordingWriter:
+    """Writes a run directory while the run happens.
+
+    ``imu.csv`` (and ``table.csv``) and ``journal.jsonl`` are appended and flushed on every call; ``run.yaml`` is
+    rewritten atomically (tmp + ``os.replace``) whenever segments or metadata change, so a crash leaves a
+    readable recording. ``meta`` must hold ``sample_rate_hz``; ``format`` is set here.
+    """
+
+    def __init__(self, run_dir: str | os.PathLike, meta: dict, extra_columns: Sequence[str] = (), *,
+                 _reopen: bool = False):
+        self.run_dir = Path(run_dir)
+        if "sample_rate_hz" not in meta:
+            raise ValueError("RecordingWriter: meta needs 'sample_rate_hz' (a required key of run.yaml)")
+        if meta.get("format", FORMAT) != FORMAT:
+            raise ValueError(f"RecordingWriter writes {FORMAT!r}, not {meta['format']!r}")
+        self.extra_columns = tuple(extra_columns)
+        for name in self.extra_columns:
+            if name in REQUIRED_COLUMNS or "," in name:
+                raise ValueError(f"extra column {name!r} clashes with the required columns or contains ','")
+        meta = _plain(dict(meta))
+        self.segments: list[Segment] = [Segment(**s) for s in meta.pop("segments", []) or []]
+        meta.pop("format", None)
+        self.meta = {"format": FORMAT, **meta}
+        self.last_t: float | None = None
+        self.last_table_t: float | None = None
+        self.n_samples = 0
+        self.closed = False
+        if _reopen:
+            self._imu = open(self.run_dir / "imu.csv", "a", encoding="utf-8")
+            table_path = self.run_dir / "table.csv"
+            self._table = open(table_path, "a", encoding="utf-8") if table_path.exists() else None
+        else:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            if (self.run_dir / "imu.csv").exists():
+                raise FileExistsError(f"{self.run_dir}: already holds a recording (imu.csv); choose a new "
+                                      "directory or resume it")
+            self._imu = open(self.run_dir / "imu.csv", "w", encoding="utf-8")
+            self._imu.write(",".join(REQUIRED_COLUMNS + self.extra_columns) + "\n")
+            self._imu.flush()
+            self._table = None
+        self._journal = open(self.run_dir / "journal.jsonl", "a", encoding="utf-8")
+        self._write_yaml()
+
+    # ------------------------------------------------------------------ reopen (resume)
+    @classmethod
+    def reopen(cls, run_dir: str | os.PathLike) -> "RecordingWriter":
+        """Continue writing an existing run directory (``benchctl run --resume``).
+
+        A line cut short by a crash at the end of ``imu.csv`` or ``table.csv`` is removed (nothing complete is
+        lost); the metadata and segments of ``run.yaml`` are kept as they are.
+        """
+        run_dir = Path(run_dir)
+        yaml_path = run_dir / "run.yaml"
+        doc = YamlDocument(yaml_path.read_text(encoding="utf-8"), str(yaml_path), RecordingError)
+        meta = doc.data
+        if not isinstance(meta, dict):
+            raise RecordingError(f"{yaml_path}: expected a mapping")
+        _check_format(doc, meta)
+        meta = dict(meta)
+        segments = _segments(doc, meta.get("segments"))
+        meta["segments"] = [s.to_yaml() for s in segments]
+        for name in ("imu.csv", "table.csv"):
+            _truncate_partial_line(run_dir / name)
+        with open(run_dir / "imu.csv", encoding="utf-8") as fh:
+            columns = [c.strip() for c in fh.readline().rstrip("\r\n").split(",")]
+        if tuple(columns[: len(REQUIRED_COLUMNS)]) != REQUIRED_COLUMNS:
+            raise RecordingError(f"{run_dir / 'imu.csv'}:1: expected the columns {', '.join(REQUIRED_COLUMNS)}")
+        writer = cls(run_dir, meta, columns[len(REQUIRED_COLUMNS):], _reopen=True)
+        writer.last_t = _last_value(run_dir / "imu.csv")
+        writer.last_table_t = _last_value(run_dir / "table.csv")
+        return writer
+
+    # ------------------------------------------------------------------ samples
+    def append_imu(self, t, accel, gyro, **extra) -> None:
+        """Append samples: t (N,) s, accel (N,3) m/s^2, gyro (N,3) rad/s, extra columns (N,); or one sample
+        (scalar t, 3-vectors). Missing extra columns are written as nan. Flushed."""
+        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        accel = np.asarray(accel, dtype=np.float64).reshape(-1, 3)
+        gyro = np.asarray(gyro, dtype=np.float64).reshape(-1, 3)
+        n = t.shape[0]
+        if accel.shape[0] != n or gyro.shape[0] != n:
+            raise ValueError(f"append_imu: {n} times but accel {accel.shape}, gyro {gyro.shape}")
+        unknown = set(extra) - set(self.extra_columns)
+        if unknown:
+            raise ValueError(f"append_imu: unknown extra column(s) {sorted(unknown)}; declared: "
+                             f"{list(self.extra_columns)}")
+        if n == 0:
+            return
+        self._check_increasing(t, self.last_t, "imu.csv")
+        if not (np.all(np.isfinite(accel)) and np.all(np.isfinite(gyro))):
+            raise ValueError("append_imu: accel and gyro must be finite (the reader refuses nan/inf)")
+        cols = [t, *accel.T, *gyro.T]
+        for name in self.extra_columns:
+            value = extra.get(name)
+            if value is None:
+                cols.append(np.full(n, np.nan))
+            else:
+                arr = np.atleast_1d(np.asarray(value))
+                cols.append(np.broadcast_to(arr, (n,)) if arr.shape != (n,) else arr)
+        self._imu.write(_format_rows(cols))
+        self._imu.flush()
+        self.last_t = float(t[-1])
+        self.n_samples += n
+
+    def append_table(self, t, angle_rad, rate_rad_s) -> None:
+        """Append turntable feedback (t s, angle rad, rate rad/s; scalars or (N,)) to table.csv. Flushed."""
+        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        angle = np.broadcast_to(np.atleast_1d(np.asarray(angle_rad, dtype=np.float64)), t.shape)
+        rate = np.broadcast_to(np.atleast_1d(np.asarray(rate_rad_s, dtype=np.float64)), t.shape)
+        if t.size == 0:
+            return
+        self._check_increasing(t, self.last_table_t, "table.csv")
+        if self._table is None:
+            path = self.run_dir / "table.csv"
+            self._table = open(path, "a", encoding="utf-8")
+            if path.stat().st_size == 0:
+                self._table.write(",".join(TABLE_COLUMNS) + "\n")
+        self._table.write(_format_rows([t, angle, rate]))
+        self._table.flush()
+        self.last_table_t = float(t[-1])
+
+    @staticmethod
+    def _check_increasing(t: np.ndarray, last: float | None, name: str) -> None:
+        if not np.all(np.isfinite(t)):
+            raise ValueError(f"{name}: sample times must be finite")
+        if (t.size > 1 and np.any(np.diff(t) <= 0)) or (last is not None and t[0] <= last):
+            raise ValueError(f"{name}: sample times must increase strictly (last written t = {last!r} s, "
+                             f"got {t[0]!r} s first)")
+
+    # ------------------------------------------------------------------ metadata
+    def add_segment(self, seg: Segment) -> None:
+        """Record a completed steady interval and rewrite run.yaml."""
+        if seg.kind not in SEGMENT_KINDS:
+            raise ValueError(f"segment kind must be 'stop' or 'spin', got {seg.kind!r}")
+        if seg.kind == "spin" and seg.rate is None:
+            raise ValueError("a spin segment needs its commanded rate (rad/s)")
+        if not seg.end > seg.start:
+            raise ValueError(f"segment end {seg.end} s is not after start {seg.start} s")
+        for other in self.segments:
+            if seg.start < other.end and other.start < seg.end:
+                raise ValueError(f"segment {seg} overlaps {other}")
+        self.segments.append(seg)
+        self._write_yaml()
+
+    def remove_segments(self, mounting: int) -> list[Segment]:
+        """Drop the segments of one mounting (an incomplete mounting before a resume); rewrites run.yaml."""
+        dropped = [s for s in self.segments if s.mounting == mounting]
+        self.segments = [s for s in self.segments if s.mounting != mounting]
+        self._write_yaml()
+        return dropped
+
+    def update_meta(self, **keys) -> None:
+        """Set top-level run.yaml keys (not ``format`` or ``segments``) and rewrite it."""
+        for key in ("format", "segments"):
+            if key in keys:
+                raise ValueError(f"update_meta: {key!r} is managed by the writer")
+        self.meta.update(_plain(keys))
+        self._write_yaml()
+
+    def journal(self, event: str, **fields) -> dict:
+        """Append one JSON object ``{"wall": ISO-UTC, "event": event, **fields}`` to journal.jsonl; flushed."""
+        entry = {"wall": utc_now_iso(), "event": event, **_plain(fields)}
+        self._journal.write(json.dumps(entry, default=str) + "\n")
+        self._journal.flush()
+        return entry
+
+    def _write_yaml(self) -> None:
+        doc = dict(self.meta)
+        doc["segments"] = [s.to_yaml() for s in self.segments]
+        text = yaml.dump(doc, Dumper=_SegmentDumper, sort_keys=False, allow_unicode=True, width=120)
+        tmp = self.run_dir / "run.yaml.tmp"
+        with open(tmp, "w", encoding="utf-8") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, self.run_dir / "run.yaml")
+
+    # ------------------------------------------------------------------ lifetime
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        for fh in (self._imu, self._table, self._journal):
+            if fh is not None:
+                fh.close()
+
+    def __enter__(self) -> "RecordingWriter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _truncate_partial_line(path: Path) -> None:
+    """Cut a last line that has no newline (a write interrupted by a crash)."""
+    if not path.exists() or path.stat().st_size == 0:
+        return
+    with open(path, "rb+") as fh:
+        data = fh.read()
+        if data.endswith(b"\n"):
+            return
+        fh.truncate(data.rfind(b"\n") + 1)
+
+
+def _last_value(path: Path) -> float | None:
+    """First field of the last data line of a CSV file (its last time), or None."""
+    if not path.exists():
+        return None
+    with open(path, "rb") as fh:
+        fh.seek(0, os.SEEK_END)
+        size = fh.tell()
+        fh.seek(max(0, size - 65536))
+        lines = fh.read().splitlines()
+    if len(lines) < 2 and size <= 65536:
+        return None
+    try:
+        return float(lines[-1].split(b",")[0])
+    except (ValueError, IndexError):
+        return None
+
+
+def write_recording(run_dir: str | os.PathLike, meta: dict, t, accel, gyro, segments: Sequence[Segment],
+                    extra: dict[str, np.ndarray] | None = None) -> Path:
+    """Write a whole recording at once (``benchctl simulate``); returns the run directory."""
+    extra = extra or {}
+    meta = {"created": utc_now_iso(), **meta}
+    with RecordingWriter(run_dir, meta, tuple(extra)) as writer:
+        writer.append_imu(t, accel, gyro, **extra)
+        for seg in segments:
+            writer.add_segment(seg)
+    return Path(run_dir)
