@@ -330,10 +330,11 @@ def simulate_plan(mountings: list[MountingPlan], errors: SensorErrors, site: Sit
         t_all.append(tk), f_all.append(f_raw), w_all.append(w_raw), Cs.append(C_ze)
         k0 = k1 + int(round(remount_gap_s / dt))
     t = np.concatenate(t_all)
-    # keep segment ends on the sample grid so that a reader's "inside the data" check holds exactly
+    # Segments hold whole samples of steady motion: the first grid point at or after the start, the last one
+    # strictly before the end (a ramp may begin exactly at the end, where the acceleration is not zero).
     for seg in segments:
-        seg["start"] = float(np.round(seg["start"] / dt) * dt)
-        seg["end"] = float(np.round(seg["end"] / dt) * dt)
+        seg["start"] = float(np.ceil(seg["start"] / dt - 1e-9) * dt)
+        seg["end"] = float((np.ceil(seg["end"] / dt - 1e-9) - 1) * dt)
     return SimulatedRun(t=t, accel=np.concatenate(f_all), gyro=np.concatenate(w_all),
                         temperature=np.full(t.shape, 25.0), segments=segments, errors=errors, site=site,
                         mountings_C_ze=Cs)
