@@ -1,0 +1,154 @@
+"""`benchctl table status|spin|stop`: drive the turntable by hand.
+
+``spin`` runs at ``--rate`` for ``--seconds``, then brings the table to rest (rate feedback near zero) and leaves
+it idle before it exits. Ctrl-C (SIGINT) and SIGTERM do the same at once and say so; if the controlled stop fails
+the drive is emergency-stopped. If the process is killed outright, the drive's own watchdog (ODrive) or
+heartbeat consumer (CiA 402) stops the motor. ``--channel sim`` runs against an emulated drive in this process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import sys
+import uuid
+
+from drivers import load_table_driver
+from drivers.base import DriverError, table_safe_state
+
+EXIT_FAULT, EXIT_SIGINT, EXIT_SIGTERM = 1, 130, 143
+
+
+class Terminated(Exception):
+    """SIGTERM arrived; raised in the main thread so that the safe-state context runs."""
+
+
+def _bus_option(text: str) -> tuple[str, object]:
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"--bus-opt expects KEY=VALUE, got {text!r}")
+    for convert in (int, float):
+        try:
+            return key, convert(value)
+        except ValueError:
+            pass
+    return key, {"true": True, "false": False}.get(value.lower(), value)
+
+
+def configure_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("action", choices=["status", "spin", "stop"])
+    p.add_argument("--driver", default="odrive-can", choices=["odrive-can", "cia402"])
+    p.add_argument("--interface", default="socketcan", help="python-can interface (socketcan, slcan, virtual, ...)")
+    p.add_argument("--channel", default="can0", help="python-can channel; 'sim' runs an emulated drive here")
+    p.add_argument("--bitrate", type=int, default=None, help="CAN bitrate, bit/s")
+    p.add_argument("--node", type=int, default=None, help="drive node id (ODrive default 0, CiA 402 default 1)")
+    p.add_argument("--gear-ratio", type=float, default=1.0, help="motor turns per table turn (1: direct drive)")
+    p.add_argument("--rate", type=float, default=None, help="spin rate, rad/s (positive: right-handed about s1)")
+    p.add_argument("--seconds", type=float, default=None, help="spin duration at rate, s")
+    p.add_argument("--accel", type=float, default=1.0, help="acceleration limit of ramps and stop, rad/s^2")
+    p.add_argument("--bus-opt", type=_bus_option, action="append", default=[], metavar="KEY=VALUE",
+                   help="extra python-can bus argument, e.g. sleep_after_open=0.1 for slcan (repeatable)")
+
+
+def _start_sim(driver: str, node: int):
+    """An emulated drive on a fresh in-process virtual channel; returns (channel, close)."""
+    import can
+
+    channel = f"sim-{uuid.uuid4().hex}"
+    bus = can.Bus(interface="virtual", channel=channel)
+    if driver == "odrive-can":
+        from sim.odrive_device import EmulatedODrive
+
+        dev = EmulatedODrive(bus, node=node, vel_ramp_rate_rev_s2=10.0).start()
+    else:
+        from sim.cia402_device import EmulatedCia402Drive
+
+        dev = EmulatedCia402Drive(bus, node=node).start()
+
+    def close():
+        dev.close()
+        bus.shutdown()
+
+    return channel, close
+
+
+def _print_state(table, out=sys.stdout) -> None:
+    st = table.state()
+    print(f"t={st.t:.3f} s  angle={math.degrees(st.angle_rad):.2f} deg  rate={st.rate_rad_s:+.4f} rad/s  "
+          f"{'closed loop' if st.enabled else 'idle'}  fault={st.fault or 'none'}", file=out, flush=True)
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
+
+
+def run(args) -> int:
+    if args.action == "spin" and (args.rate is None or args.seconds is None):
+        print("benchctl table spin: --rate RAD_S and --seconds S are required", file=sys.stderr)
+        return 2
+    if args.accel <= 0:
+        print(f"benchctl table: --accel must be > 0 rad/s^2, got {args.accel}", file=sys.stderr)
+        return 2
+    node = args.node if args.node is not None else (0 if args.driver == "odrive-can" else 1)
+    interface, channel, close_sim = args.interface, args.channel, None
+    if channel == "sim":
+        interface = "virtual"
+        channel, close_sim = _start_sim(args.driver, node)
+    cls = load_table_driver(args.driver)
+    table = cls(interface=interface, channel=channel, bitrate=args.bitrate, node=node,
+                gear_ratio=args.gear_ratio, bus_kwargs=dict(args.bus_opt))
+    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    estopped: list[str] = []  # filled when the controlled stop failed and the emergency stop was used
+    outcome = lambda: ("controlled stop failed, drive emergency-stopped" if estopped
+                       else "table brought to rest and left idle")
+    try:
+        table.connect()
+        if args.action == "status":
+            _print_state(table)
+        elif args.action == "stop":
+            table.stop(accel_rad_s2=args.accel)
+            table.disable()
+            _print_state(table)
+        else:
+            _spin(table, args, estopped)
+        return 0
+    except KeyboardInterrupt:
+        print(f"interrupted (SIGINT): {outcome()}", file=sys.stderr)
+        return EXIT_SIGINT
+    except Terminated:
+        print(f"terminated (SIGTERM): {outcome()}", file=sys.stderr)
+        return EXIT_SIGTERM
+    except DriverError as exc:
+        print(f"benchctl table {args.action}: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return EXIT_FAULT
+    finally:
+        try:
+            table.close()
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+            if close_sim:
+                close_sim()
+
+
+def _spin(table, args, estopped: list[str]) -> None:
+    import time
+
+    def warn(text):
+        estopped.append(text)
+        print(f"benchctl table spin: {text}", file=sys.stderr, flush=True)
+
+    with table_safe_state(table, log_fn=warn):
+        table.enable()
+        table.set_rate(args.rate, args.accel)
+        print(f"spinning at {args.rate} rad/s (accel {args.accel} rad/s^2) for {args.seconds} s", flush=True)
+        end = time.monotonic() + abs(args.rate) / args.accel + args.seconds
+        next_print = time.monotonic()
+        while (now := time.monotonic()) < end:
+            if now >= next_print:
+                _print_state(table)
+                next_print = now + 1.0
+            else:
+                table.state()  # raises TableFault at once when the drive faults
+            time.sleep(min(0.05, max(0.0, end - now)))
+    _print_state(table)

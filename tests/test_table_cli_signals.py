@@ -1,0 +1,101 @@
+"""`benchctl table` in a subprocess, over python-can `slcan` on a pty, against an emulated ODrive in this process.
+
+The driver and the emulated drive are in different processes, joined by the emulated serial CAN adapter. Signals
+in the middle of a spin must leave the drive at zero rate and idle within the ramp time (a controlled stop, no
+axis error); SIGKILL leaves it to the drive's own watchdog.
+"""
+
+import signal
+import subprocess
+import sys
+import time
+import uuid
+
+import can
+import pytest
+
+from sim.odrive_device import ERR_WATCHDOG_TIMER_EXPIRED, EmulatedODrive
+from sim.slcan_adapter import SlcanAdapter
+
+RATE, ACCEL = 2.0, 10.0  # rad/s, rad/s^2: 0.2 s ramp
+RAMP_S = RATE / ACCEL
+LATENCY_S = 0.3  # heartbeat period 0.1 s + feed period 0.05 s + serial and scheduling slack
+WATCHDOG_S = 0.3
+
+
+@pytest.fixture
+def station():
+    channel = uuid.uuid4().hex
+    dev_bus = can.Bus(interface="virtual", channel=channel)
+    drive = EmulatedODrive(dev_bus, watchdog_timeout_s=WATCHDOG_S, heartbeat_period_s=0.1, encoder_period_s=0.02,
+                           vel_ramp_rate_rev_s2=5.0, coast_decel_rad_s2=10.0).start()
+    adapter = SlcanAdapter(can.Bus(interface="virtual", channel=channel)).start()
+    yield drive, adapter
+    adapter.close()
+    adapter.bus.shutdown()
+    drive.close()
+    dev_bus.shutdown()
+
+
+def benchctl_table(adapter, *args):
+    cmd = [sys.executable, "-m", "benchctl.cli", "table", *args, "--interface", "slcan", "--channel", adapter.port,
+           "--bus-opt", "sleep_after_open=0"]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def wait_for(drive, predicate, timeout_s, what, proc=None):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        snap = drive.snapshot()
+        if predicate(snap):
+            return snap
+        if proc is not None and proc.poll() is not None:
+            out, err = proc.communicate()
+            raise AssertionError(f"benchctl exited {proc.returncode} before {what}:\n{out}\n{err}")
+        time.sleep(0.002)
+    raise AssertionError(f"{what} not within {timeout_s} s: {drive.snapshot()}")
+
+
+def spinning(drive, adapter):
+    proc = benchctl_table(adapter, "spin", "--rate", str(RATE), "--accel", str(ACCEL), "--seconds", "30")
+    wait_for(drive, lambda s: s.rate_rad_s >= RATE * (1 - 1e-6), 15.0, "spin at 2 rad/s", proc)
+    time.sleep(0.2)
+    return proc
+
+
+def test_status_across_processes(station):
+    drive, adapter = station
+    proc = benchctl_table(adapter, "status")
+    out, err = proc.communicate(timeout=20)
+    assert proc.returncode == 0, err
+    assert "rate=+0.0000 rad/s  idle  fault=none" in out
+    assert adapter.frames_to_bus > 0 and drive.frames_received > 0
+
+
+@pytest.mark.parametrize("sig,code,word", [(signal.SIGINT, 130, "SIGINT"), (signal.SIGTERM, 143, "SIGTERM")])
+def test_signal_brings_the_table_to_rest_and_idle_within_the_ramp_time(station, sig, code, word):
+    drive, adapter = station
+    proc = spinning(drive, adapter)
+    t_sig = time.monotonic()
+    proc.send_signal(sig)
+    snap = wait_for(drive, lambda s: s.idle, RAMP_S + LATENCY_S, "idle after the signal")
+    elapsed = time.monotonic() - t_sig
+    assert abs(snap.rate_rad_s) <= 0.01, f"went idle while turning at {snap.rate_rad_s} rad/s"
+    assert snap.axis_error == 0, "a controlled stop, not the watchdog or an estop"
+    assert snap.input_vel_rev_s == 0.0
+    assert elapsed >= RAMP_S * 0.9  # it ramped down, it did not cut the motor
+    out, err = proc.communicate(timeout=10)
+    assert proc.returncode == code, err
+    assert f"({word}): table brought to rest and left idle" in err
+
+
+def test_sigkill_leaves_it_to_the_drive_watchdog(station):
+    drive, adapter = station
+    proc = spinning(drive, adapter)
+    t_kill = time.monotonic()
+    proc.kill()
+    proc.wait(timeout=5)
+    snap = wait_for(drive, lambda s: s.idle, WATCHDOG_S + 0.2, "watchdog disarm")
+    assert snap.axis_error & ERR_WATCHDOG_TIMER_EXPIRED
+    assert time.monotonic() - t_kill >= WATCHDOG_S * 0.8
+    wait_for(drive, lambda s: s.rate_rad_s == 0.0, RATE / 10.0 + 0.2, "coast to rest")
