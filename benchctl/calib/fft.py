@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.fft
 from scipy.optimize import least_squares
-from scipy.signal.windows import hann
+
 
 from benchctl.calib.model import Calibration
 
@@ -96,7 +96,7 @@ def spin_rate(t: np.ndarray, accel: np.ndarray, rate_hint: float | None = None) 
     """
     n = len(t)
     dt = (t[-1] - t[0]) / (n - 1)
-    x = (accel - accel.mean(axis=0)) * hann(n, sym=False)[:, None]
+    x = (accel - accel.mean(axis=0)) * np.hanning(n)[:, None]
     nfft = scipy.fft.next_fast_len(8 * n)
     power = (np.abs(scipy.fft.rfft(x, nfft, axis=0)) ** 2).sum(axis=1)
     omega = 2 * np.pi * scipy.fft.rfftfreq(nfft, dt)

@@ -1,0 +1,127 @@
+"""``benchctl simulate``: a procedure through the truth model into a recording, with the truth beside it.
+
+The plan is the procedure's own (mountings, stops, spins, ramps, settle times, sample rate); the truth is drawn
+for a sensor grade from the seed, so the same seed gives the same recording.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from benchctl import __version__
+from benchctl.calib.model import truth_calibration
+from benchctl.procedure import ProcedureError, SpinStep, StopStep, load_procedure
+from benchctl.recording import Recording, Segment, Site as RecordingSite, utc_now_iso, write_recording
+from sim import physics
+
+
+def configure_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("procedure", help="procedure file (YAML)")
+    p.add_argument("--seed", type=int, default=1, help="random seed (truth, fixture errors, noise)")
+    p.add_argument("--out", required=True, help="run directory to write")
+    p.add_argument("--truth", help="where to write the truth (calibration file; default RUN/sim-truth.yaml)")
+    p.add_argument("--grade", choices=sorted(physics.SensorErrors.GRADES), default="mems",
+                   help="spread of the true sensor errors")
+    p.add_argument("--earth-rate", action="store_true", help="the truth contains the Earth rate, and the "
+                   "recording's site says so (solvers model it)")
+    p.add_argument("--tilt-deg", type=float, default=0.0, help="shaft elevation above horizontal, deg")
+    p.add_argument("--lever-arm", type=float, default=0.0, metavar="M",
+                   help="accelerometer offset from the shaft axis, m (random direction)")
+    p.add_argument("--wobble", type=float, default=0.0, metavar="RAD",
+                   help="table angle non-uniformity, rad (theta = phi + A sin(phi + psi))")
+    p.add_argument("--sigma-f", type=float, default=1e-3, help="accelerometer white noise per sample, m/s^2")
+    p.add_argument("--sigma-w", type=float, default=1e-3, help="gyro white noise per sample, rad/s")
+    p.add_argument("--fixture-deg", type=float, default=2.0, help="1-sigma fixture error per axis, deg")
+
+
+def plan_from_procedure(procedure) -> list[physics.MountingPlan]:
+    plans = []
+    for i, m in enumerate(procedure.mountings, start=1):
+        if m.axis is None:
+            raise ProcedureError(f"{procedure.path}: mountings[{i - 1}].axis: the simulator needs the nominal "
+                                 "axis along the shaft (+x ... -z)")
+        steps = []
+        for step in m.steps:
+            if isinstance(step, StopStep):
+                steps.append(physics.StopPlan(step.duration_s, step.settle_s))
+            elif isinstance(step, SpinStep):
+                steps.append(physics.SpinPlan(step.rate_rad_s, step.duration_s, step.accel_rad_s2, step.settle_s))
+        plans.append(physics.MountingPlan(m.axis, tuple(steps)))
+    return plans
+
+
+def simulate_procedure(procedure, seed: int = 1, grade: str = "mems", earth_rate: bool = False,
+                       tilt_deg: float = 0.0, lever_arm_m: float = 0.0, wobble_rad: float = 0.0,
+                       sigma_f: float = 1e-3, sigma_w: float = 1e-3, fixture_deg: float = 2.0,
+                       noise: bool = True, errors: physics.SensorErrors | None = None):
+    """(recording in memory, truth Calibration in the symmetric gauge) for one simulated run."""
+    rng = np.random.default_rng(seed)
+    site_cfg = procedure.site
+    site = physics.Site(gravity_m_s2=float(site_cfg.get("gravity", 9.81)),
+                        latitude_deg=float(site_cfg.get("latitude_deg") or 0.0),
+                        shaft_azimuth_deg=float(site_cfg.get("shaft_azimuth_deg") or 0.0),
+                        tilt_rad=np.radians(tilt_deg), earth_rate=earth_rate)
+    lever = lever_arm_m * _unit(rng.standard_normal(3)) if lever_arm_m else np.zeros(3)
+    if errors is None:
+        errors = physics.SensorErrors.random(rng, grade)
+    errors = replace(errors, lever_arm_m=lever, sigma_f=sigma_f, sigma_w=sigma_w)
+    run = physics.simulate_plan(plan_from_procedure(procedure), errors, site, procedure.sample_rate_hz, rng,
+                                wobble_rad=wobble_rad, fixture_sigma_deg=fixture_deg, noise=noise)
+    meta = {
+        "format": "benchctl-recording/1",
+        "created": utc_now_iso(),
+        "procedure": {"name": procedure.name, "sha256": procedure.sha256},
+        "station": {"id": "sim-batch", "imu": "physics", "table": "physics"},
+        "imu": {"serial": f"SIM-{seed:04d}", "model": f"simulated {grade} IMU"},
+        "software": {"benchctl": __version__},
+        "sample_rate_hz": float(procedure.sample_rate_hz),
+        "site": {"gravity": site.gravity_m_s2, "latitude_deg": site.latitude_deg,
+                 "shaft_azimuth_deg": site.shaft_azimuth_deg, "earth_rate": bool(earth_rate)},
+        "simulation": {"seed": seed, "grade": grade, "tilt_deg": tilt_deg, "lever_arm_m": lever_arm_m,
+                       "wobble_rad": wobble_rad, "sigma_f": sigma_f, "sigma_w": sigma_w},
+    }
+    segments = [Segment(mounting=s["mounting"], kind=s["kind"], start=s["start"], end=s["end"],
+                        rate=s.get("rate")) for s in run.segments]
+    recording = Recording(path=Path("<memory>"), meta=meta, t=run.t, accel=run.accel, gyro=run.gyro,
+                          extra={"temp": run.temperature}, segments=segments,
+                          sample_rate_hz=float(procedure.sample_rate_hz),
+                          site=RecordingSite(gravity=site.gravity_m_s2, latitude_deg=site.latitude_deg,
+                                             shaft_azimuth_deg=site.shaft_azimuth_deg, earth_rate=earth_rate))
+    truth = truth_calibration(errors.S_f, errors.b_f, errors.S_w, errors.b_w,
+                              lever_arm_m=lever if lever_arm_m else None,
+                              imu={"serial": meta["imu"]["serial"]},
+                              source={"simulation": meta["simulation"], "created": meta["created"]})
+    truth.extra = {"tilt_rad": float(site.tilt_rad), "sigma_f": sigma_f, "sigma_w": sigma_w}
+    return recording, truth
+
+
+def _unit(v):
+    return v / np.linalg.norm(v)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        procedure = load_procedure(args.procedure)
+        recording, truth = simulate_procedure(
+            procedure, seed=args.seed, grade=args.grade, earth_rate=args.earth_rate, tilt_deg=args.tilt_deg,
+            lever_arm_m=args.lever_arm, wobble_rad=args.wobble, sigma_f=args.sigma_f, sigma_w=args.sigma_w,
+            fixture_deg=args.fixture_deg)
+    except (ProcedureError, ValueError) as exc:
+        print(f"benchctl simulate: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    write_recording(out, recording.meta, recording.t, recording.accel, recording.gyro, recording.segments,
+                    extra=recording.extra)
+    truth_path = Path(args.truth) if args.truth else out / "sim-truth.yaml"
+    truth.source["run"] = str(out)
+    truth.write(truth_path)
+    n_spin = sum(s.kind == "spin" for s in recording.segments)
+    print(f"wrote {out}: {len(recording.t)} samples at {recording.sample_rate_hz:g} Hz, "
+          f"{len(recording.segments)} segments ({n_spin} spins), {len(procedure.mountings)} mountings")
+    print(f"truth: {truth_path}")
+    return 0

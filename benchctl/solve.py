@@ -1,0 +1,84 @@
+"""``benchctl solve``: a recording into a ``benchctl-calibration/1`` file with a readable summary.
+
+Methods: ``fft`` (spectral, closed form), ``ekf`` (generalized Kalman filter), ``mle`` (maximum likelihood,
+started from the FFT solution unless ``--init`` says otherwise) and ``auto`` (FFT, then maximum likelihood).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from benchctl.calib.model import GAUGES, Calibration
+from benchctl.recording import RecordingError, read_recording
+
+METHODS = ("auto", "fft", "ekf", "mle")
+
+
+class SolveError(RuntimeError):
+    """A solver could not produce a result (not observable, diverged); the message says what to try."""
+
+
+def solve_recording(recording, method: str = "auto", gauge: str = "symmetric", init: str | Calibration = "auto",
+                    lever_arm: bool | str = "auto") -> Calibration:
+    """Calibrate one recording. ``init``: 'nominal', 'fft', 'auto' (the method's own default) or a Calibration."""
+    from benchctl.calib.fft import solve_fft
+
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if method == "fft":
+        cal = solve_fft(recording, gauge=gauge, lever_arm=lever_arm)
+    elif method == "ekf":
+        from benchctl.calib.ekf import solve_ekf
+
+        start = solve_fft(recording, lever_arm=False) if init == "fft" else (
+            init if isinstance(init, Calibration) else None)
+        cal = solve_ekf(recording, gauge=gauge, init=start, lever_arm=bool(lever_arm is True))
+    else:  # mle, auto
+        from benchctl.calib.mle import solve_mle
+
+        start = init if isinstance(init, Calibration) else solve_fft(recording, lever_arm=lever_arm)
+        cal = solve_mle(recording, init=start, gauge=gauge, lever_arm=lever_arm)
+        if method == "auto":
+            cal.extra["pipeline"] = "fft -> mle"
+    imu = recording.meta.get("imu") or {}
+    cal.imu = {k: imu[k] for k in ("serial", "model") if k in imu}
+    cal.source = {"run": str(recording.path), "created": recording.meta.get("created")}
+    for key in ("procedure", "station", "operator", "software"):
+        if key in recording.meta:
+            cal.source[key] = recording.meta[key]
+    return cal
+
+
+def configure_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run", help="run directory (benchctl-recording/1)")
+    p.add_argument("--method", choices=METHODS, default="fft", help="solver (default: fft)")
+    p.add_argument("--gauge", choices=GAUGES, default="symmetric", help="frame convention of the result")
+    p.add_argument("--init", choices=("auto", "nominal", "fft"), default="auto",
+                   help="starting point of the iterative solvers (ekf default: nominal; mle: fft)")
+    p.add_argument("--lever-arm", choices=("auto", "on", "off"), default="auto",
+                   help="estimate the accelerometer offset from the shaft (auto: when the plan separates it)")
+    p.add_argument("--out", help="calibration file to write (default RUN/calibration.yaml)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from benchctl.calib.fft import NotObservable
+
+    try:
+        recording = read_recording(args.run)
+    except (RecordingError, OSError) as exc:
+        print(f"benchctl solve: {exc}", file=sys.stderr)
+        return 2
+    lever = {"auto": "auto", "on": True, "off": False}[args.lever_arm]
+    try:
+        cal = solve_recording(recording, args.method, args.gauge, args.init, lever)
+    except (NotObservable, SolveError, RuntimeError, ValueError) as exc:
+        print(f"benchctl solve: {args.method}: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else Path(args.run) / "calibration.yaml"
+    cal.write(out)
+    print(f"IMU {cal.imu.get('serial', '?')}, run {args.run}")
+    print(cal.summary())
+    print(f"wrote {out}")
+    return 0
