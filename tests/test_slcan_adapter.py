@@ -37,8 +37,8 @@ def bridged():
 
 def test_python_can_slcan_talks_through_the_adapter(bridged):
     adapter, host, far = bridged
+    assert host.get_version(1.0) == (10, 13)  # answered after C, S6, O: those lines are processed
     assert adapter.is_open and adapter.bitrate == 500_000
-    assert host.get_version(1.0) == (10, 13)
     host.send(can.Message(arbitration_id=0x123, is_extended_id=False, data=b"\xde\xad"))
     got = far.recv(1.0)
     assert (got.arbitration_id, bytes(got.data), got.is_extended_id) == (0x123, b"\xde\xad", False)
