@@ -12,6 +12,7 @@ from pathlib import Path
 
 from benchctl.calib.model import GAUGES, Calibration
 from benchctl.recording import RecordingError, read_recording
+from benchctl.report import write_report
 
 METHODS = ("auto", "fft", "ekf", "mle")
 
@@ -60,6 +61,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lever-arm", choices=("auto", "on", "off"), default="auto",
                    help="estimate the accelerometer offset from the shaft (auto: when the plan separates it)")
     p.add_argument("--out", help="calibration file to write (default RUN/calibration.yaml)")
+    p.add_argument("--store", metavar="DB", help="also add the result to this results database (SQLite)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -78,7 +80,26 @@ def run(args: argparse.Namespace) -> int:
         return 2
     out = Path(args.out) if args.out else Path(args.run) / "calibration.yaml"
     cal.write(out)
+    report = write_report(out.with_name("report.html"), cal, recording=recording, trace=trace_record(recording))
     print(f"IMU {cal.imu.get('serial', '?')}, run {args.run}")
     print(cal.summary())
-    print(f"wrote {out}")
+    print(f"wrote {out} and {report}")
+    if args.store:
+        from benchctl.store import ResultStore
+
+        with ResultStore(args.store) as store:
+            print(f"stored as result {store.add(cal, run_dir=str(args.run))} in {args.store}")
     return 0
+
+
+def trace_record(recording) -> dict:
+    """The traceability fields of a recording's metadata, flattened for a report."""
+    meta = recording.meta
+    out = {"run": str(recording.path), "created": meta.get("created")}
+    for key in ("imu", "station", "procedure", "operator", "software"):
+        value = meta.get(key)
+        if isinstance(value, dict):
+            out.update({f"{key}.{k}": v for k, v in value.items()})
+        elif value is not None:
+            out[key] = value
+    return out
