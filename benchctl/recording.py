@@ -559,7 +559,7 @@ class RecordingWriter:
         self.meta.update(_plain(keys))
         self._write_yaml()
 
-    def journal(self, event: str, **fields) -> dict:
+    def journal(self, event: str, /, **fields) -> dict:
         """Append one JSON object ``{"wall": ISO-UTC, "event": event, **fields}`` to journal.jsonl; flushed."""
         entry = {"wall": utc_now_iso(), "event": event, **_plain(fields)}
         self._journal.write(json.dumps(entry, default=str) + "\n")

@@ -1,0 +1,109 @@
+"""``benchctl check FILE``: validate a procedure (or station) file and print its plan.
+
+For a procedure: every mounting and step with its ramp, settling time and duration, the total bench time, the
+solvers and the acceptance limits; the predicted accuracy when the Cramer-Rao module is installed. Exit code 0
+for a valid file, 2 with a ``file:line: key: what was expected`` message otherwise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import yaml
+
+
+def configure_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("file", help="procedure file (benchctl-procedure/1) or station file (benchctl-station/1)")
+
+
+def _fmt_s(seconds: float) -> str:
+    return f"{seconds:.1f} s" if seconds < 120 else f"{seconds:.0f} s ({seconds / 60:.1f} min)"
+
+
+def describe_procedure(proc) -> str:
+    from benchctl.procedure import SpinStep
+
+    lines = [f"procedure {proc.name}: {proc.description}".rstrip(": "),
+             f"  file {proc.path}  sha256 {proc.sha256}",
+             f"  sample rate {proc.sample_rate_hz:g} Hz; site " + ", ".join(f"{k} {v}" for k, v in proc.site.items()),
+             f"  solve: {', '.join(proc.methods)} (gauge {proc.gauge})"]
+    plan = proc.plan()
+    for m_index, mounting in enumerate(proc.mountings):
+        axis = f", axis {mounting.axis} along the shaft" if mounting.axis else ""
+        lines.append(f"  mounting {m_index + 1}: {mounting.name}{axis}")
+        lines.append(f"    prompt: {mounting.prompt}")
+        for entry in (e for e in plan if e["mounting"] == m_index):
+            if entry["kind"] == "ramp-down":
+                lines.append(f"    ramp to rest  {entry['ramp_s']:.1f} s")
+                continue
+            step = mounting.steps[entry["step"]]
+            what = (f"spin {step.rate_rad_s:+g} rad/s at {step.accel_rad_s2:g} rad/s^2" if isinstance(step, SpinStep)
+                    else "stop")
+            lines.append(f"    {entry['step'] + 1}. {what:<34} ramp {entry['ramp_s']:5.1f} s  settle "
+                         f"{entry['settle_s']:4.1f} s  record {entry['duration_s']:6.1f} s   (starts at "
+                         f"{entry['start_s']:.1f} s)")
+    lines.append(f"  total bench time {_fmt_s(proc.bench_time_s())} (remounting not included)")
+    lim = proc.limits
+    lines.append(f"  limits (MARGINAL above {lim.marginal:g} x limit, FAIL above it):")
+    for triad, t in (("accelerometer", lim.accelerometer), ("gyroscope", lim.gyroscope)):
+        given = {k: v for k, v in vars(t).items() if v is not None}
+        lines.append(f"    {triad}: " + (", ".join(f"{k} {v:g}" for k, v in given.items()) or "none"))
+    residual = {k: v for k, v in (("accel_rms", lim.accel_rms), ("gyro_rms", lim.gyro_rms)) if v is not None}
+    lines.append("    residual: " + (", ".join(f"{k} {v:g}" for k, v in residual.items()) or "none"))
+    lines.append(_predicted_accuracy(proc))
+    return "\n".join(lines)
+
+
+def _predicted_accuracy(proc) -> str:
+    try:
+        from benchctl.calib import crlb
+    except ImportError:
+        return "  predicted accuracy: not available (the Cramer-Rao module is not installed yet)"
+    predict = getattr(crlb, "predict_procedure", None)
+    if predict is None:
+        return "  predicted accuracy: not available (benchctl.calib.crlb has no predict_procedure)"
+    try:
+        j = predict(proc)
+    except Exception as exc:  # noqa: BLE001 - the plan is still worth printing
+        return f"  predicted accuracy: could not be computed ({type(exc).__name__}: {exc})"
+    lines = ["  predicted accuracy (Cramer-Rao bound, 1 sigma RMS):"]
+    for triad, values in j.items():
+        lines.append(f"    {triad}: " + ", ".join(f"{k} {v:.3g}" for k, v in values.items()))
+    return "\n".join(lines)
+
+
+def describe_station(cfg) -> str:
+    lines = [f"station {cfg.id}  (file {cfg.path}, sha256 {cfg.sha256})"]
+    if cfg.simulated is not None:
+        lines.append("  simulated: " + ", ".join(f"{k} {v}" for k, v in cfg.simulated.items()))
+    else:
+        lines.append(f"  imu: {cfg.imu.name} " + ", ".join(f"{k}={v}" for k, v in cfg.imu.options.items()))
+        lines.append(f"  table: {cfg.table.name} " + ", ".join(f"{k}={v}" for k, v in cfg.table.options.items()))
+    if cfg.site:
+        lines.append("  site: " + ", ".join(f"{k} {v}" for k, v in cfg.site.items()))
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    from benchctl.procedure import ProcedureError, load_procedure
+    from benchctl.station import StationError, load_station
+
+    path = Path(args.file)
+    try:
+        head = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        print(f"benchctl check: {path}: cannot read ({exc.strerror})", file=sys.stderr)
+        return 2
+    except yaml.YAMLError:
+        head = None  # the loaders below give the located message
+    try:
+        if isinstance(head, dict) and str(head.get("format", "")).startswith("benchctl-station/"):
+            print(describe_station(load_station(path)))
+        else:
+            print(describe_procedure(load_procedure(path)))
+    except (ProcedureError, StationError) as exc:
+        print(f"benchctl check: {exc}", file=sys.stderr)
+        return 2
+    return 0

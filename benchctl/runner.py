@@ -1,0 +1,726 @@
+"""The procedure runner: executes a :class:`~benchctl.procedure.Procedure` on a :class:`~benchctl.station.Station`.
+
+For each mounting the operator is prompted (and, on the simulated station, the simulated operator remounts the
+IMU); for each step the table is commanded, the runner waits until the rate feedback reaches the command and
+the step's settling time has passed, then takes the segment boundaries from the IMU's own sample clock. The run
+directory (DESIGN.md section 4) is written while it happens: samples appended and flushed by a recorder thread,
+segments added to run.yaml as each completes, one journal line per event.
+
+Whatever ends the run (the end, a fault, Ctrl-C, SIGTERM) the table ends stopped and disabled
+(``drivers.base.table_safe_state``), the journal gets its last line and run.yaml says ``status: aborted`` or
+``complete``. An aborted run resumes from its last complete mounting (:func:`resume_info`).
+
+Exit codes for line scripts: 0 pass (or marginal), 1 fail, 2 aborted or error.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import platform
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Protocol
+
+import numpy as np
+
+from benchctl import __version__
+from benchctl.procedure import Mounting, Procedure, SpinStep, StopStep, Verdict, overall_verdict
+from benchctl.recording import RecordingWriter, Segment, read_recording, utc_now_iso
+from drivers.base import DriverError, TableFault, table_safe_state
+
+log = logging.getLogger(__name__)
+
+EXIT_PASS, EXIT_FAIL, EXIT_ABORTED = 0, 1, 2
+EXTRA_COLUMNS = ("temp", "counter", "status")
+
+
+class RunAborted(Exception):
+    """The run cannot go on (operator abort, fault); the message says why."""
+
+
+class Terminated(BaseException):
+    """SIGTERM: raised in the main thread by the signal handler so that every safe-state block runs."""
+
+
+class _RestartMounting(Exception):
+    """The operator chose to repeat the current mounting after an interruption."""
+
+
+# ============================================================================================== operator
+class Operator(Protocol):
+    """Who answers the runner's questions."""
+
+    def confirm_mounting(self, index: int, total: int, mounting: Mounting) -> bool:
+        """True once the IMU is mounted as ``mounting.prompt`` says; False to abort the run."""
+
+    def after_interrupt(self) -> str:
+        """After Ctrl-C stopped the table: 'continue' (repeat the current mounting) or 'abort'."""
+
+
+class AutoOperator:
+    """``--yes``: confirms every mounting; an interrupt aborts (a signal from automation means stop)."""
+
+    def confirm_mounting(self, index, total, mounting) -> bool:
+        return True
+
+    def after_interrupt(self) -> str:
+        return "abort"
+
+
+class ScriptedOperator:
+    """Answers from a list (an answers file): 'yes' / 'abort' for prompts, 'continue' / 'abort' after Ctrl-C."""
+
+    def __init__(self, answers: list[str], source: str = "answers"):
+        self.answers = list(answers)
+        self.source = source
+
+    def _next(self, question: str, allowed: tuple[str, ...]) -> str:
+        if not self.answers:
+            raise RunAborted(f"{self.source}: no answer left for {question!r}; expected one of {', '.join(allowed)}")
+        answer = self.answers.pop(0)
+        if answer not in allowed:
+            raise RunAborted(f"{self.source}: answer {answer!r} to {question!r}; expected one of {', '.join(allowed)}")
+        return answer
+
+    def confirm_mounting(self, index, total, mounting) -> bool:
+        return self._next(f"mounting {index + 1}/{total}", ("yes", "abort")) == "yes"
+
+    def after_interrupt(self) -> str:
+        return self._next("after Ctrl-C", ("continue", "abort"))
+
+
+def load_answers(path: str | Path) -> ScriptedOperator:
+    """An answers file: a YAML list such as ``[yes, yes, abort]`` (YAML's bare yes reads as true)."""
+    from benchctl.yamlpos import YamlDocument
+
+    path = Path(path)
+    try:
+        doc = YamlDocument(path.read_text(encoding="utf-8"), str(path), RunAborted)
+    except OSError as exc:
+        raise RunAborted(f"{path}: cannot read the answers file ({exc.strerror})") from None
+    if not isinstance(doc.data, list):
+        raise doc.error((), "expected a list of answers (yes, abort, continue)")
+    answers = []
+    for i, item in enumerate(doc.data):
+        word = {True: "yes", False: "abort"}.get(item, item) if isinstance(item, bool) else item
+        if word not in ("yes", "abort", "continue"):
+            raise doc.error((i,), f"expected yes, abort or continue, got {item!r}")
+        answers.append(word)
+    return ScriptedOperator(answers, str(path))
+
+
+class ConsoleOperator:
+    """A technician at the terminal."""
+
+    def __init__(self, input_fn: Callable[[str], str] = input, write: Callable[[str], None] = print):
+        self.input_fn = input_fn
+        self.write = write
+
+    def confirm_mounting(self, index, total, mounting) -> bool:
+        self.write(f"\nMounting {index + 1}/{total} ({mounting.name}): {mounting.prompt}")
+        while True:
+            answer = self.input_fn("Press Enter when mounted (or type 'abort'): ").strip().lower()
+            if answer in ("", "y", "yes"):
+                return True
+            if answer in ("a", "abort", "q", "quit"):
+                return False
+            self.write("Please press Enter, or type 'abort'.")
+
+    def after_interrupt(self) -> str:
+        self.write("\nInterrupted: the table is stopped.")
+        while True:
+            answer = self.input_fn("Repeat this mounting ('c') or abort the run ('a')? ").strip().lower()
+            if answer in ("c", "continue", "r", "repeat"):
+                return "continue"
+            if answer in ("a", "abort"):
+                return "abort"
+
+
+# ============================================================================================== interrupts
+class Interrupts:
+    """Signal state shared with the handlers: first Ctrl-C asks for a safe pause, the second aborts at once
+    (KeyboardInterrupt), SIGTERM aborts at once (Terminated). ``armed`` False: only count (final bookkeeping)."""
+
+    def __init__(self):
+        self.sigint_count = 0
+        self.handled = 0
+        self.armed = True
+        self._previous: dict = {}
+
+    def on_sigint(self, signum=None, frame=None) -> None:
+        self.sigint_count += 1
+        if self.armed and self.sigint_count - self.handled >= 2:
+            raise KeyboardInterrupt
+
+    def on_sigterm(self, signum=None, frame=None) -> None:
+        if self.armed:
+            self.armed = False
+            raise Terminated
+
+    def pending(self) -> bool:
+        return self.sigint_count > self.handled
+
+    def install(self) -> None:
+        import signal
+
+        self._previous = {signal.SIGINT: signal.signal(signal.SIGINT, self.on_sigint),
+                          signal.SIGTERM: signal.signal(signal.SIGTERM, self.on_sigterm)}
+
+    def restore(self) -> None:
+        import signal
+
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous = {}
+
+
+# ============================================================================================== recorder
+class ImuRecorder:
+    """Reads the IMU in a thread and appends every sample to the run directory (flushed in small batches).
+
+    ``time_offset_s`` is added to the IMU's sample times (non-zero only when a resumed run's new IMU session
+    started its clock before the recorded data ended; the journal says so). Gaps (packet counter jumps or a
+    sample interval over 1.5 periods) are reported through ``on_event``; a read error ends the thread and is
+    kept in ``error`` for the runner.
+    """
+
+    def __init__(self, imu, writer: RecordingWriter, sample_rate_hz: float, on_event: Callable[..., None],
+                 *, time_offset_s: float = 0.0, batch_wall_s: float = 0.05, read_timeout_s: float = 1.0):
+        self.imu = imu
+        self.writer = writer
+        self.period_s = 1.0 / sample_rate_hz
+        self.on_event = on_event
+        self.time_offset_s = time_offset_s
+        self.batch_wall_s = batch_wall_s
+        self.read_timeout_s = read_timeout_s
+        self.error: BaseException | None = None
+        self.n_samples = 0
+        self.n_gaps = 0
+        self.lost_samples = 0
+        self.latest_t: float | None = None
+        self.first_t: float | None = None
+        self._recent: collections.deque[float] = collections.deque(maxlen=4096)
+        self._buffer: list = []
+        self._lock = threading.Lock()
+        self._cond = threading.Condition(self._lock)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._last_counter: int | None = None
+        self._last_rate = 0.0
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="imu-recorder", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        self.flush()
+
+    def _run(self) -> None:
+        last_flush = time.monotonic()
+        try:
+            while not self._stop.is_set():
+                s = self.imu.read(self.read_timeout_s)
+                self._take(s)
+                if time.monotonic() - last_flush >= self.batch_wall_s:
+                    self.flush()
+                    last_flush = time.monotonic()
+        except BaseException as exc:  # noqa: BLE001 - handed to the runner, which decides
+            if not self._stop.is_set():
+                self.error = exc
+        finally:
+            self.flush()
+            with self._cond:
+                self._cond.notify_all()
+
+    def _take(self, s) -> None:
+        t = float(s.t) + self.time_offset_s
+        with self._cond:
+            prev = self.latest_t
+            if prev is not None and t <= prev:
+                self.on_event("imu_time_not_increasing", level="warning", t=t, previous_t=prev,
+                              message=f"IMU sample at t = {t} s is not after {prev} s; dropped")
+                return
+            gap_samples = 0
+            if s.counter is not None and self._last_counter is not None:
+                step = (int(s.counter) - self._last_counter) & 0xFFFF
+                gap_samples = step - 1 if step > 1 else 0
+            elif prev is not None and t - prev > 1.5 * self.period_s:
+                gap_samples = int(round((t - prev) / self.period_s)) - 1
+            if s.counter is not None:
+                self._last_counter = int(s.counter)
+            if gap_samples > 0:
+                self.n_gaps += 1
+                self.lost_samples += gap_samples
+            self._buffer.append((t, s.accel, s.gyro, s.temperature, s.counter, s.status))
+            self.latest_t = t
+            if self.first_t is None:
+                self.first_t = t
+            self._recent.append(t)
+            self.n_samples += 1
+            self._cond.notify_all()
+        if gap_samples > 0:
+            self.on_event("imu_gap", level="warning", t=t, previous_t=prev, lost_samples=gap_samples,
+                          message=f"{gap_samples} IMU sample(s) missing before t = {t:.4f} s")
+
+    def flush(self) -> None:
+        """Write every buffered sample to imu.csv (flushed)."""
+        with self._lock:
+            rows, self._buffer = self._buffer, []
+            if not rows:
+                return
+            t = np.array([r[0] for r in rows])
+            accel = np.array([r[1] for r in rows], dtype=float)
+            gyro = np.array([r[2] for r in rows], dtype=float)
+            extra = {
+                "temp": np.array([np.nan if r[3] is None else r[3] for r in rows], dtype=float),
+                "counter": np.array([-1 if r[4] is None else r[4] for r in rows], dtype=np.int64),
+                "status": np.array([-1 if r[5] is None else r[5] for r in rows], dtype=np.int64),
+            }
+            self.writer.append_imu(t, accel, gyro, **extra)
+
+    def wait_after(self, t_mark: float | None, timeout_wall_s: float, check: Callable[[], None]) -> float:
+        """The time of the first sample after ``t_mark`` (any sample if None), waiting for it if need be."""
+        deadline = time.monotonic() + timeout_wall_s
+        while True:
+            with self._cond:
+                if self.latest_t is not None and (t_mark is None or self.latest_t > t_mark):
+                    if t_mark is None:
+                        return self.latest_t
+                    for t in self._recent:
+                        if t > t_mark:
+                            return t
+                self._cond.wait(0.02)
+            check()
+            if time.monotonic() > deadline:
+                raise RunAborted(f"no IMU sample after t = {t_mark} s within {timeout_wall_s} s of wall time")
+
+    def last_at_or_before(self, t_limit: float) -> float:
+        with self._lock:
+            best = None
+            for t in reversed(self._recent):
+                if t <= t_limit:
+                    best = t
+                    break
+        if best is None:
+            raise RunAborted(f"no IMU sample at or before t = {t_limit} s in the recent window")
+        return best
+
+
+# ============================================================================================== reporting
+class Reporter(Protocol):
+    def event(self, entry: dict) -> None: ...
+    def progress(self, state: dict) -> None: ...
+    def close(self) -> None: ...
+
+
+class NullReporter:
+    def event(self, entry):
+        pass
+
+    def progress(self, state):
+        pass
+
+    def close(self):
+        pass
+
+
+@dataclass
+class RunResult:
+    """What a run came to: exit code, verdict (PASS/MARGINAL/FAIL or None), status, verdicts, paths."""
+
+    exit_code: int
+    status: str
+    verdict: str | None = None
+    verdicts: list[Verdict] = field(default_factory=list)
+    run_dir: Path | None = None
+    calibration: Any = None
+    message: str = ""
+
+
+# ============================================================================================== runner
+@dataclass
+class ResumeState:
+    """Where a resumed run goes on: the mountings already complete (0-based)."""
+
+    completed: list[int]
+
+
+class Runner:
+    """Runs ``procedure`` on an open ``station`` into ``run_dir``.
+
+    ``operator`` answers prompts; ``reporter`` shows events and progress; ``interrupts`` carries the signal
+    state (the CLI installs its handlers); ``dut``: serial to record instead of the IMU's device id.
+    """
+
+    def __init__(self, procedure: Procedure, station, run_dir: str | Path, *, operator: Operator,
+                 reporter: Reporter | None = None, interrupts: Interrupts | None = None, operator_name: str = "",
+                 dut: str | None = None, resume: ResumeState | None = None, solve: bool = True):
+        self.procedure = procedure
+        self.station = station
+        self.run_dir = Path(run_dir)
+        self.operator = operator
+        self.reporter = reporter or NullReporter()
+        self.interrupts = interrupts or Interrupts()
+        self.operator_name = operator_name
+        self.dut = dut
+        self.resume = resume
+        self.solve_at_end = solve
+        self.clock = station.clock
+        self.writer: RecordingWriter | None = None
+        self.recorder: ImuRecorder | None = None
+        self._event_lock = threading.Lock()
+        self._completed: list[int] = list(resume.completed) if resume else []
+        speed = float(getattr(self.clock, "speed", 1.0))
+        self.poll_s = max(0.05, 0.005 * speed)  # virtual s between table polls (~5 ms of wall time)
+        self._bench_done_s = 0.0
+        self._plan = procedure.plan()
+
+    # ------------------------------------------------------------------ journal
+    def event(self, event_name: str, /, level: str = "info", **fields) -> None:
+        """One journal line (and the same to the reporter)."""
+        with self._event_lock:
+            if self.writer is not None and not self.writer.closed:
+                entry = self.writer.journal(event_name, level=level, **fields)
+            else:
+                entry = {"wall": utc_now_iso(), "event": event_name, "level": level, **fields}
+        self.reporter.event(entry)
+
+    # ------------------------------------------------------------------ metadata
+    def _initial_meta(self) -> dict:
+        proc = self.procedure
+        return {
+            "created": utc_now_iso(),
+            "status": "running",
+            "procedure": {"name": proc.name, "sha256": proc.sha256, "file": str(proc.path) if proc.path else None},
+            "station": self.station.config.describe(),
+            "operator": self.operator_name,
+            "software": {"benchctl": __version__, "python": platform.python_version(), "numpy": np.__version__},
+            "sample_rate_hz": float(proc.sample_rate_hz),
+            "site": dict(self.station.site),
+            "solve": {"methods": list(proc.methods), "gauge": proc.gauge},
+            "progress": {"completed_mountings": [], "total_mountings": len(proc.mountings)},
+        }
+
+    # ------------------------------------------------------------------ main
+    def run(self) -> RunResult:
+        try:
+            if self.resume is None:
+                self.writer = RecordingWriter(self.run_dir, self._initial_meta(), EXTRA_COLUMNS)
+            else:
+                self.writer = RecordingWriter.reopen(self.run_dir)
+                self.writer.update_meta(status="running")
+        except (OSError, ValueError) as exc:
+            return RunResult(EXIT_ABORTED, "error", run_dir=self.run_dir, message=str(exc))
+        status, message = "aborted", ""
+        try:
+            self.event("run_resume" if self.resume else "run_start", procedure=self.procedure.name,
+                       station=self.station.config.id, run=str(self.run_dir),
+                       completed_mountings=self._completed)
+            self._write_truth()
+            self._execute()
+            status = "complete"
+        except KeyboardInterrupt:
+            message = "aborted by a second Ctrl-C"
+            self._fault("abort", message)
+        except Terminated:
+            message = "aborted by SIGTERM"
+            self._fault("abort", message)
+        except RunAborted as exc:
+            message = str(exc)
+            self._fault("abort", message)
+        except (DriverError, OSError) as exc:
+            message = f"{type(exc).__name__}: {exc}"
+            self._fault("fault", message)
+        except Exception as exc:  # noqa: BLE001 - a bug must still leave the run marked and resumable
+            message = f"internal error: {type(exc).__name__}: {exc}"
+            self._fault("error", message)
+            log.exception("runner failed")
+        finally:
+            self.interrupts.armed = False
+            if self.recorder is not None:
+                self.recorder.stop()
+            try:
+                self.station.imu.stop()
+            except BaseException:  # noqa: BLE001 - the IMU may be gone; the recording is what matters
+                pass
+            self.writer.update_meta(status=status, progress=self._progress_meta(),
+                                    **({"abort_reason": message} if message else {}))
+            self.event("run_end", status=status, samples=self.recorder.n_samples if self.recorder else 0,
+                       **({"reason": message} if message else {}))
+        if status != "complete":
+            self.writer.close()
+            return RunResult(EXIT_ABORTED, status, run_dir=self.run_dir, message=message)
+        result = self._solve() if self.solve_at_end else RunResult(EXIT_PASS, status, run_dir=self.run_dir)
+        self.writer.close()
+        return result
+
+    def _fault(self, kind: str, message: str) -> None:
+        self.interrupts.armed = False  # the bookkeeping below must not be cut short by another signal
+        self.event(kind, level="error", message=message,
+                   resumable=True, hint=f"benchctl run --resume {self.run_dir}")
+
+    def _progress_meta(self) -> dict:
+        return {"completed_mountings": [i + 1 for i in sorted(self._completed)],
+                "total_mountings": len(self.procedure.mountings)}
+
+    def _write_truth(self) -> None:
+        truth = self.station.truth()
+        if truth is not None and not (self.run_dir / "sim-truth.yaml").exists():
+            truth.source["run"] = str(self.run_dir)
+            truth.imu = {"serial": self.dut} if self.dut else {}
+            truth.write(self.run_dir / "sim-truth.yaml")
+
+    def _execute(self) -> None:
+        station, proc = self.station, self.procedure
+        imu, table = station.imu, station.table
+        imu.open()
+        info = imu.device_info()
+        serial = self.dut or info.serial
+        recorded = (self.writer.meta.get("imu") or {}).get("device_serial")
+        if self.resume is not None and recorded and recorded != info.serial:
+            raise RunAborted(f"the connected IMU reports serial {info.serial}, the run was started with "
+                             f"{recorded}; connect the same unit to resume")
+        self.writer.update_meta(imu={"serial": serial, "device_serial": info.serial, "model": info.model,
+                                     "firmware": info.firmware})
+        self.event("imu_identified", serial=info.serial, model=info.model, firmware=info.firmware,
+                   dut=serial)
+        imu.configure(proc.sample_rate_hz)
+        table.connect()
+        with table_safe_state(table, log_fn=lambda text: self.event("safe_stop", level="warning", message=text)):
+            table.enable()
+            imu.start()
+            self.recorder = ImuRecorder(imu, self.writer, proc.sample_rate_hz, self.event,
+                                        read_timeout_s=getattr(imu, "timeout_s", 1.0))
+            self._align_clock_on_resume()
+            self.recorder.start()
+            first = self.recorder.wait_after(None, 10.0, self._check_recorder)
+            self.event("imu_streaming", first_t=first, rate_hz=proc.sample_rate_hz)
+            for index, mounting in enumerate(proc.mountings):
+                if index in self._completed:
+                    continue
+                self._mounting(index, mounting)
+            self._stop_table()
+            self.event("table_stopped", message="all mountings done")
+        self.event("table_disabled")
+
+    def _align_clock_on_resume(self) -> None:
+        """A resumed run's IMU session may restart its sample clock: offset it past the recorded data."""
+        last = self.writer.last_t
+        if last is None:
+            return
+        s = self.station.imu.read(5.0)
+        offset = 0.0
+        if s.t <= last:
+            offset = last - s.t + 1.0  # 1 s gap between the sessions, on the IMU clock
+            self.event("imu_time_offset", offset_s=offset,
+                       message=f"new IMU session started its clock at {s.t} s, before the recorded data ends "
+                               f"({last} s); its samples are shifted by {offset} s")
+        self.recorder.time_offset_s = offset
+        self.recorder._take(s)
+
+    # ------------------------------------------------------------------ one mounting
+    def _mounting(self, index: int, mounting: Mounting) -> None:
+        total = len(self.procedure.mountings)
+        number = index + 1
+        self.event("prompt", mounting=number, name=mounting.name, axis=mounting.axis, prompt=mounting.prompt)
+        self._handle_interrupt_at_rest()
+        if not self.operator.confirm_mounting(index, total, mounting):
+            self.event("answer", mounting=number, answer="abort")
+            raise RunAborted(f"operator aborted at mounting {number} ({mounting.name})")
+        self.event("answer", mounting=number, answer="mounted")
+        self.station.remount(mounting.axis)
+        while True:
+            try:
+                self.event("mounting_start", mounting=number, name=mounting.name)
+                self._steps(index, mounting)
+                break
+            except _RestartMounting:
+                dropped = self.writer.remove_segments(number)
+                self.event("mounting_restart", mounting=number, dropped_segments=len(dropped))
+        self._stop_table()
+        self._completed.append(index)
+        self.writer.update_meta(progress=self._progress_meta())
+        self.event("mounting_end", mounting=number, name=mounting.name)
+
+    def _steps(self, index: int, mounting: Mounting) -> None:
+        number = index + 1
+        accel = 1.0
+        for s_index, step in enumerate(mounting.steps):
+            label = f"mounting {number} step {s_index + 1}/{len(mounting.steps)}"
+            if isinstance(step, SpinStep):
+                accel = step.accel_rad_s2
+                self.event("step_start", mounting=number, step=s_index + 1, kind="spin", rate_rad_s=step.rate_rad_s,
+                           duration_s=step.duration_s)
+                self._ramp_to(step.rate_rad_s, step.accel_rad_s2, label)
+                target = step.rate_rad_s
+            else:
+                self.event("step_start", mounting=number, step=s_index + 1, kind="stop", duration_s=step.duration_s)
+                self._stop_table(accel)
+                target = 0.0
+            self._wait_virtual(step.settle_s, label + " settling", target)
+            start = self.recorder.wait_after(self.recorder.latest_t, 10.0, self._check_recorder)
+            self._hold(start, step.duration_s, target, label)
+            end = self.recorder.last_at_or_before(start + step.duration_s)
+            self.recorder.flush()  # the segment must lie within the data on disk
+            seg = Segment(mounting=number, kind=step.kind, start=start, end=end,
+                          rate=step.rate_rad_s if isinstance(step, SpinStep) else None)
+            self.writer.add_segment(seg)
+            self.event("step_end", mounting=number, step=s_index + 1, kind=step.kind, start=start, end=end,
+                       samples=self.recorder.n_samples)
+            self._bench_done_s += step.duration_s + step.settle_s
+
+    # ------------------------------------------------------------------ motion and waiting
+    def _check_recorder(self) -> None:
+        if self.recorder is not None and self.recorder.error is not None:
+            exc = self.recorder.error
+            raise RunAborted(f"IMU: {type(exc).__name__}: {exc}")
+
+    def _poll(self, label: str, target: float | None, left_s: float | None = None) -> float:
+        """One supervision tick: interrupts, IMU health, table state; returns the table rate (rad/s)."""
+        self._handle_interrupt_in_motion()
+        self._check_recorder()
+        state = self.station.table.state()  # raises TableFault when the drive faulted
+        if state.fault:
+            raise TableFault(f"table reports a fault: {state.fault}")
+        self.reporter.progress({"step": label, "rate_rad_s": state.rate_rad_s, "target_rad_s": target,
+                                "left_s": left_s, "samples": self.recorder.n_samples if self.recorder else 0,
+                                "bench_done_s": self._bench_done_s,
+                                "bench_total_s": self.procedure.bench_time_s(), "t": self.clock.now()})
+        return state.rate_rad_s
+
+    def _tolerance(self, rate: float) -> float:
+        return max(0.01, 2e-3 * abs(rate))
+
+    def _ramp_to(self, rate: float, accel: float, label: str) -> None:
+        table = self.station.table
+        current = table.state().rate_rad_s
+        ramp_s = abs(rate - current) / accel
+        table.set_rate(rate, accel)
+        deadline = self.clock.now() + 1.5 * ramp_s + 20 * self.poll_s + 2.0
+        while True:
+            measured = self._poll(label + " ramp", rate)
+            if abs(measured - rate) <= self._tolerance(rate):
+                break
+            if self.clock.now() > deadline:
+                raise RunAborted(f"{label}: the table did not reach {rate} rad/s within {deadline - self.clock.now() + 1.5 * ramp_s:.1f} s "
+                                 f"(rate {measured:.4f} rad/s)")
+            self.clock.sleep(self.poll_s)
+        self._bench_done_s += ramp_s
+        self.event("rate_reached", rate_rad_s=rate, measured_rad_s=measured)
+
+    def _stop_table(self, accel: float | None = None) -> None:
+        table = self.station.table
+        state = table.state()
+        a = accel or 1.0
+        ramp_s = abs(state.rate_rad_s) / a
+        table.stop(a, timeout_s=1.5 * ramp_s + 10.0)
+        self._bench_done_s += ramp_s
+        self._handle_interrupt_in_motion()
+
+    def _wait_virtual(self, seconds: float, label: str, target: float) -> None:
+        end = self.clock.now() + seconds
+        while True:
+            left = end - self.clock.now()
+            if left <= 0:
+                return
+            self._poll(label, target, left)
+            self.clock.sleep(min(self.poll_s, left))
+
+    def _hold(self, start: float, duration: float, target: float, label: str) -> None:
+        """Wait until the IMU clock has passed ``start + duration``, watching the table rate."""
+        end = start + duration
+        tol = 5 * self._tolerance(target)
+        warned = False
+        while True:
+            latest = self.recorder.latest_t
+            if latest is not None and latest >= end:
+                return
+            measured = self._poll(label, target, None if latest is None else end - latest)
+            if abs(measured - target) > tol and not warned:
+                warned = True
+                self.event("rate_deviation", level="warning", target_rad_s=target, measured_rad_s=measured,
+                           message=f"{label}: table rate {measured:.4f} rad/s, commanded {target} rad/s")
+            self.clock.sleep(self.poll_s)
+
+    # ------------------------------------------------------------------ Ctrl-C
+    def _handle_interrupt_in_motion(self) -> None:
+        if not self.interrupts.pending():
+            return
+        self.interrupts.handled = self.interrupts.sigint_count
+        self.event("interrupt", level="warning", message="Ctrl-C: bringing the table to a safe stop")
+        table = self.station.table
+        rate = abs(table.state().rate_rad_s)
+        table.stop(None, timeout_s=rate / 0.5 + 10.0)
+        self.event("table_stopped", message="safe stop after Ctrl-C")
+        self._ask_after_interrupt()
+
+    def _handle_interrupt_at_rest(self) -> None:
+        if self.interrupts.pending():
+            self.interrupts.handled = self.interrupts.sigint_count
+            self.event("interrupt", level="warning", message="Ctrl-C at a prompt (table at rest)")
+            answer = self.operator.after_interrupt()
+            self.event("answer", answer=answer)
+            if answer != "continue":
+                raise RunAborted("operator aborted after Ctrl-C")
+
+    def _ask_after_interrupt(self) -> None:
+        answer = self.operator.after_interrupt()
+        self.event("answer", answer=answer)
+        if answer == "continue":
+            raise _RestartMounting
+        raise RunAborted("operator aborted after Ctrl-C")
+
+    # ------------------------------------------------------------------ solve and verdict
+    def _solve(self) -> RunResult:
+        from benchctl.solve import solve_recording
+
+        proc = self.procedure
+        try:
+            recording = read_recording(self.run_dir)
+            calibrations = []
+            for i, method in enumerate(proc.methods):
+                cal = solve_recording(recording, method=method, gauge=proc.gauge)
+                path = self.run_dir / ("calibration.yaml" if i == 0 else f"calibration-{method}.yaml")
+                cal.write(path)
+                calibrations.append(cal)
+                self.event("solved", method=method, file=str(path), residuals=dict(cal.residuals))
+        except Exception as exc:  # noqa: BLE001 - any solver failure is reported, the recording stays
+            message = f"solving failed: {type(exc).__name__}: {exc}"
+            self.event("solve_error", level="error", message=message, hint=f"benchctl solve {self.run_dir}")
+            self.writer.update_meta(result={"verdict": None, "error": message})
+            return RunResult(EXIT_ABORTED, "complete", run_dir=self.run_dir, message=message)
+        cal = calibrations[0]
+        verdicts = proc.limits.evaluate(cal)
+        verdict = overall_verdict(verdicts)
+        self.writer.update_meta(result={"verdict": verdict, "method": proc.methods[0],
+                                        "checks": [{"name": v.name, "value": v.value, "limit": v.limit,
+                                                    "verdict": v.verdict} for v in verdicts]})
+        self.event("verdict", verdict=verdict, checks=[list(v) for v in verdicts])
+        return RunResult(EXIT_FAIL if verdict == "FAIL" else EXIT_PASS, "complete", verdict, verdicts,
+                         self.run_dir, cal)
+
+
+# ============================================================================================== resume
+def resume_info(run_dir: str | Path) -> dict:
+    """What ``--resume`` needs from an aborted run: run.yaml as written, the completed mountings (0-based)."""
+    import yaml
+
+    run_dir = Path(run_dir)
+    path = run_dir / "run.yaml"
+    try:
+        meta = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise RunAborted(f"{path}: cannot read ({exc.strerror}); expected a run directory") from None
+    if not isinstance(meta, dict) or "procedure" not in meta:
+        raise RunAborted(f"{path}: not a run made by benchctl run (no 'procedure' entry)")
+    if meta.get("status") == "complete":
+        raise RunAborted(f"{run_dir}: the run is complete; nothing to resume (solve it with benchctl solve)")
+    completed = [int(m) - 1 for m in (meta.get("progress") or {}).get("completed_mountings", [])]
+    return {"meta": meta, "completed": completed}
+

@@ -1,0 +1,237 @@
+"""``benchctl run PROCEDURE`` and ``benchctl run --resume RUN``: the technician's main job.
+
+Without ``--station`` the simulated station runs (emulated MTi on a pty, emulated ODrive on a virtual CAN bus,
+virtual clock), so ``benchctl run procedures/paper-T40.yaml --yes`` works on any machine. Exit codes: 0 pass
+(or marginal), 1 fail, 2 aborted or error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import sys
+import time
+from pathlib import Path
+
+from benchctl.runner import (EXIT_ABORTED, EXIT_FAIL, EXIT_PASS, AutoOperator, ConsoleOperator, Interrupts,
+                             ResumeState, RunAborted, Runner, RunResult, load_answers, resume_info)
+
+
+def configure_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("procedure", nargs="?", help="procedure file (YAML), e.g. procedures/paper-T40.yaml")
+    p.add_argument("--resume", metavar="RUN", help="continue an aborted run from its last complete mounting")
+    p.add_argument("--station", metavar="FILE", help="station file (default: the simulated station)")
+    p.add_argument("--out", metavar="RUN", help="run directory (default: runs/<UTC time>-<procedure>)")
+    p.add_argument("--dut", metavar="SERIAL", help="device-under-test serial (default: the IMU's device id)")
+    p.add_argument("--operator", default="", metavar="NAME", help="who runs the bench (goes into the result)")
+    p.add_argument("--yes", action="store_true", help="confirm every mounting prompt (CI, automatic fixtures)")
+    p.add_argument("--answers", metavar="FILE", help="answers to the prompts, a YAML list like [yes, yes, abort]")
+    p.add_argument("--realtime", action="store_true", help="simulated station at wall-clock pace")
+    p.add_argument("--speed", type=float, default=None, metavar="X",
+                   help="simulated station: virtual clock speed-up (default 50)")
+    p.add_argument("--seed", type=int, default=None, help="simulated station: seed of the simulated IMU")
+    p.add_argument("--no-solve", action="store_true", help="record only; solve later with benchctl solve")
+    p.add_argument("--json", action="store_true", help="one JSON object per event on stdout, for automation")
+
+
+# ============================================================================================== reporters
+class JsonReporter:
+    """One JSON object per line: every journal event, and progress at most every ``period_wall_s``."""
+
+    def __init__(self, stream=sys.stdout, period_wall_s: float = 1.0):
+        self.stream = stream
+        self.period_wall_s = period_wall_s
+        self._last = 0.0
+
+    def event(self, entry: dict) -> None:
+        self.stream.write(json.dumps(entry, default=str) + "\n")
+        self.stream.flush()
+
+    def progress(self, state: dict) -> None:
+        now = time.monotonic()
+        if now - self._last >= self.period_wall_s:
+            self._last = now
+            self.event({"event": "progress", **state})
+
+    def close(self) -> None:
+        pass
+
+
+class ConsoleReporter:
+    """Readable lines for events and a progress bar (tqdm when installed and on a terminal)."""
+
+    QUIET = {"rate_reached", "table_disabled", "imu_streaming", "prompt", "answer"}
+
+    def __init__(self, stream=sys.stdout, bench_total_s: float | None = None):
+        self.stream = stream
+        self.bar = None
+        if getattr(stream, "isatty", lambda: False)() and bench_total_s:
+            try:
+                from tqdm import tqdm
+
+                self.bar = tqdm(total=round(bench_total_s), unit="s", file=stream, dynamic_ncols=True,
+                                bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} bench s {postfix}")
+            except ImportError:
+                self.bar = None
+        self._last = 0.0
+
+    def _write(self, text: str) -> None:
+        if self.bar is not None:
+            self.bar.write(text, file=self.stream)
+        else:
+            self.stream.write(text + "\n")
+            self.stream.flush()
+
+    def event(self, entry: dict) -> None:
+        name = entry.get("event")
+        if name in self.QUIET:
+            return
+        fields = {k: v for k, v in entry.items() if k not in ("wall", "event", "level", "message")}
+        level = entry.get("level", "info")
+        prefix = {"warning": "WARNING ", "error": "ERROR "}.get(level, "")
+        text = entry.get("message")
+        if name == "step_start":
+            what = (f"spin {fields['rate_rad_s']:g} rad/s" if fields.get("kind") == "spin" else "stop")
+            text = f"mounting {fields['mounting']} step {fields['step']}: {what} for {fields['duration_s']:g} s"
+        elif name == "step_end":
+            text = (f"mounting {fields['mounting']} step {fields['step']} recorded: {fields['start']:.2f} .. "
+                    f"{fields['end']:.2f} s (IMU clock), {fields['samples']} samples so far")
+        elif name == "mounting_start":
+            text = f"mounting {fields['mounting']} ({fields['name']})"
+        elif text is None:
+            text = ", ".join(f"{k}={v}" for k, v in fields.items())
+        self._write(f"{prefix}{name}: {text}")
+
+    def progress(self, state: dict) -> None:
+        now = time.monotonic()
+        if now - self._last < 0.2:
+            return
+        self._last = now
+        left = state.get("left_s")
+        postfix = (f"{state['step']} | rate {state['rate_rad_s']:+.3f} rad/s"
+                   + (f" | {left:.0f} s left" if left is not None else "") + f" | {state['samples']} samples")
+        if self.bar is not None:
+            self.bar.n = min(self.bar.total, round(state.get("bench_done_s", 0)))
+            self.bar.set_postfix_str(postfix, refresh=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+# ============================================================================================== run
+def _default_run_dir(procedure_name: str) -> Path:
+    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    base = Path("runs") / f"{stamp}-{procedure_name}"
+    path, k = base, 1
+    while path.exists():
+        k += 1
+        path = Path(f"{base}-{k}")
+    return path
+
+
+def _print_result(result: RunResult, station, out) -> None:
+    if result.calibration is None:
+        return
+    cal = result.calibration
+    print("", file=out)
+    print(cal.summary(), file=out)
+    if result.verdicts:
+        print("\nacceptance checks:", file=out)
+        for v in result.verdicts:
+            print(f"  {v.name:<28} {v.value:+.4g}  limit {v.limit:.4g}  {v.verdict}", file=out)
+    truth_path = result.run_dir / "sim-truth.yaml"
+    if truth_path.exists():
+        from benchctl.calib.model import Calibration, parameter_errors
+
+        errors = parameter_errors(cal, Calibration.read(truth_path))
+        print("\nagainst sim-truth.yaml (gauge removed), largest |error|:", file=out)
+        for triad, unit in (("accelerometer", "m/s^2"), ("gyroscope", "rad/s")):
+            e = errors[triad]
+            print(f"  {triad:<14} scale {abs(e['scale']).max():.2e}  misalignment {abs(e['misalignment']).max():.2e} "
+                  f"rad  bias {abs(e['bias']).max():.2e} {unit}", file=out)
+    print(f"\nRESULT: {result.verdict}  ({result.run_dir / 'calibration.yaml'})", file=out)
+
+
+def run(args: argparse.Namespace) -> int:
+    from benchctl.procedure import ProcedureError, load_procedure
+    from benchctl.station import StationError, build_station, load_station, simulated_station_config
+
+    err = sys.stderr
+    if bool(args.procedure) == bool(args.resume):
+        print("benchctl run: give a procedure file, or --resume RUN (not both)", file=err)
+        return EXIT_ABORTED
+    resume = None
+    meta = {}
+    try:
+        if args.resume:
+            info = resume_info(args.resume)
+            meta = info["meta"]
+            proc_file = (meta.get("procedure") or {}).get("file")
+            if not proc_file:
+                raise RunAborted(f"{args.resume}/run.yaml: no procedure file recorded; cannot resume")
+            procedure = load_procedure(proc_file)
+            if procedure.sha256 != meta["procedure"].get("sha256"):
+                raise RunAborted(f"{proc_file} changed since the run started (sha256 {procedure.sha256[:12]}..., "
+                                 f"recorded {str(meta['procedure'].get('sha256'))[:12]}...); restore it to resume")
+            resume = ResumeState(completed=info["completed"])
+            run_dir = Path(args.resume)
+            station_meta = meta.get("station") or {}
+            if station_meta.get("file"):
+                config = load_station(station_meta["file"])
+            else:
+                config = simulated_station_config(**(station_meta.get("simulated") or {}))
+        else:
+            procedure = load_procedure(args.procedure)
+            run_dir = Path(args.out) if args.out else _default_run_dir(procedure.name)
+            if args.station:
+                config = load_station(args.station)
+            else:
+                overrides = {k: v for k, v in (("speed", args.speed), ("seed", args.seed)) if v is not None}
+                config = simulated_station_config(**overrides)
+        if args.answers:
+            operator = load_answers(args.answers)
+        elif args.yes:
+            operator = AutoOperator()
+        else:
+            operator = ConsoleOperator()
+    except (ProcedureError, StationError, RunAborted, ValueError) as exc:
+        print(f"benchctl run: {exc}", file=err)
+        return EXIT_ABORTED
+
+    reporter = JsonReporter() if args.json else ConsoleReporter(sys.stdout, procedure.bench_time_s())
+    interrupts = Interrupts()
+    interrupts.install()
+    try:
+        try:
+            station = build_station(config, procedure.site, realtime=args.realtime,
+                                    sample_rate_hz=procedure.sample_rate_hz)
+        except Exception as exc:  # noqa: BLE001 - a station that cannot start is an error exit, said plainly
+            print(f"benchctl run: cannot start station {config.id!r}: {type(exc).__name__}: {exc}", file=err)
+            return EXIT_ABORTED
+        with station:
+            if not args.json:
+                where = "simulated station" if station.simulated else f"station {config.id}"
+                print(f"{procedure.name}: {len(procedure.mountings)} mountings, about "
+                      f"{procedure.bench_time_s() / 60:.1f} min of bench time, on the {where}; run directory "
+                      f"{run_dir}", flush=True)
+            runner = Runner(procedure, station, run_dir, operator=operator, reporter=reporter, interrupts=interrupts,
+                            operator_name=args.operator or meta.get("operator", ""),
+                            dut=args.dut or ((meta.get("imu") or {}).get("serial") if resume else None),
+                            resume=resume, solve=not args.no_solve)
+            result = runner.run()
+    finally:
+        reporter.close()
+        interrupts.restore()
+    if args.json:
+        print(json.dumps({"event": "result", "exit_code": result.exit_code, "status": result.status,
+                          "verdict": result.verdict, "run": str(result.run_dir), "message": result.message}))
+    else:
+        if result.status != "complete" or result.exit_code == EXIT_ABORTED:
+            print(f"\nRUN {result.status.upper()}: {result.message}", file=err)
+            if result.status != "complete":
+                print(f"resume with: benchctl run --resume {result.run_dir}", file=err)
+        _print_result(result, station, sys.stdout)
+    assert result.exit_code in (EXIT_PASS, EXIT_FAIL, EXIT_ABORTED)
+    return result.exit_code

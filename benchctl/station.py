@@ -1,0 +1,366 @@
+"""Stations (DESIGN.md section 6): a YAML station file -> the IMU and turntable drivers, the site and the id.
+
+A station file (``format: benchctl-station/1``)::
+
+    format: benchctl-station/1
+    id: bench-2                                   # required: goes into every run and result
+    site: {gravity: 9.8154, latitude_deg: 55.75, shaft_azimuth_deg: 12.0}   # optional; overrides the procedure's
+    imu:   {driver: xsens-serial, port: /dev/serial/by-id/usb-Xsens-if00, baudrate: 921600}
+    table: {driver: odrive-can, interface: socketcan, channel: can0, node: 0, gear_ratio: 1.0}
+
+Driver options are the keyword arguments of the driver class (``drivers.load_imu_driver(name)``); unknown
+options are refused with the list of known ones. The simulated station instead says::
+
+    format: benchctl-station/1
+    id: sim
+    simulated: {speed: 50, seed: 1, grade: mems}
+
+and runs the emulated MTi (Xbus on a pty) and the emulated ODrive (CAN Simple on a python-can virtual bus)
+behind the *real* drivers, all on one :class:`benchctl.clock.VirtualClock` (``realtime``: the wall clock).
+With no station file, :func:`simulated_station_config` gives that station.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import inspect
+import math
+import os
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from benchctl.yamlpos import YamlDocument
+
+FORMAT = "benchctl-station/1"
+SITE_KEYS = ("gravity", "latitude_deg", "shaft_azimuth_deg", "earth_rate")
+SIM_KEYS = ("speed", "seed", "grade", "tilt_deg", "fixture_deg", "sigma_f", "sigma_w", "wobble_rad",
+            "device_id")
+SIM_DEFAULTS: dict[str, Any] = {"speed": 50.0, "seed": 1, "grade": "mems", "tilt_deg": 0.0, "fixture_deg": 2.0,
+                                "sigma_f": 1e-3, "sigma_w": 1e-3, "wobble_rad": 0.0, "device_id": None}
+# Options a station file may not set: the station itself provides them.
+_RESERVED_OPTIONS = {"clock", "bus", "self"}
+# Firmware endpoint id of axis0.controller.config.vel_ramp_rate used by the simulated ODrive: with it the
+# drive ramps by itself at the commanded acceleration (drivers/odrive_can.py module docstring).
+SIM_VEL_RAMP_RATE_ENDPOINT = 402
+
+
+class StationError(ValueError):
+    """A station file that does not follow the schema; the message says file:line: key: what was expected."""
+
+
+@dataclass(frozen=True)
+class DriverSpec:
+    """A driver by registry name with its constructor options."""
+
+    name: str
+    options: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class StationConfig:
+    """A validated station file. ``site`` holds only the keys the file gives; ``simulated`` the emulator settings
+    (None for a real station)."""
+
+    id: str
+    imu: DriverSpec | None
+    table: DriverSpec | None
+    site: dict
+    simulated: dict | None
+    path: Path | None = None
+    sha256: str = ""
+
+    def describe(self) -> dict:
+        """The ``station`` entry of run.yaml."""
+        out: dict[str, Any] = {"id": self.id}
+        if self.path is not None:
+            out["file"] = str(self.path)
+            out["sha256"] = self.sha256
+        if self.simulated is not None:
+            out.update(imu="xsens-serial (emulated MTi on a pty)", table="odrive-can (emulated ODrive, virtual CAN)",
+                       simulated=dict(self.simulated))
+        else:
+            out.update(imu=self.imu.name, table=self.table.name,
+                       imu_options=dict(self.imu.options), table_options=dict(self.table.options))
+        return out
+
+
+def simulated_station_config(**overrides) -> StationConfig:
+    """The default station: everything emulated (see the module docstring); ``overrides``: SIM_KEYS."""
+    unknown = set(overrides) - set(SIM_KEYS)
+    if unknown:
+        raise ValueError(f"unknown simulated station setting(s) {sorted(unknown)}; expected {list(SIM_KEYS)}")
+    return StationConfig(id="sim", imu=None, table=None, site={}, simulated={**SIM_DEFAULTS, **overrides})
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def load_station(path: str | os.PathLike) -> StationConfig:
+    """Read and validate a station file; raises StationError naming file, line and key."""
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise StationError(f"{path}: cannot read the station file ({exc.strerror})") from None
+    doc = YamlDocument(raw.decode("utf-8", errors="replace"), str(path), StationError)
+    data = doc.data
+    allowed = ("format", "id", "description", "site", "imu", "table", "simulated")
+    if not isinstance(data, dict):
+        raise doc.error((), f"expected a mapping with keys {', '.join(allowed)}, got {type(data).__name__}")
+    for key in data:
+        if key not in allowed:
+            raise doc.error((key,), f"unknown key {key!r}; expected one of {', '.join(allowed)}")
+    for key in ("format", "id"):
+        if key not in data:
+            raise doc.error((), f"missing required key {key!r}")
+    if data["format"] != FORMAT:
+        raise doc.error(("format",), f"unknown format {data['format']!r}; expected {FORMAT!r}")
+    station_id = data["id"]
+    if not isinstance(station_id, (str, int)) or isinstance(station_id, bool) or not str(station_id).strip():
+        raise doc.error(("id",), f"expected a station id (text), got {station_id!r}")
+    site = _site(doc, data.get("site"))
+    sha = hashlib.sha256(raw).hexdigest()
+
+    if "simulated" in data:
+        for key in ("imu", "table"):
+            if key in data:
+                raise doc.error((key,), "a simulated station has no real drivers; expected either 'simulated' "
+                                        "or 'imu' and 'table'")
+        sim = data["simulated"] if data["simulated"] is not None else {}
+        if not isinstance(sim, dict):
+            raise doc.error(("simulated",), f"expected a mapping of {', '.join(SIM_KEYS)}, got {sim!r}")
+        for key, value in sim.items():
+            if key not in SIM_KEYS:
+                raise doc.error(("simulated", key), f"unknown key {key!r}; expected one of {', '.join(SIM_KEYS)}")
+            default = SIM_DEFAULTS[key]
+            if key == "grade":
+                from sim.physics import SensorErrors
+
+                if value not in SensorErrors.GRADES:
+                    raise doc.error(("simulated", key), f"expected one of {', '.join(SensorErrors.GRADES)}, "
+                                                        f"got {value!r}")
+            elif key in ("seed", "device_id"):
+                if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                    raise doc.error(("simulated", key), f"expected an integer >= 0, got {value!r}")
+            elif not _is_number(value) or not math.isfinite(value) or (key == "speed" and value <= 0) or (
+                    key != "tilt_deg" and value < 0):
+                what = "a speed-up factor > 0" if key == "speed" else "a number" if key == "tilt_deg" else "a number >= 0"
+                raise doc.error(("simulated", key), f"expected {what}, got {value!r}")
+            del default
+        return StationConfig(id=str(station_id), imu=None, table=None, site=site,
+                             simulated={**SIM_DEFAULTS, **sim}, path=path, sha256=sha)
+
+    from drivers import IMU_DRIVERS, TABLE_DRIVERS, load_imu_driver, load_table_driver
+
+    specs = {}
+    for key, registry, loader in (("imu", IMU_DRIVERS, load_imu_driver), ("table", TABLE_DRIVERS, load_table_driver)):
+        if key not in data:
+            raise doc.error((), f"missing required key {key!r} (or 'simulated' for the simulated station)")
+        specs[key] = _driver_spec(doc, key, data[key], registry, loader)
+    return StationConfig(id=str(station_id), imu=specs["imu"], table=specs["table"], site=site, simulated=None,
+                         path=path, sha256=sha)
+
+
+def _site(doc: YamlDocument, raw: Any) -> dict:
+    if raw is None:
+        return {}
+    if not isinstance(raw, dict):
+        raise doc.error(("site",), f"expected a mapping of {', '.join(SITE_KEYS)}, got {raw!r}")
+    out = {}
+    for key, value in raw.items():
+        if key not in SITE_KEYS:
+            raise doc.error(("site", key), f"unknown key {key!r}; expected one of {', '.join(SITE_KEYS)}")
+        if key == "earth_rate":
+            if not isinstance(value, bool):
+                raise doc.error(("site", key), f"expected true or false, got {value!r}")
+        elif not _is_number(value) or not math.isfinite(value):
+            raise doc.error(("site", key), f"expected a number, got {value!r}")
+        elif key == "gravity" and not 9.7 <= value <= 9.9:
+            raise doc.error(("site", key), f"expected the local gravity in m/s^2 (9.7 to 9.9), got {value!r}")
+        elif key == "latitude_deg" and not -90 <= value <= 90:
+            raise doc.error(("site", key), f"expected a latitude in degrees, -90 to 90, got {value!r}")
+        out[key] = value if key == "earth_rate" else float(value)
+    return out
+
+
+def _driver_spec(doc: YamlDocument, key: str, raw: Any, registry: dict, loader) -> DriverSpec:
+    if not isinstance(raw, dict):
+        raise doc.error((key,), f"expected a mapping with 'driver' and its options, got {raw!r}")
+    if "driver" not in raw:
+        raise doc.error((key,), f"missing required key 'driver' (one of {', '.join(sorted(registry))})")
+    name = raw["driver"]
+    if name not in registry:
+        raise doc.error((key, "driver"), f"unknown {key} driver {name!r}; expected one of {', '.join(sorted(registry))}")
+    options = {k: v for k, v in raw.items() if k != "driver"}
+    try:
+        cls = loader(name)
+    except ImportError as exc:
+        raise doc.error((key, "driver"), f"driver {name!r} is not available in this installation ({exc})") from None
+    params = {p.name: p for p in inspect.signature(cls.__init__).parameters.values()
+              if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+    known = sorted(set(params) - _RESERVED_OPTIONS)
+    for option, value in options.items():
+        if option in _RESERVED_OPTIONS:
+            raise doc.error((key, option), f"option {option!r} is set by the station, not the file")
+        if option not in params:
+            raise doc.error((key, option), f"unknown option {option!r} for driver {name}; expected one of "
+                                           f"{', '.join(known)}")
+        default = params[option].default
+        if default is not inspect.Parameter.empty and default is not None:
+            if isinstance(default, bool):
+                ok = isinstance(value, bool)
+            elif isinstance(default, (int, float)):
+                ok = _is_number(value) and (isinstance(value, int) or isinstance(default, float))
+            elif isinstance(default, str):
+                ok = isinstance(value, str)
+            else:
+                ok = True
+            if not ok:
+                raise doc.error((key, option), f"expected {type(default).__name__} like the driver's default "
+                                               f"{default!r}, got {value!r}")
+    return DriverSpec(name=name, options=options)
+
+
+# ============================================================================================== live station
+class Station:
+    """Drivers (and, when simulated, the emulated devices and the world) ready to run a procedure.
+
+    Use as a context manager: ``open()`` starts the emulators (simulated) and the drivers' ports; ``close()``
+    releases everything, whatever happened. The runner brings the table to a safe state itself.
+    """
+
+    def __init__(self, config: StationConfig, clock, imu, table, *, world=None, closers=(), site: dict):
+        self.config = config
+        self.clock = clock
+        self.imu = imu
+        self.table = table
+        self.world = world
+        self.site = site
+        self._closers = list(closers)
+        self.imu_emulator = None
+        self.drive_emulator = None
+
+    @property
+    def simulated(self) -> bool:
+        return self.world is not None
+
+    def remount(self, axis: str | None) -> None:
+        """The simulated operator fixes the IMU with ``axis`` along the shaft; a real station does nothing (the
+        technician did it before confirming)."""
+        if self.world is not None:
+            if axis is None:
+                raise ValueError("the simulated operator needs the mounting's nominal axis (+x ... -z)")
+            self.world.remount(axis)
+
+    def truth(self):
+        """The simulated world's true calibration (symmetric gauge), or None for a real station."""
+        if self.world is None:
+            return None
+        from benchctl.calib.model import truth_calibration
+
+        e = self.world.errors
+        lever = e.lever_arm_m if float(abs(e.lever_arm_m).sum()) else None
+        truth = truth_calibration(e.S_f, e.b_f, e.S_w, e.b_w, lever_arm_m=lever,
+                                  source={"simulation": dict(self.config.simulated)})
+        truth.extra = {"tilt_rad": float(self.world.site.tilt_rad), "sigma_f": float(e.sigma_f),
+                       "sigma_w": float(e.sigma_w)}
+        return truth
+
+    def close(self) -> None:
+        while self._closers:
+            closer = self._closers.pop()
+            try:
+                closer()
+            except Exception:  # noqa: BLE001 - release the rest whatever one of them does
+                pass
+
+    def __enter__(self) -> "Station":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def merged_site(procedure_site: dict, station_site: dict) -> dict:
+    """The run's site: the procedure's, with what the station knows of where it stands on top."""
+    site = {"gravity": 9.81, "latitude_deg": None, "shaft_azimuth_deg": None, "earth_rate": False}
+    site.update({k: v for k, v in (procedure_site or {}).items() if k in SITE_KEYS})
+    site.update(station_site or {})
+    return site
+
+
+def build_station(config: StationConfig, procedure_site: dict, *, realtime: bool = False,
+                  sample_rate_hz: float = 100.0) -> Station:
+    """Instantiate the drivers of ``config`` (starting the emulators of a simulated station)."""
+    from benchctl.clock import RealClock, VirtualClock
+
+    site = merged_site(procedure_site, config.site)
+    if config.simulated is None:
+        from drivers import load_imu_driver, load_table_driver
+
+        clock = RealClock()
+        imu = load_imu_driver(config.imu.name)(**config.imu.options)
+        table = load_table_driver(config.table.name)(**config.table.options)
+        return Station(config, clock, imu, table, closers=[imu.close, table.close], site=site)
+    sim = config.simulated
+    clock = RealClock() if realtime else VirtualClock(speed=float(sim["speed"]))
+    return _build_simulated(config, clock, site, sample_rate_hz)
+
+
+def _build_simulated(config: StationConfig, clock, site: dict, sample_rate_hz: float) -> Station:
+    import can
+    import numpy as np
+
+    from drivers.odrive_can import ODriveCanTable
+    from drivers.xsens_serial import XsensSerialImu
+    from sim import physics
+    from sim.odrive_device import EmulatedODrive
+    from sim.xsens_device import serial_emulator_on_tempdir
+
+    sim = config.simulated
+    world_site = physics.Site(gravity_m_s2=float(site["gravity"]), latitude_deg=float(site["latitude_deg"] or 0.0),
+                              shaft_azimuth_deg=float(site["shaft_azimuth_deg"] or 0.0),
+                              tilt_rad=float(np.radians(sim["tilt_deg"])), earth_rate=bool(site["earth_rate"]))
+    world = physics.World.default(seed=int(sim["seed"]), grade=sim["grade"], site=world_site,
+                                  wobble_rad=float(sim["wobble_rad"]), sigma_f=float(sim["sigma_f"]),
+                                  sigma_w=float(sim["sigma_w"]))
+    world.fixture_sigma_deg = float(sim["fixture_deg"])
+    closers = []
+    # Periods in virtual seconds, long enough that at the clock's speed every thread still gets ~10 ms of wall
+    # time per period (a GIL-bound process cannot keep 1 ms deadlines), short enough to supervise a spin.
+    speed = getattr(clock, "speed", 1.0)
+    period = max(0.1, 0.01 * speed)
+    try:
+        channel = f"benchctl-sim-{uuid.uuid4().hex}"
+        drive_bus = can.Bus(interface="virtual", channel=channel)
+        closers.append(drive_bus.shutdown)
+        drive = EmulatedODrive(drive_bus, node=0, clock=clock, shaft=world.shaft,
+                               vel_ramp_rate_endpoint=SIM_VEL_RAMP_RATE_ENDPOINT, watchdog_timeout_s=10 * period,
+                               heartbeat_period_s=period, encoder_period_s=period / 2)
+        drive.start()
+        closers.append(drive.close)
+        table = ODriveCanTable(interface="virtual", channel=channel, node=0, clock=clock,
+                               vel_ramp_rate_endpoint=SIM_VEL_RAMP_RATE_ENDPOINT, heartbeat_timeout_s=5 * period,
+                               feed_period_s=period / 2, connect_timeout_s=20 * period, estimate_max_age_s=period)
+        closers.append(table.close)
+        device_id = sim.get("device_id")
+        if device_id is None:
+            device_id = 0x03700000 + int(sim["seed"]) % 0x10000
+        emulator = serial_emulator_on_tempdir(world.imu_raw, clock, device_id=int(device_id))
+        port = emulator.start()
+        closers.append(emulator.close)
+        imu = XsensSerialImu(port=emulator.link_path or port, clock=clock)
+        closers.append(imu.close)
+    except BaseException:
+        for closer in reversed(closers):
+            try:
+                closer()
+            except Exception:  # noqa: BLE001
+                pass
+        raise
+    station = Station(config, clock, imu, table, world=world, closers=closers, site=site)
+    station.imu_emulator, station.drive_emulator = emulator, drive
+    return station
