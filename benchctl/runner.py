@@ -415,6 +415,10 @@ class Runner:
             else:
                 self.writer = RecordingWriter.reopen(self.run_dir)
                 self.writer.update_meta(status="running")
+                # An incomplete mounting is repeated from its start: its partial segments go (its samples stay).
+                for index in range(len(self.procedure.mountings)):
+                    if index not in self._completed:
+                        self.writer.remove_segments(index + 1)
         except (OSError, ValueError) as exc:
             return RunResult(EXIT_ABORTED, "error", run_dir=self.run_dir, message=str(exc))
         status, message = "aborted", ""

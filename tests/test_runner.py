@@ -1,0 +1,277 @@
+"""The procedure runner on the simulated station, through the real drivers (Xbus on a pty, ODrive CAN Simple on a
+python-can virtual bus), on a virtual clock.
+
+End to end: the paper's T = 40 procedure, calibration against sim-truth.yaml. Faults: IMU disconnect in a spin,
+table fault, Ctrl-C (repeat and abort), a second Ctrl-C, SIGTERM: the table ends stopped, the journal is closed,
+the run is marked aborted and resumes into a run that solves.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from benchctl.calib.model import Calibration, parameter_errors
+from benchctl.procedure import load_procedure
+from benchctl.recording import read_recording
+from benchctl.runner import (EXIT_ABORTED, EXIT_PASS, AutoOperator, Interrupts, ResumeState, Runner,
+                             ScriptedOperator, resume_info)
+from benchctl.station import build_station, simulated_station_config
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# Three mountings, stop-spin-stop of 12 s each: long enough for the FFT solver, short enough for fault tests.
+SHORT = """\
+format: benchctl-procedure/1
+name: short-3
+sample_rate: 100 Hz
+site: {gravity: 9.81, earth_rate: false}
+defaults: {accel: 2 rad/s^2, settle: 1 s}
+mountings:
+""" + "".join(f"""  - name: {axis}
+    axis: "{axis}"
+    prompt: "{axis} along the shaft"
+    steps: [{{stop: {{duration: 12 s}}}}, {{spin: {{rate: 2 rad/s, duration: 12 s}}}}, {{stop: {{duration: 12 s}}}}]
+""" for axis in ("+x", "+y", "+z")) + """\
+solve: {methods: [fft]}
+limits:
+  accelerometer: {scale_error: 0.05, misalignment: 0.05, bias: 0.5 m/s^2}
+  gyroscope: {scale_error: 0.05, misalignment: 0.05, bias: 0.05 rad/s}
+"""
+
+
+class Hook:
+    """A reporter that records events and, once, runs ``action(station)`` when the table has reached its rate in
+    the spin of mounting ``spin_of`` (1-based)."""
+
+    def __init__(self, spin_of=None, action=None):
+        self.spin_of, self.action = spin_of, action
+        self.events: list[dict] = []
+        self.fired = False
+        self.station = None
+        self.mounting = 0
+
+    def event(self, entry):
+        self.events.append(entry)
+        if entry["event"] == "mounting_start":
+            self.mounting = entry["mounting"]
+        if (self.spin_of is not None and not self.fired and self.mounting == self.spin_of
+                and entry["event"] == "rate_reached" and entry.get("rate_rad_s") != 0):
+            self.fired = True
+            self.action(self.station)
+
+    def progress(self, state):
+        pass
+
+    def close(self):
+        pass
+
+
+@pytest.fixture
+def short_procedure(tmp_path):
+    path = tmp_path / "short-3.yaml"
+    path.write_text(SHORT)
+    return load_procedure(path)
+
+
+def _run(procedure, run_dir, *, seed=3, hook=None, operator=None, interrupts=None, resume=None):
+    station = build_station(simulated_station_config(seed=seed), procedure.site,
+                            sample_rate_hz=procedure.sample_rate_hz)
+    hook = hook or Hook()
+    hook.station = station
+    with station:
+        runner = Runner(procedure, station, run_dir, operator=operator or AutoOperator(), reporter=hook,
+                        interrupts=interrupts or Interrupts(), operator_name="test", resume=resume)
+        result = runner.run()
+        snapshot = _wait_at_rest(station)
+    return result, snapshot, hook
+
+
+def _wait_at_rest(station, virtual_s=30.0):
+    """The emulated drive's state once the shaft is at rest (coasting takes a few virtual seconds)."""
+    deadline = station.clock.now() + virtual_s
+    snap = station.drive_emulator.snapshot()
+    while station.clock.now() < deadline and snap.rate_rad_s != 0.0:
+        time.sleep(0.01)
+        snap = station.drive_emulator.snapshot()
+    return snap
+
+
+def _journal(run_dir):
+    return [json.loads(line) for line in (run_dir / "journal.jsonl").read_text().splitlines()]
+
+
+def _assert_aborted_cleanly(run_dir, snapshot, completed):
+    assert snapshot.idle and snapshot.rate_rad_s == 0.0, snapshot  # table stopped and unpowered
+    journal = _journal(run_dir)
+    assert journal[-1]["event"] == "run_end" and journal[-1]["status"] == "aborted"
+    assert any(e["event"] in ("abort", "fault") and e["resumable"] for e in journal)
+    meta = yaml.safe_load((run_dir / "run.yaml").read_text())
+    assert meta["status"] == "aborted"
+    assert meta["progress"]["completed_mountings"] == completed
+    rec = read_recording(run_dir)  # what was recorded is a valid recording
+    assert {s.mounting for s in rec.segments} >= set(completed)
+    return journal
+
+
+def _resume_and_solve(procedure, run_dir, seed=3):
+    info = resume_info(run_dir)
+    result, snapshot, hook = _run(procedure, run_dir, seed=seed, resume=ResumeState(info["completed"]))
+    assert result.exit_code == EXIT_PASS, result.message
+    assert snapshot.idle and snapshot.rate_rad_s == 0.0
+    rec = read_recording(run_dir)
+    assert [s.mounting for s in rec.segments] == [1, 1, 1, 2, 2, 2, 3, 3, 3]
+    truth = Calibration.read(run_dir / "sim-truth.yaml")
+    _assert_agrees_with_truth(result.calibration, truth)
+    assert yaml.safe_load((run_dir / "run.yaml").read_text())["status"] == "complete"
+    return result, hook
+
+
+def _assert_agrees_with_truth(cal, truth, n_sigma=5.0):
+    """Every parameter within n_sigma of the solver's own 1-sigma. Both are in the symmetric gauge (fixed by S_f
+    alone), where the solver's uncertainties are given, so they compare entry by entry."""
+    assert cal.gauge == truth.gauge == "symmetric"
+    for name in ("S_f", "b_f", "S_w", "b_w"):
+        err = np.abs(getattr(cal, name) - getattr(truth, name))
+        std = getattr(cal, name + "_std")
+        assert np.all(err <= n_sigma * std), (name, err / std)
+    errors = parameter_errors(cal, truth)  # gauge-free, as the accuracy benchmark reports them
+    assert np.abs(errors["accelerometer"]["bias"]).max() < 1e-4 and np.abs(errors["gyroscope"]["bias"]).max() < 1e-4
+
+
+# ------------------------------------------------------------------------------------------ end to end
+def test_paper_T40_end_to_end_agrees_with_sim_truth(tmp_path):
+    procedure = load_procedure(ROOT / "procedures" / "paper-T40.yaml")
+    t0 = time.monotonic()
+    result, snapshot, hook = _run(procedure, tmp_path / "run", seed=1)
+    wall = time.monotonic() - t0
+    assert wall < 60.0
+    assert result.exit_code == EXIT_PASS and result.verdict == "PASS", result.message
+    assert snapshot.idle and snapshot.rate_rad_s == 0.0
+
+    run = tmp_path / "run"
+    rec = read_recording(run)
+    # 9 segments of 40 s on the IMU clock, spins at the commanded rate, each mounting's samples continuous
+    assert [(s.mounting, s.kind) for s in rec.segments] == [(m, k) for m in (1, 2, 3) for k in ("stop", "spin", "stop")]
+    for seg in rec.segments:
+        assert seg.end - seg.start == pytest.approx(40.0, abs=1.5 / 100)
+        assert seg.rate == (2.0 if seg.kind == "spin" else None)
+        sl = rec.segment_samples(seg)
+        assert sl.stop - sl.start == pytest.approx(4000, abs=2)
+        gyro_along = np.abs(rec.gyro[sl]).max(axis=1).mean()
+        assert gyro_along == pytest.approx(2.0 if seg.kind == "spin" else 0.0, abs=0.1)
+    for m in (1, 2, 3):
+        dt = np.diff(rec.t[rec.mounting_samples(m)])
+        assert dt.max() < 1.5 / 100  # no sample lost within a mounting
+    # traceability: DUT serial, operator, station, procedure sha256, software, in run.yaml and the result
+    meta = rec.meta
+    assert meta["imu"]["serial"] == meta["imu"]["device_serial"] and meta["operator"] == "test"
+    assert meta["procedure"]["sha256"] == procedure.sha256 and meta["station"]["id"] == "sim"
+    cal = Calibration.read(run / "calibration.yaml")
+    assert cal.imu["serial"] == meta["imu"]["serial"]
+    assert cal.source["procedure"]["sha256"] == procedure.sha256 and cal.source["operator"] == "test"
+    assert cal.source["software"]["benchctl"] and cal.source["station"]["id"] == "sim"
+
+    truth = Calibration.read(run / "sim-truth.yaml")
+    _assert_agrees_with_truth(result.calibration, truth)
+    journal = _journal(run)
+    assert journal[0]["event"] == "run_start" and journal[-1]["event"] == "verdict"
+    assert sum(e["event"] == "prompt" for e in journal) == 3
+    assert not [e for e in journal if e["level"] != "info"]  # no gaps, no deviations
+
+
+# ------------------------------------------------------------------------------------------ faults
+def test_imu_disconnect_in_a_spin_aborts_safely_and_resumes(tmp_path, short_procedure):
+    run = tmp_path / "run"
+    hook = Hook(2, lambda st: st.imu_emulator.disconnect())
+    result, snapshot, _ = _run(short_procedure, run, hook=hook)
+    assert hook.fired and result.exit_code == EXIT_ABORTED and result.status == "aborted"
+    assert "IMU" in result.message
+    _assert_aborted_cleanly(run, snapshot, completed=[1])
+    _, resumed = _resume_and_solve(short_procedure, run)
+    assert any(e["event"] == "imu_time_offset" for e in resumed.events)  # the new session's clock restarted
+
+
+def test_table_fault_aborts_with_the_drive_error_and_resumes(tmp_path, short_procedure):
+    run = tmp_path / "run"
+    hook = Hook(2, lambda st: st.drive_emulator.inject_fault("over_current"))
+    result, snapshot, _ = _run(short_procedure, run, hook=hook)
+    assert hook.fired and result.exit_code == EXIT_ABORTED
+    assert "CURRENT_LIMIT_VIOLATION" in result.message
+    journal = _assert_aborted_cleanly(run, snapshot, completed=[1])
+    assert any(e["event"] == "fault" and "CURRENT_LIMIT_VIOLATION" in e["message"] for e in journal)
+    _resume_and_solve(short_procedure, run)
+
+
+def test_first_ctrl_c_stops_the_table_and_asks_then_repeats_the_mounting(tmp_path, short_procedure):
+    run = tmp_path / "run"
+    interrupts = Interrupts()
+    interrupts.install()
+    try:
+        hook = Hook(2, lambda st: os.kill(os.getpid(), signal.SIGINT))
+        operator = ScriptedOperator(["yes", "yes", "continue", "yes"])
+        result, snapshot, _ = _run(short_procedure, run, hook=hook, operator=operator, interrupts=interrupts)
+    finally:
+        interrupts.restore()
+    assert hook.fired and result.exit_code == EXIT_PASS, result.message
+    names = [e["event"] for e in _journal(run)]
+    i = names.index("interrupt")
+    assert names[i + 1: i + 4] == ["table_stopped", "answer", "mounting_restart"]
+    rec = read_recording(run)
+    assert [s.mounting for s in rec.segments] == [1, 1, 1, 2, 2, 2, 3, 3, 3]  # the broken attempt left nothing
+
+
+def test_ctrl_c_then_abort_and_second_ctrl_c(tmp_path, short_procedure):
+    interrupts = Interrupts()
+    interrupts.install()
+    try:
+        # first Ctrl-C, then the operator answers abort
+        hook = Hook(2, lambda st: os.kill(os.getpid(), signal.SIGINT))
+        result, snapshot, _ = _run(short_procedure, tmp_path / "a", hook=hook,
+                                   operator=ScriptedOperator(["yes", "yes", "abort"]), interrupts=interrupts)
+        assert result.exit_code == EXIT_ABORTED and "operator aborted after Ctrl-C" in result.message
+        _assert_aborted_cleanly(tmp_path / "a", snapshot, completed=[1])
+
+        # two Ctrl-C in a row: abort at once, still a safe stop
+        interrupts2 = Interrupts()
+        interrupts2.install()
+
+        def twice(st):
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.01)
+            os.kill(os.getpid(), signal.SIGINT)
+
+        result, snapshot, _ = _run(short_procedure, tmp_path / "b", hook=Hook(1, twice),
+                                   interrupts=interrupts2)
+        assert result.exit_code == EXIT_ABORTED and result.message == "aborted by a second Ctrl-C"
+        _assert_aborted_cleanly(tmp_path / "b", snapshot, completed=[])
+    finally:
+        interrupts.restore()
+    _resume_and_solve(short_procedure, tmp_path / "b")
+
+
+def test_sigterm_aborts_safely_and_resumes(tmp_path, short_procedure):
+    run = tmp_path / "run"
+    interrupts = Interrupts()
+    interrupts.install()
+    try:
+        hook = Hook(3, lambda st: os.kill(os.getpid(), signal.SIGTERM))
+        result, snapshot, _ = _run(short_procedure, run, hook=hook, interrupts=interrupts)
+    finally:
+        interrupts.restore()
+    assert result.exit_code == EXIT_ABORTED and result.message == "aborted by SIGTERM"
+    _assert_aborted_cleanly(run, snapshot, completed=[1, 2])
+    _resume_and_solve(short_procedure, run)
+
+
+def test_operator_abort_at_a_prompt(tmp_path, short_procedure):
+    result, snapshot, _ = _run(short_procedure, tmp_path / "run", operator=ScriptedOperator(["yes", "abort"]))
+    assert result.exit_code == EXIT_ABORTED and "operator aborted at mounting 2" in result.message
+    _assert_aborted_cleanly(tmp_path / "run", snapshot, completed=[1])
