@@ -73,10 +73,10 @@ def _start_sim(driver: str, node: int):
     return channel, close
 
 
-def _print_state(table, out=sys.stdout) -> None:
+def _print_state(table) -> None:
     st = table.state()
     print(f"t={st.t:.3f} s  angle={math.degrees(st.angle_rad):.2f} deg  rate={st.rate_rad_s:+.4f} rad/s  "
-          f"{'closed loop' if st.enabled else 'idle'}  fault={st.fault or 'none'}", file=out, flush=True)
+          f"{'closed loop' if st.enabled else 'idle'}  fault={st.fault or 'none'}", flush=True)
 
 
 def _on_sigterm(signum, frame):
@@ -132,6 +132,11 @@ def run(args) -> int:
 
 
 def _spin(table, args, estopped: list[str]) -> None:
+    """Ramp to the rate, hold it for ``args.seconds`` once the feedback is there, then stop (safe state).
+
+    "At rate" means within 1 % of the commanded rate (or 0.01 rad/s, whichever is larger); not reaching it
+    within the ramp time plus 2 s is an error (the table is then stopped like after any other failure).
+    """
     import time
 
     def warn(text):
@@ -142,7 +147,15 @@ def _spin(table, args, estopped: list[str]) -> None:
         table.enable()
         table.set_rate(args.rate, args.accel)
         print(f"spinning at {args.rate} rad/s (accel {args.accel} rad/s^2) for {args.seconds} s", flush=True)
-        end = time.monotonic() + abs(args.rate) / args.accel + args.seconds
+        tolerance = max(0.01 * abs(args.rate), 0.01)
+        allowed_s = abs(args.rate) / args.accel + 2.0
+        give_up = time.monotonic() + allowed_s
+        while abs((st := table.state()).rate_rad_s - args.rate) > tolerance:
+            if time.monotonic() > give_up:
+                raise DriverError(f"table did not reach {args.rate} rad/s (+-{tolerance:.3f}) within {allowed_s:.1f} s "
+                                  f"(rate {st.rate_rad_s:+.4f} rad/s)")
+            time.sleep(0.01)
+        end = time.monotonic() + args.seconds
         next_print = time.monotonic()
         while (now := time.monotonic()) < end:
             if now >= next_print:
