@@ -99,3 +99,62 @@ def test_sigkill_leaves_it_to_the_drive_watchdog(station):
     assert snap.axis_error & ERR_WATCHDOG_TIMER_EXPIRED
     assert time.monotonic() - t_kill >= WATCHDOG_S * 0.8
     wait_for(drive, lambda s: s.rate_rad_s == 0.0, RATE / 10.0 + 0.2, "coast to rest")
+
+
+# ----------------------------------------------------------------------------------------------- CiA 402
+@pytest.fixture
+def cia402_station():
+    from sim.cia402_device import EmulatedCia402Drive
+
+    channel = uuid.uuid4().hex
+    dev_bus = can.Bus(interface="virtual", channel=channel)
+    drive = EmulatedCia402Drive(dev_bus, node=1, heartbeat_period_s=0.1).start()
+    adapter = SlcanAdapter(can.Bus(interface="virtual", channel=channel)).start()
+    yield drive, adapter
+    adapter.close()
+    adapter.bus.shutdown()
+    drive.close()
+    dev_bus.shutdown()
+
+
+def cia402_spinning(drive, adapter):
+    proc = benchctl_table(adapter, "spin", "--driver", "cia402", "--rate", str(RATE), "--accel", str(ACCEL),
+                          "--seconds", "30")
+    deadline = time.monotonic() + 15.0
+    while drive.rate_rad_s() < RATE * (1 - 1e-4):
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline, "no spin"
+        time.sleep(0.005)
+    time.sleep(0.2)
+    return proc
+
+
+def test_cia402_sigterm_over_slcan_ends_at_rest_and_disabled(cia402_station):
+    drive, adapter = cia402_station
+    proc = cia402_spinning(drive, adapter)
+    t_sig = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    while drive.state != "SWITCH ON DISABLED":
+        assert time.monotonic() - t_sig < RAMP_S + LATENCY_S, f"still {drive.state} at {drive.rate_rad_s()} rad/s"
+        time.sleep(0.002)
+    assert abs(drive.rate_rad_s()) <= 0.01 and drive.error_code == 0
+    out, err = proc.communicate(timeout=10)
+    assert proc.returncode == 143, err
+    assert "(SIGTERM): table brought to rest and left idle" in err
+
+
+def test_cia402_sigkill_trips_the_heartbeat_consumer(cia402_station):
+    from sim.cia402_device import ERR_HEARTBEAT
+
+    drive, adapter = cia402_station
+    proc = cia402_spinning(drive, adapter)
+    proc.kill()
+    proc.wait(timeout=5)
+    t_kill = time.monotonic()
+    while drive.state != "FAULT":
+        assert time.monotonic() - t_kill < 0.3 + 0.2, f"no consumer fault: {drive.state}"
+        time.sleep(0.002)
+    assert drive.error_code == ERR_HEARTBEAT
+    while drive.rate_rad_s() != 0.0:
+        assert time.monotonic() - t_kill < 1.0, "not braked to rest"
+        time.sleep(0.002)
