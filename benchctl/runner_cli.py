@@ -59,29 +59,28 @@ class JsonReporter:
 
 
 class ConsoleReporter:
-    """Readable lines for events and a progress bar (tqdm when installed and on a terminal)."""
+    """Readable lines for events and, on a terminal, a one-line progress bar redrawn in place:
+    ``[#########.........]  45%  mounting 2 step 2/3 | rate +2.000 rad/s | 31 s left | 18342 samples``."""
 
     QUIET = {"rate_reached", "table_disabled", "imu_streaming", "prompt", "answer"}
+    BAR_WIDTH = 24
 
     def __init__(self, stream=sys.stdout, bench_total_s: float | None = None):
         self.stream = stream
-        self.bar = None
-        if getattr(stream, "isatty", lambda: False)() and bench_total_s:
-            try:
-                from tqdm import tqdm
-
-                self.bar = tqdm(total=round(bench_total_s), unit="s", file=stream, dynamic_ncols=True,
-                                bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} bench s {postfix}")
-            except ImportError:
-                self.bar = None
+        self.bench_total_s = bench_total_s or 0.0
+        self.tty = bool(getattr(stream, "isatty", lambda: False)())
+        self._bar_shown = False
         self._last = 0.0
 
+    def _clear_bar(self) -> None:
+        if self._bar_shown:
+            self.stream.write("\r\033[K")
+            self._bar_shown = False
+
     def _write(self, text: str) -> None:
-        if self.bar is not None:
-            self.bar.write(text, file=self.stream)
-        else:
-            self.stream.write(text + "\n")
-            self.stream.flush()
+        self._clear_bar()
+        self.stream.write(text + "\n")
+        self.stream.flush()
 
     def event(self, entry: dict) -> None:
         name = entry.get("event")
@@ -104,20 +103,26 @@ class ConsoleReporter:
         self._write(f"{prefix}{name}: {text}")
 
     def progress(self, state: dict) -> None:
+        if not self.tty:
+            return
         now = time.monotonic()
         if now - self._last < 0.2:
             return
         self._last = now
+        total = self.bench_total_s or 1.0
+        frac = min(1.0, max(0.0, state.get("bench_done_s", 0.0) / total))
+        filled = round(frac * self.BAR_WIDTH)
         left = state.get("left_s")
-        postfix = (f"{state['step']} | rate {state['rate_rad_s']:+.3f} rad/s"
-                   + (f" | {left:.0f} s left" if left is not None else "") + f" | {state['samples']} samples")
-        if self.bar is not None:
-            self.bar.n = min(self.bar.total, round(state.get("bench_done_s", 0)))
-            self.bar.set_postfix_str(postfix, refresh=True)
+        line = (f"[{'#' * filled}{'.' * (self.BAR_WIDTH - filled)}] {frac * 100:3.0f}%  {state['step']} | rate "
+                f"{state['rate_rad_s']:+.3f} rad/s" + (f" | {left:.0f} s left" if left is not None else "")
+                + f" | {state['samples']} samples")
+        self.stream.write("\r\033[K" + line)
+        self.stream.flush()
+        self._bar_shown = True
 
     def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
+        self._clear_bar()
+        self.stream.flush()
 
 
 # ============================================================================================== run

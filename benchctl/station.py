@@ -202,6 +202,9 @@ def _driver_spec(doc: YamlDocument, key: str, raw: Any, registry: dict, loader) 
     params = {p.name: p for p in inspect.signature(cls.__init__).parameters.values()
               if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
     known = sorted(set(params) - _RESERVED_OPTIONS)
+    for option, p in params.items():
+        if option not in _RESERVED_OPTIONS and p.default is inspect.Parameter.empty and option not in options:
+            raise doc.error((key,), f"missing required option {option!r} for driver {name}")
     for option, value in options.items():
         if option in _RESERVED_OPTIONS:
             raise doc.error((key, option), f"option {option!r} is set by the station, not the file")
@@ -331,20 +334,23 @@ def _build_simulated(config: StationConfig, clock, site: dict, sample_rate_hz: f
     closers = []
     # Periods in virtual seconds, long enough that at the clock's speed every thread still gets ~10 ms of wall
     # time per period (a GIL-bound process cannot keep 1 ms deadlines), short enough to supervise a spin.
-    speed = getattr(clock, "speed", 1.0)
+    # Timeouts get a floor of wall time: a virtual clock stretches any host hiccup (another process on the core,
+    # a garbage collection) by its speed, and that must not pass for a silent device.
+    speed = float(getattr(clock, "speed", 1.0))
     period = max(0.1, 0.01 * speed)
+    timeout = max(5 * period, 0.5 * speed)  # 0.5 s of wall time at any speed
     try:
         channel = f"benchctl-sim-{uuid.uuid4().hex}"
         drive_bus = can.Bus(interface="virtual", channel=channel)
         closers.append(drive_bus.shutdown)
         drive = EmulatedODrive(drive_bus, node=0, clock=clock, shaft=world.shaft,
-                               vel_ramp_rate_endpoint=SIM_VEL_RAMP_RATE_ENDPOINT, watchdog_timeout_s=10 * period,
+                               vel_ramp_rate_endpoint=SIM_VEL_RAMP_RATE_ENDPOINT, watchdog_timeout_s=2 * timeout,
                                heartbeat_period_s=period, encoder_period_s=period / 2)
         drive.start()
         closers.append(drive.close)
         table = ODriveCanTable(interface="virtual", channel=channel, node=0, clock=clock,
-                               vel_ramp_rate_endpoint=SIM_VEL_RAMP_RATE_ENDPOINT, heartbeat_timeout_s=5 * period,
-                               feed_period_s=period / 2, connect_timeout_s=20 * period, estimate_max_age_s=period)
+                               vel_ramp_rate_endpoint=SIM_VEL_RAMP_RATE_ENDPOINT, heartbeat_timeout_s=timeout,
+                               feed_period_s=period / 2, connect_timeout_s=4 * timeout, estimate_max_age_s=period)
         closers.append(table.close)
         device_id = sim.get("device_id")
         if device_id is None:
@@ -352,7 +358,8 @@ def _build_simulated(config: StationConfig, clock, site: dict, sample_rate_hz: f
         emulator = serial_emulator_on_tempdir(world.imu_raw, clock, device_id=int(device_id))
         port = emulator.start()
         closers.append(emulator.close)
-        imu = XsensSerialImu(port=emulator.link_path or port, clock=clock)
+        imu = XsensSerialImu(port=emulator.link_path or port, clock=clock, timeout_s=timeout,
+                             min_wall_timeout_s=0.5)
         closers.append(imu.close)
     except BaseException:
         for closer in reversed(closers):
