@@ -246,18 +246,22 @@ class XbusParser:
     ``check_mtdata2``: an MTData2 candidate must also have TLV packets that tile its payload exactly; a
     truncated MTData2 frame completed by the bytes of the next frame then almost never passes.
 
-    Counters: ``frames`` accepted, ``checksum_errors`` (complete candidates with a bad checksum),
+    Counters: ``frames`` accepted, ``checksum_errors`` (frames with a bad checksum; candidates that start
+    inside a frame already counted as bad are not counted again, so one corrupted frame counts once),
     ``header_errors`` (candidates rejected by their header: extended length > 2048, a BID not in ``bids``, or
     MTData2 packets that do not tile the payload),
     ``discarded_bytes`` (bytes that belong to no accepted frame; bytes still pending are not counted).
     """
 
-    __slots__ = ("_buf", "_bids", "_check", "frames", "checksum_errors", "header_errors", "discarded_bytes")
+    __slots__ = ("_buf", "_bids", "_check", "_offset", "_bad_until", "frames", "checksum_errors", "header_errors",
+                 "discarded_bytes")
 
     def __init__(self, bids: "set[int] | frozenset[int] | None" = None, check_mtdata2: bool = False) -> None:
         self._buf = bytearray()
         self._bids = None if bids is None else frozenset(bids)
         self._check = check_mtdata2
+        self._offset = 0  # stream offset of _buf[0]
+        self._bad_until = 0  # stream offset where the last frame counted as bad ends
         self.frames = 0
         self.checksum_errors = 0
         self.header_errors = 0
@@ -271,7 +275,21 @@ class XbusParser:
     def reset(self) -> None:
         """Forget pending bytes (after a port flush); counters are kept."""
         self.discarded_bytes += len(self._buf)
+        self._offset += len(self._buf)
         self._buf.clear()
+
+    def flush(self) -> list[Message]:
+        """The line went idle: what is pending cannot be a frame still in transit. Drop each pending candidate's
+        preamble and rescan the rest, as if the stream had ended; returns the frames found behind them."""
+        out: list[Message] = []
+        buf = self._buf
+        while buf:
+            self.discarded_bytes += 1
+            self._offset += 1
+            rest = bytes(buf[1:])
+            buf.clear()
+            out += self.feed(rest)
+        return out
 
     def feed(self, data: bytes | bytearray | memoryview) -> list[Message]:
         buf = self._buf
@@ -314,7 +332,9 @@ class XbusParser:
             if end > n:
                 break
             if sum(buf[i + 1 : end]) & 0xFF:
-                self.checksum_errors += 1
+                if self._offset + i >= self._bad_until:
+                    self.checksum_errors += 1
+                    self._bad_until = self._offset + end
                 self.discarded_bytes += 1
                 pos = i + 1
                 continue
@@ -331,6 +351,7 @@ class XbusParser:
             pos = end
         if pos:
             del buf[:pos]
+            self._offset += pos
         self.frames += len(out)
         return out
 
@@ -513,7 +534,8 @@ def decode_firmware(data: bytes) -> str:
     base = f"{data[0]}.{data[1]}.{data[2]}"
     if len(data) >= 11:
         build, svn = struct.unpack_from(">II", data, 3)
-        base += f"+build{build}.rev{svn}"
+        if build or svn:
+            base += f"+build{build}.rev{svn}"
     return base
 
 

@@ -202,3 +202,21 @@ def test_bid_filter_rejects_foreign_bus_ids():
     assert [m.mid for m in out] == [Mid.GOTO_CONFIG] and parser.header_errors == 1
     assert parser.discarded_bytes == len(foreign)
     assert xbus.XbusParser().feed(foreign)[0].bid == 0x01
+
+
+def test_one_corrupted_frame_counts_one_checksum_error():
+    # a payload full of preambles: candidates inside the bad frame are not counted again
+    bad = bytearray(xbus.build_message(Mid.MT_DATA2, b"\xfa\x01" * 30))
+    bad[5] ^= 0x01
+    parser = xbus.XbusParser()
+    out = parser.feed(bytes(bad) + bytes(bad) + xbus.go_to_config() + bytes(300))
+    assert [m.mid for m in out] == [Mid.GOTO_CONFIG]
+    assert parser.checksum_errors == 2
+
+
+def test_flush_releases_a_frame_held_behind_an_incomplete_candidate():
+    parser = xbus.XbusParser()
+    # garbage preamble claiming 250 bytes, then an ack; on an idle line the ack must not wait for 250 bytes
+    assert parser.feed(b"\xfa\xff\x36\xfa" + xbus.ack(Mid.GOTO_CONFIG)) == []
+    assert [m.mid for m in parser.flush()] == [Mid.GOTO_CONFIG_ACK]
+    assert parser.pending == 0 and parser.discarded_bytes == 4

@@ -1,0 +1,321 @@
+"""Xsens MTi over a serial port (Xbus, MTData2), opened with ``serial.serial_for_url``.
+
+A device path, a pty, ``socket://host:port``, ``loop://`` all work unchanged. Host sequence (protocols.md 1.2,
+after ethz ``MTDevice`` and einride ``Client``): flush, GoToConfig (skipping MTData2 that is still streaming),
+ReqDID / ReqProductCode / ReqFWRev, SetOutputConfiguration, GoToMeasurement, then MTData2.
+
+Sample time is SampleTimeFine (10 kHz ticks) unwrapped past 2^32; PacketCounter gaps are counted in
+``stats``; the status word (clipping flags) is kept on every sample. Every wait is bounded: timeouts are
+measured on ``clock`` (virtual seconds in a simulated run) but never shorter than ``min_wall_timeout_s`` of
+wall time, so the host's own latency under a fast virtual clock does not pass for a silent device.
+"""
+
+from __future__ import annotations
+
+import collections
+import time
+
+import serial
+
+from drivers import xbus
+from drivers.base import (DeviceError, DeviceInfo, Disconnected, DriverError, DriverTimeout, ImuDriver, ImuSample,
+                          ProtocolError, StreamStats)
+from drivers.xbus import Mid, Xdi
+
+PRECISIONS = {"f32": xbus.Precision.F32, "fp1220": xbus.Precision.FP1220, "fp1632": xbus.Precision.FP1632,
+              "f64": xbus.Precision.F64}
+MAX_RATE_HZ = 2000  # MTi-600 series IMU data (SampleTimeFine resolution is 10 kHz)
+UART_BITS_PER_BYTE = 10  # 8N1
+
+
+class PortBusy(DriverError):
+    """Another program holds the port (exclusive open failed)."""
+
+
+class _MonotonicClock:
+    def now(self) -> float:
+        return time.monotonic()
+
+    def sleep(self, seconds: float) -> None:
+        if seconds > 0:
+            time.sleep(seconds)
+
+
+class _Deadline:
+    """Expires when ``timeout_s`` passed on ``clock`` *and* at least ``min_wall_s`` of wall time."""
+
+    def __init__(self, clock, timeout_s: float, min_wall_s: float):
+        self._clock, self._end = clock, clock.now() + timeout_s
+        self._wall_end = time.monotonic() + min_wall_s
+
+    def expired(self) -> bool:
+        return self._clock.now() >= self._end and time.monotonic() >= self._wall_end
+
+
+class XsensSerialImu(ImuDriver):
+    """An Xsens MTi on ``port`` at ``baudrate`` (8N1).
+
+    ``timeout_s``: bound of every wait for the device (s on ``clock``); ``precision``: number format asked for
+    accelerations, rates and temperature (``f32``, ``fp1220``, ``fp1632``, ``f64``); ``config_attempts``:
+    GoToConfig is sent this many times before giving up (each waits ``timeout_s``); ``idle_flush_wall_s``: after
+    this much wall time without a byte, a pending partial frame is given up (so garbage claiming a long frame
+    cannot hold back a reply on a quiet line).
+    """
+
+    def __init__(self, port: str, baudrate: int = 115200, clock=None, timeout_s: float = 1.0, *,
+                 precision: str = "f32", config_attempts: int = 3, min_wall_timeout_s: float = 0.25,
+                 idle_flush_wall_s: float = 0.1):
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
+        self.port = port
+        self.baudrate = int(baudrate)
+        self.clock = clock or _MonotonicClock()
+        self.timeout_s = float(timeout_s)
+        self.precision = PRECISIONS[precision]
+        self.config_attempts = int(config_attempts)
+        self.min_wall_timeout_s = float(min_wall_timeout_s)
+        self.idle_flush_wall_s = float(idle_flush_wall_s)
+        self._last_rx_wall = 0.0
+        self.stats = StreamStats()
+        self.format_errors = 0  # checksum-valid MTData2 whose packets did not decode
+        self.rate_hz: float | None = None
+        self._ser = None
+        self._info: DeviceInfo | None = None
+        self._last_stf: int | None = None
+        self._ticks = 0
+        self._reset_stream()
+
+    # ------------------------------------------------------------------ port
+    def open(self) -> None:
+        if self._ser is not None:
+            return
+        try:
+            ser = serial.serial_for_url(self.port, baudrate=self.baudrate, timeout=0.02, write_timeout=1.0,
+                                        exclusive=True)
+        except serial.SerialException as exc:
+            text = str(exc)
+            if "exclusively lock" in text or "Resource temporarily unavailable" in text:
+                raise PortBusy(f"{self.port}: port is in use by another program ({text})") from None
+            raise Disconnected(f"{self.port}: cannot open the port ({text}); is the IMU plugged in and is this "
+                               f"the right port?") from None
+        except (ValueError, OSError) as exc:
+            raise Disconnected(f"{self.port}: cannot open the port ({exc})") from None
+        self._ser = ser
+        self._parser = xbus.XbusParser(bids={xbus.BID_MASTER}, check_mtdata2=True)
+        self._info = None
+        self._bytes_in = 0
+        self._reset_stream()
+        self._last_stf = None
+        self._ticks = 0
+        try:
+            ser.reset_input_buffer()
+            self._go_to_config()
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        ser, self._ser = self._ser, None
+        if ser is not None:
+            try:
+                ser.close()
+            except (serial.SerialException, OSError):
+                pass
+
+    def _require_open(self):
+        if self._ser is None:
+            raise DriverError(f"{self.port}: the IMU port is not open (call open() first)")
+        return self._ser
+
+    def _write(self, frame: bytes) -> None:
+        ser = self._require_open()
+        try:
+            ser.write(frame)
+        except (serial.SerialException, OSError) as exc:
+            raise Disconnected(f"{self.port}: write failed ({exc}); the IMU or its adapter went away") from None
+
+    def _read_messages(self) -> list[xbus.Message]:
+        ser = self._require_open()
+        try:
+            chunk = ser.read(ser.in_waiting or 1)
+        except (serial.SerialException, OSError) as exc:
+            raise Disconnected(f"{self.port}: read failed ({exc}); the IMU or its adapter went away") from None
+        now = time.monotonic()
+        if not chunk:
+            # an idle line: a pending candidate is not a frame in transit (it would keep arriving)
+            if self._parser.pending and now - self._last_rx_wall >= self.idle_flush_wall_s:
+                return self._parser.flush()
+            return []
+        self._last_rx_wall = now
+        self._bytes_in += len(chunk)
+        return self._parser.feed(chunk)
+
+    def _deadline(self, timeout_s: float | None = None) -> _Deadline:
+        return _Deadline(self.clock, self.timeout_s if timeout_s is None else timeout_s, self.min_wall_timeout_s)
+
+    def _wire_summary(self) -> str:
+        p = self._parser
+        return (f"{self._bytes_in} bytes received, {p.frames} valid frames, {p.checksum_errors} checksum errors, "
+                f"{p.discarded_bytes} bytes discarded")
+
+    def _silence_hint(self) -> str:
+        if self._bytes_in == 0:
+            return "no bytes at all: no device on this port, powered off, a wrong port or a wrong baud rate"
+        if self._parser.frames == 0:
+            return f"bytes but no valid Xbus frame: wrong baud rate (this port is at {self.baudrate})?"
+        return "the device stopped answering"
+
+    # ------------------------------------------------------------------ request / reply
+    def _await(self, expect_mid: int, what: str, deadline: _Deadline) -> xbus.Message | None:
+        """The first message with ``expect_mid``; MTData2 and other messages in between are skipped."""
+        while not deadline.expired():
+            for msg in self._read_messages():
+                if msg.mid == expect_mid:
+                    return msg
+                if msg.mid == Mid.ERROR:
+                    code = msg.data[0] if msg.data else -1
+                    raise DeviceError(f"{self.port}: the IMU answered {what} with Error "
+                                      f"{xbus.error_code_name(code)}")
+        return None
+
+    def _request(self, frame: bytes, expect_mid: int, what: str) -> xbus.Message:
+        self._write(frame)
+        msg = self._await(expect_mid, what, self._deadline())
+        if msg is None:
+            raise DriverTimeout(f"{self.port}: no reply to {what} within {self.timeout_s} s (expected MID "
+                                f"0x{expect_mid:02X}; {self._wire_summary()}): {self._silence_hint()}")
+        return msg
+
+    def _go_to_config(self) -> None:
+        for _ in range(max(1, self.config_attempts)):
+            self._write(xbus.go_to_config())
+            if self._await(Mid.GOTO_CONFIG_ACK, "GoToConfig", self._deadline()) is not None:
+                self._queue.clear()
+                return
+        raise DriverTimeout(f"{self.port}: no GoToConfig acknowledgement after {self.config_attempts} attempts of "
+                            f"{self.timeout_s} s ({self._wire_summary()}): {self._silence_hint()}")
+
+    # ------------------------------------------------------------------ ImuDriver
+    def device_info(self) -> DeviceInfo:
+        if self._info is None:
+            did = xbus.decode_device_id(self._request(xbus.req_device_id(), Mid.DEVICE_ID, "ReqDID").data)
+            code = xbus.decode_product_code(
+                self._request(xbus.req_product_code(), Mid.PRODUCT_CODE, "ReqProductCode").data)
+            fw = xbus.decode_firmware(self._request(xbus.req_firmware_rev(), Mid.FIRMWARE_REV, "ReqFWRev").data)
+            self._info = DeviceInfo(serial=f"{did:08X}", model=code, firmware=fw,
+                                    extra={"device_id": did, "port": self.port, "baudrate": self.baudrate})
+        return self._info
+
+    def output_items(self, rate_hz: int) -> list[tuple[int, int]]:
+        """The SetOutputConfiguration items asked for ``rate_hz`` (protocols.md 1.4)."""
+        p = int(self.precision)
+        return [(Xdi.PACKET_COUNTER, xbus.OUTPUT_FREQ_MAX), (Xdi.SAMPLE_TIME_FINE, xbus.OUTPUT_FREQ_MAX),
+                (Xdi.ACCELERATION | p, rate_hz), (Xdi.RATE_OF_TURN | p, rate_hz), (Xdi.TEMPERATURE | p, rate_hz),
+                (Xdi.STATUS_WORD, xbus.OUTPUT_FREQ_MAX)]
+
+    def frame_bytes(self) -> int:
+        """Bytes of one MTData2 frame of this configuration on the wire."""
+        width = xbus.PRECISION_BYTES[self.precision]
+        payload = (3 + 2) + (3 + 4) + 2 * (3 + 3 * width) + (3 + width) + (3 + 4)
+        return (4 if payload <= xbus.MAX_STANDARD_LENGTH else 6) + payload + 1
+
+    def configure(self, rate_hz: float) -> None:
+        rate = int(round(rate_hz))
+        if abs(rate - rate_hz) > 1e-9 or not 1 <= rate <= MAX_RATE_HZ:
+            raise ValueError(f"{self.port}: output rate must be a whole number of Hz in 1..{MAX_RATE_HZ}, "
+                             f"got {rate_hz}")
+        needed = rate * self.frame_bytes() * UART_BITS_PER_BYTE
+        if needed > self.baudrate:
+            raise DriverError(f"{self.port}: {rate} Hz of {self.frame_bytes()}-byte frames needs {needed} baud, the "
+                              f"port runs at {self.baudrate}; choose a higher baud rate or a lower rate")
+        items = self.output_items(rate)
+        ack = self._request(xbus.set_output_configuration(items), Mid.OUTPUT_CONFIGURATION,
+                            "SetOutputConfiguration")
+        applied = dict(xbus.decode_output_configuration(ack.data))
+        for xdi, freq in items:
+            if xdi not in applied:
+                raise DeviceError(f"{self.port}: the IMU left 0x{xdi:04X} out of its output configuration "
+                                  f"(applied {[(hex(x), f) for x, f in applied.items()]})")
+            if freq != xbus.OUTPUT_FREQ_MAX and applied[xdi] != freq:
+                raise DeviceError(f"{self.port}: asked {freq} Hz for 0x{xdi:04X}, the IMU applied {applied[xdi]} Hz")
+        self.rate_hz = float(rate)
+
+    def start(self) -> None:
+        self._request(xbus.go_to_measurement(), Mid.GOTO_MEASUREMENT_ACK, "GoToMeasurement")
+        self._reset_stream()
+
+    def stop(self) -> None:
+        if self._ser is not None:
+            self._go_to_config()
+
+    def read(self, timeout_s: float | None = None) -> ImuSample:
+        queue = self._queue
+        if queue:
+            return queue.popleft()
+        deadline = self._deadline(timeout_s)
+        while True:
+            msgs = self._read_messages()
+            if msgs:
+                for msg in msgs:
+                    self._on_message(msg)
+                self.stats.checksum_errors = self._parser.checksum_errors - self._base_checksum_errors
+                self.stats.discarded_bytes = self._parser.discarded_bytes - self._base_discarded
+                if queue:
+                    return queue.popleft()
+            elif deadline.expired():
+                rate = f"{self.rate_hz:g} Hz" if self.rate_hz else "the configured rate"
+                raise DriverTimeout(f"{self.port}: no IMU sample within {timeout_s or self.timeout_s} s (expected "
+                                    f"MTData2 at {rate}; {self._wire_summary()}): {self._silence_hint()}")
+
+    # ------------------------------------------------------------------ stream
+    def _reset_stream(self) -> None:
+        self._queue: collections.deque[ImuSample] = collections.deque()
+        self._last_counter: int | None = None
+        self.stats = StreamStats()
+        parser = getattr(self, "_parser", None)
+        self._base_checksum_errors = parser.checksum_errors if parser else 0
+        self._base_discarded = parser.discarded_bytes if parser else 0
+        if not hasattr(self, "_bytes_in"):
+            self._bytes_in = 0
+
+    def _on_message(self, msg: xbus.Message) -> None:
+        if msg.mid == Mid.MT_DATA2:
+            try:
+                d = xbus.decode_mtdata2(msg.data)
+            except xbus.XbusFormatError:
+                self.format_errors += 1
+                return
+            self._queue.append(self._sample(d))
+        elif msg.mid == Mid.ERROR:
+            code = msg.data[0] if msg.data else -1
+            raise DeviceError(f"{self.port}: the IMU reported Error {xbus.error_code_name(code)} while streaming")
+
+    def _sample(self, d: dict) -> ImuSample:
+        try:
+            stf = d[Xdi.SAMPLE_TIME_FINE]
+            accel = d[Xdi.ACCELERATION]
+            gyro = d[Xdi.RATE_OF_TURN]
+        except KeyError as exc:
+            raise ProtocolError(f"{self.port}: MTData2 without {Xdi(exc.args[0]).name} (has "
+                                f"{[hex(k) for k in d]}); was the output configuration changed?") from None
+        if self._last_stf is None:
+            self._ticks = stf
+        else:
+            self._ticks += (stf - self._last_stf) & 0xFFFFFFFF
+        self._last_stf = stf
+        counter = d.get(Xdi.PACKET_COUNTER)
+        stats = self.stats
+        if counter is not None:
+            if self._last_counter is not None:
+                step = (counter - self._last_counter) & 0xFFFF
+                if step != 1:
+                    stats.gaps += 1
+                    stats.lost_samples += (step - 1) if step else 0
+            self._last_counter = counter
+        status = d.get(Xdi.STATUS_WORD)
+        if status is not None and status & xbus.STATUS_CLIPPING_MASK:
+            stats.clipped_samples += 1
+        stats.samples += 1
+        temp = d.get(Xdi.TEMPERATURE)
+        return ImuSample(self._ticks / xbus.SAMPLE_TIME_FINE_HZ, accel, gyro, temp[0] if temp else None, counter,
+                         status)

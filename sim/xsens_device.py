@@ -1,0 +1,592 @@
+"""Emulated Xsens MTi: Xbus (MTData2) on a pty, and MTi CAN frames on a python-can bus.
+
+The emulator is an *independent* implementation of protocols.md sections 1 and 2 (its own framing and a
+vectorised numpy encoder; it does not use ``drivers.xbus``), so the driver tests check two implementations
+against each other and both against the golden frames.
+
+Samples come from ``source(t_s) -> (accel (N,3) m/s^2, gyro (N,3) rad/s, temp (N,) deg C)``, e.g.
+``sim.physics.World.imu_raw``, evaluated at the exact sample times. Time runs on a duck-typed clock
+(``now()`` s, ``sleep(s)``). Sample k of a measurement period is taken at world time
+``(tick0 + floor(k * 10000 / rate)) / 10000`` s, tick0 = the first 100 us tick at or after GoToMeasurement;
+SampleTimeFine is that tick count (plus ``sample_time_offset_ticks``) modulo 2^32. With the default offset 0
+the device clock therefore *is* the clock's time line, and a driver's sample times equal world times. Every
+sample up to ``clock.now()`` is emitted, in bursts when the clock runs fast (VirtualClock(speed=50)); none is
+ever skipped unless a fault says so. ``source`` must accept non-decreasing times only (World.imu_raw draws
+noise), so give the serial and the CAN side separate sources.
+
+Faults on request: corrupted frames and dropped frames (by sample index of the measurement period, with the
+PacketCounter values recorded for the tests), garbage bytes, a stall, a disconnect (the pty goes away; a
+reconnect makes a new one behind the same ``link_path``), clipping (sensor ranges), and a baud-rate mismatch
+(the host's termios speed is compared with the device's baud rate; a mismatch garbles both directions).
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import pty
+import select
+import struct
+import tempfile
+import termios
+import threading
+import time
+import tty
+from typing import Callable, Iterable
+
+import numpy as np
+
+Source = Callable[[np.ndarray], tuple]
+
+TICKS_PER_S = 10_000
+STANDARD_GRAVITY = 9.80665
+
+# Xbus message identifiers (protocols.md 1.2)
+MID_REQ_DID, MID_REQ_FW_REV, MID_BAUDRATE, MID_REQ_PRODUCT_CODE = 0x00, 0x12, 0x18, 0x1C
+MID_GOTO_MEASUREMENT, MID_GOTO_CONFIG, MID_MT_DATA2 = 0x10, 0x30, 0x36
+MID_WAKEUP, MID_WAKEUP_ACK, MID_RESET, MID_ERROR = 0x3E, 0x3F, 0x40, 0x42
+MID_OUTPUT_CONFIGURATION = 0xC0
+ERR_INVALID_PERIOD, ERR_INVALID_MESSAGE, ERR_BAUDRATE_INVALID, ERR_INVALID_PARAM = 3, 4, 32, 33
+
+BAUD_CODES = {0x00: 460800, 0x01: 230400, 0x02: 115200, 0x04: 57600, 0x05: 38400, 0x07: 19200, 0x09: 9600,
+              0x0B: 4800, 0x0C: 2000000, 0x0D: 4000000, 0x0E: 3500000, 0x0A: 921600, 0x80: 921600}
+_RATE_TO_CODE = {rate: code for code, rate in BAUD_CODES.items() if code != 0x0A}
+
+# MTData2 items the emulator can output (type with the format bits clear) and values per packet
+XDI_PACKET_COUNTER, XDI_SAMPLE_TIME_FINE, XDI_SAMPLE_TIME_COARSE = 0x1020, 0x1060, 0x1070
+XDI_ACC, XDI_ACC_HR, XDI_DELTA_V, XDI_GYR, XDI_GYR_HR, XDI_DELTA_Q = 0x4020, 0x4040, 0x4010, 0x8020, 0x8040, 0x8030
+XDI_TEMPERATURE, XDI_STATUS_BYTE, XDI_STATUS_WORD = 0x0810, 0xE010, 0xE020
+_FLOAT_ITEMS = {XDI_ACC: 3, XDI_ACC_HR: 3, XDI_DELTA_V: 3, XDI_GYR: 3, XDI_GYR_HR: 3, XDI_DELTA_Q: 4,
+                XDI_TEMPERATURE: 1}
+_INT_ITEMS = {XDI_PACKET_COUNTER: ">u2", XDI_SAMPLE_TIME_FINE: ">u4", XDI_SAMPLE_TIME_COARSE: ">u4",
+              XDI_STATUS_BYTE: "u1", XDI_STATUS_WORD: ">u4"}
+_ALWAYS = (XDI_PACKET_COUNTER, XDI_SAMPLE_TIME_FINE, XDI_STATUS_WORD)  # frequency forced to 0xFFFF (1.4)
+
+STATUS_SELF_TEST_OK = 1 << 0
+CLIP_ACC_BITS = (1 << 8, 1 << 9, 1 << 10)
+CLIP_GYR_BITS = (1 << 11, 1 << 12, 1 << 13)
+STATUS_CLIPPING_DETECTED = 1 << 19
+
+DEFAULT_OUTPUT = [(XDI_PACKET_COUNTER, 0xFFFF), (XDI_SAMPLE_TIME_FINE, 0xFFFF), (XDI_ACC, 100), (XDI_GYR, 100),
+                  (XDI_TEMPERATURE, 100), (XDI_STATUS_WORD, 0xFFFF)]
+
+
+def xbus_frame(mid: int, data: bytes = b"", bid: int = 0xFF) -> bytes:
+    """One Xbus frame (protocols.md 1.1), written out independently of drivers.xbus."""
+    n = len(data)
+    head = bytes((bid, mid, n)) if n < 255 else bytes((bid, mid, 0xFF, n >> 8, n & 0xFF))
+    body = head + bytes(data)
+    return b"\xfa" + body + bytes(((256 - sum(body) % 256) % 256,))
+
+
+# ----------------------------------------------------------------------------------------------- sensor
+class SensorModel:
+    """Source + full-scale ranges: a block of samples at exact ticks, saturated, with clipping flags.
+
+    ``accel_range_m_s2``/``gyro_range_rad_s``: full scale (defaults: MTi-630, 10 g and 2000 deg/s). A value at
+    or beyond full scale is output at full scale with its clipping bit set (xsstatusflag.h, protocols.md 1.7).
+    """
+
+    def __init__(self, source: Source, accel_range_m_s2: float = 10 * STANDARD_GRAVITY,
+                 gyro_range_rad_s: float = np.radians(2000.0)):
+        self.source = source
+        self.accel_range_m_s2 = float(accel_range_m_s2)
+        self.gyro_range_rad_s = float(gyro_range_rad_s)
+        self._lock = threading.Lock()
+
+    def set_ranges(self, accel_m_s2: float | None = None, gyro_rad_s: float | None = None) -> None:
+        with self._lock:
+            if accel_m_s2 is not None:
+                self.accel_range_m_s2 = float(accel_m_s2)
+            if gyro_rad_s is not None:
+                self.gyro_range_rad_s = float(gyro_rad_s)
+
+    def block(self, ticks: np.ndarray):
+        """(accel (N,3), gyro (N,3), temp (N,), status u32 (N,)) at world times ticks / 10000 s."""
+        accel, gyro, temp = self.source(ticks / TICKS_PER_S)
+        n = len(ticks)
+        accel = np.array(accel, float).reshape(n, 3)
+        gyro = np.array(gyro, float).reshape(n, 3)
+        temp = np.broadcast_to(np.asarray(temp, float), (n,)).copy()
+        with self._lock:
+            ra, rg = self.accel_range_m_s2, self.gyro_range_rad_s
+        status = np.full(n, STATUS_SELF_TEST_OK, np.uint32)
+        for values, limit, bits in ((accel, ra, CLIP_ACC_BITS), (gyro, rg, CLIP_GYR_BITS)):
+            clipped = np.abs(values) >= limit
+            np.clip(values, -limit, limit, out=values)
+            for axis in range(3):
+                status[clipped[:, axis]] |= np.uint32(bits[axis] | STATUS_CLIPPING_DETECTED)
+        return accel, gyro, temp, status
+
+
+def _grid_count(elapsed_ticks: int, rate_hz: int) -> int:
+    """Number of sample indices k >= 0 with floor(k * 10000 / rate) <= elapsed_ticks."""
+    if elapsed_ticks < 0:
+        return 0
+    return ((elapsed_ticks + 1) * rate_hz - 1) // TICKS_PER_S + 1
+
+
+def _grid_ticks(tick0: int, rate_hz: int, k0: int, k1: int) -> np.ndarray:
+    k = np.arange(k0, k1, dtype=np.int64)
+    return tick0 + (k * TICKS_PER_S) // rate_hz
+
+
+# ----------------------------------------------------------------------------------------------- MTData2 encoder
+class _Mtdata2Encoder:
+    """Vectorised MTData2 frames for one output configuration: one numpy record per frame."""
+
+    def __init__(self, items: list[tuple[int, int]], rate_hz: int):
+        self.items = items
+        self.dt = 1.0 / rate_hz
+        fields = [("pre", "u1"), ("bid", "u1"), ("mid", "u1"), ("len", "u1")]
+        payload = 0
+        self._layout = []  # (name, type, format) in frame order
+        for idx, (xdi, _) in enumerate(items):
+            key, fmt = xdi & 0xF8F0, xdi & 0x3
+            fields.append((f"h{idx}", "S3"))
+            if key in _INT_ITEMS:
+                dt = np.dtype(_INT_ITEMS[key])
+                fields.append((f"v{idx}", dt))
+                size = dt.itemsize
+            else:
+                count = _FLOAT_ITEMS[key]
+                if fmt == 0:
+                    fields.append((f"v{idx}", ">f4", (count,)))
+                elif fmt == 3:
+                    fields.append((f"v{idx}", ">f8", (count,)))
+                elif fmt == 1:
+                    fields.append((f"v{idx}", ">i4", (count,)))
+                else:
+                    fields.append((f"v{idx}", [("frac", ">u4"), ("int", ">i2")], (count,)))
+                size = count * (4, 4, 6, 8)[fmt]
+            self._layout.append((idx, xdi, key, fmt, size))
+            payload += 3 + size
+        if payload > 254:
+            raise ValueError(f"output configuration of {payload} payload bytes; the emulator sends standard frames")
+        fields.append(("cs", "u1"))
+        self.dtype = np.dtype(fields)
+        self.payload_bytes = payload
+        self.frame_bytes = self.dtype.itemsize
+
+    def encode(self, counter, stf, accel, gyro, temp, status) -> np.ndarray:
+        n = len(counter)
+        rec = np.zeros(n, self.dtype)
+        rec["pre"], rec["bid"], rec["mid"], rec["len"] = 0xFA, 0xFF, MID_MT_DATA2, self.payload_bytes
+        for idx, xdi, key, fmt, size in self._layout:
+            rec[f"h{idx}"] = bytes((xdi >> 8, xdi & 0xFF, size))
+            if key == XDI_PACKET_COUNTER:
+                rec[f"v{idx}"] = counter
+            elif key == XDI_SAMPLE_TIME_FINE:
+                rec[f"v{idx}"] = stf
+            elif key == XDI_SAMPLE_TIME_COARSE:
+                rec[f"v{idx}"] = stf // TICKS_PER_S
+            elif key == XDI_STATUS_WORD:
+                rec[f"v{idx}"] = status
+            elif key == XDI_STATUS_BYTE:
+                rec[f"v{idx}"] = status & 0xFF
+            else:
+                values = {XDI_ACC: accel, XDI_ACC_HR: accel, XDI_GYR: gyro, XDI_GYR_HR: gyro,
+                          XDI_TEMPERATURE: temp[:, None], XDI_DELTA_V: accel * self.dt,
+                          XDI_DELTA_Q: None}[key]
+                if key == XDI_DELTA_Q:  # exp(1/2 w dt) (protocols.md 1.8)
+                    angle = np.linalg.norm(gyro, axis=1) * self.dt
+                    axis = gyro / np.where(angle > 0, angle / self.dt, 1.0)[:, None]
+                    values = np.column_stack([np.cos(angle / 2), np.sin(angle / 2)[:, None] * axis])
+                self._put(rec, f"v{idx}", fmt, values)
+        raw = rec.view(np.uint8).reshape(n, self.frame_bytes)
+        rec["cs"] = (-raw[:, 1:-1].sum(axis=1, dtype=np.int64)) & 0xFF
+        return rec
+
+    @staticmethod
+    def _put(rec, name, fmt, values):
+        if fmt in (0, 3):
+            rec[name] = values
+        elif fmt == 1:  # 12.20
+            rec[name] = np.clip(np.round(values * 2.0**20), -(2**31), 2**31 - 1).astype(np.int64)
+        else:  # 16.32: u32 fraction, then i16 integer part
+            i48 = np.clip(np.round(values * 2.0**32), -(2**47), 2**47 - 1).astype(np.int64)
+            rec[name]["frac"] = i48 & 0xFFFFFFFF
+            rec[name]["int"] = i48 >> 32
+
+
+# ----------------------------------------------------------------------------------------------- Xbus device
+class XsensSerialEmulator:
+    """An MTi on a pty: the emulator holds the master side; ``path`` is the port a driver opens.
+
+    ``device_id`` (u32, the serial number shown as 8 hex digits), ``product_code`` and ``firmware`` answer
+    ReqDID, ReqProductCode and ReqFWRev. ``power_on``: the state after power-up without a WakeUpAck,
+    ``"measurement"`` (a real MTi streams its stored configuration) or ``"config"``. Nothing is sent before the
+    host has written its first bytes (pyserial flushes input on open). ``link_path``: a symlink kept pointing at
+    the current pty (like /dev/serial/by-id), so a driver can reopen after ``disconnect()``/``reconnect()``.
+    """
+
+    def __init__(self, source: Source, clock, *, device_id: int = 0x03700001, product_code: str = "MTi-630-SIM",
+                 firmware: tuple[int, int, int] = (1, 12, 0), baudrate: int = 115200, power_on: str = "measurement",
+                 output: list[tuple[int, int]] | None = None, sample_time_offset_ticks: int = 0,
+                 max_rate_hz: int = 2000, link_path: str | None = None, poll_wall_s: float = 0.002,
+                 max_outbox_bytes: int = 8 << 20, **ranges):
+        if power_on not in ("measurement", "config"):
+            raise ValueError(f"power_on must be 'measurement' or 'config', got {power_on!r}")
+        if baudrate not in _RATE_TO_CODE:
+            raise ValueError(f"baudrate {baudrate} has no Xbus baud code; expected one of {sorted(_RATE_TO_CODE)}")
+        self.sensor = SensorModel(source, **ranges)
+        self.clock = clock
+        self.device_id = int(device_id) & 0xFFFFFFFF
+        self.product_code = product_code
+        self.firmware = firmware
+        self.baudrate = baudrate
+        self._pending_baudrate: int | None = None
+        self.power_on = power_on
+        self.output = list(output or DEFAULT_OUTPUT)
+        self.sample_time_offset_ticks = int(sample_time_offset_ticks)
+        self.max_rate_hz = int(max_rate_hz)
+        self.link_path = link_path
+        self.poll_wall_s = poll_wall_s
+        self.max_outbox_bytes = max_outbox_bytes
+        # what the tests look at
+        self.corrupted_counters: list[int] = []
+        self.dropped_counters: list[int] = []
+        self.frames_sent = 0
+        self.outbox_overflow_bytes = 0
+        self.commands_seen: list[int] = []
+        # fault requests (sample indices within the current measurement period)
+        self._lock = threading.RLock()  # reconnect() powers up under it
+        self._corrupt: set[int] = set()
+        self._drop: set[int] = set()
+        self._garbage = bytearray()
+        self._stall_until: float | None = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._master = self._slave = None
+        self.path: str | None = None
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> str:
+        """Create the pty, power the device up and serve; returns the port path for the driver."""
+        self._open_pty()
+        self._power_up()
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._serve, name="xsens-emulator", daemon=True)
+        self._thread.start()
+        return self.path
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+            self._thread = None
+        self._close_pty()
+        if self.link_path and os.path.islink(self.link_path):
+            os.unlink(self.link_path)
+
+    def __enter__(self):
+        self.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def _open_pty(self) -> None:
+        master, slave = pty.openpty()
+        tty.setraw(slave)
+        os.set_blocking(master, False)
+        self._master, self._slave = master, slave
+        port = os.ttyname(slave)
+        if self.link_path:
+            tmp = self.link_path + ".new"
+            if os.path.lexists(tmp):
+                os.unlink(tmp)
+            os.symlink(port, tmp)
+            os.replace(tmp, self.link_path)
+            self.path = self.link_path
+        else:
+            self.path = port
+
+    def _close_pty(self) -> None:
+        for fd in (self._master, self._slave):
+            if fd is not None:
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
+        self._master = self._slave = None
+
+    def _power_up(self) -> None:
+        self._rx = bytearray()
+        self._outbox = bytearray()
+        self._heard_host = False
+        self._awaiting_wakeup_ack_until: float | None = None
+        self.state = "config" if self.power_on == "config" else "measurement"
+        self._counter = 0
+        if self.state == "measurement":
+            self._begin_measurement()
+
+    # ------------------------------------------------------------------ faults
+    def corrupt_samples(self, indices: Iterable[int]) -> None:
+        """Flip a payload byte of the frames of these sample indices (of the current measurement period)."""
+        with self._lock:
+            self._corrupt.update(int(i) for i in indices)
+
+    def drop_samples(self, indices: Iterable[int]) -> None:
+        """Do not send these samples (the PacketCounter still advances, as after a lost frame)."""
+        with self._lock:
+            self._drop.update(int(i) for i in indices)
+
+    def inject_garbage(self, data: bytes) -> None:
+        """Send these bytes before the next frame."""
+        with self._lock:
+            self._garbage += data
+
+    def stall(self, duration_s: float | None = None) -> None:
+        """Send nothing and answer nothing from now for ``duration_s`` (clock s; None: until ``resume``).
+        Samples that fall in the stall are lost (the counter advances)."""
+        with self._lock:
+            self._stall_until = float("inf") if duration_s is None else self.clock.now() + duration_s
+
+    def resume(self) -> None:
+        with self._lock:
+            self._stall_until = None
+
+    def set_ranges(self, accel_m_s2: float | None = None, gyro_rad_s: float | None = None) -> None:
+        """Change the full-scale ranges (m/s^2, rad/s): values beyond them clip and are flagged."""
+        self.sensor.set_ranges(accel_m_s2, gyro_rad_s)
+
+    def disconnect(self) -> None:
+        """The cable is pulled: the pty goes away (the driver's reads fail)."""
+        with self._lock:
+            master, slave = self._master, self._slave
+            self._master = self._slave = None
+        for fd in (master, slave):
+            if fd is not None:
+                os.close(fd)
+
+    def reconnect(self) -> str:
+        """The device is plugged in again (a new pty, behind ``link_path`` if given) and powers up."""
+        with self._lock:
+            self._open_pty()
+            self._power_up()
+        return self.path
+
+    # ------------------------------------------------------------------ measurement
+    def _rate(self) -> int:
+        explicit = [f for x, f in self.output if f not in (0, 0xFFFF)]
+        return max(explicit) if explicit else self.max_rate_hz
+
+    def _begin_measurement(self) -> None:
+        rate = self._rate()
+        applied = [(x, f if f in (0, 0xFFFF) else rate) for x, f in self.output]
+        self._encoder = _Mtdata2Encoder(applied, rate)
+        self._rate_hz = rate
+        self._tick0 = int(np.ceil(self.clock.now() * TICKS_PER_S - 1e-6))
+        self._k_next = 0
+        with self._lock:
+            self._corrupt.clear()
+            self._drop.clear()
+        self.state = "measurement"
+
+    def _due_frames(self, max_frames: int = 4000) -> bytes:
+        now_ticks = int(np.floor(self.clock.now() * TICKS_PER_S + 1e-6))
+        k_end = min(_grid_count(now_ticks - self._tick0, self._rate_hz), self._k_next + max_frames)
+        if k_end <= self._k_next:
+            return b""
+        k0 = self._k_next
+        self._k_next = k_end
+        ticks = _grid_ticks(self._tick0, self._rate_hz, k0, k_end)
+        accel, gyro, temp, status = self.sensor.block(ticks)
+        counter = (self._counter + np.arange(k_end - k0)) & 0xFFFF
+        self._counter = (self._counter + k_end - k0) & 0xFFFF
+        stf = (ticks + self.sample_time_offset_ticks) & 0xFFFFFFFF
+        rec = self._encoder.encode(counter, stf, accel, gyro, temp, status)
+        with self._lock:
+            drop = {k for k in self._drop if k0 <= k < k_end}
+            corrupt = {k for k in self._corrupt if k0 <= k < k_end}
+            stalled = self._stall_until is not None and self.clock.now() < self._stall_until
+        if stalled:
+            drop = set(range(k0, k_end))
+        if not drop and not corrupt:
+            self.frames_sent += len(rec)
+            return rec.tobytes()
+        raw = rec.view(np.uint8).reshape(len(rec), -1).copy()
+        for k in sorted(corrupt - drop):
+            raw[k - k0, 8] ^= 0x5A  # inside the payload: the checksum no longer matches
+            self.corrupted_counters.append(int(counter[k - k0]))
+        keep = np.ones(len(rec), bool)
+        for k in drop:
+            keep[k - k0] = False
+            if not stalled:
+                self.dropped_counters.append(int(counter[k - k0]))
+        self.frames_sent += int(keep.sum())
+        return raw[keep].tobytes()
+
+    # ------------------------------------------------------------------ commands
+    def _handle(self, mid: int, data: bytes) -> bytes:
+        """The reply to one host message (b'' for none)."""
+        self.commands_seen.append(mid)
+        if mid == MID_WAKEUP_ACK:
+            if self._awaiting_wakeup_ack_until is not None:
+                self._awaiting_wakeup_ack_until = None
+                self.state = "config"
+            return b""
+        if self.state == "waking":
+            return b""
+        if mid == MID_GOTO_CONFIG:
+            self.state = "config"
+            return xbus_frame(mid + 1)
+        if self.state == "measurement":
+            return xbus_frame(MID_ERROR, bytes((ERR_INVALID_MESSAGE,)))
+        if mid == MID_GOTO_MEASUREMENT:
+            self._begin_measurement()
+            return xbus_frame(mid + 1)
+        if mid == MID_REQ_DID:
+            return xbus_frame(mid + 1, struct.pack(">I", self.device_id))
+        if mid == MID_REQ_PRODUCT_CODE:
+            return xbus_frame(mid + 1, self.product_code.encode("ascii").ljust(20, b"\0"))
+        if mid == MID_REQ_FW_REV:
+            return xbus_frame(mid + 1, bytes(self.firmware) + struct.pack(">II", 0, 0))
+        if mid == MID_BAUDRATE:
+            if not data:
+                return xbus_frame(mid + 1, bytes((_RATE_TO_CODE[self.baudrate],)))
+            if data[0] not in BAUD_CODES:
+                return xbus_frame(MID_ERROR, bytes((ERR_BAUDRATE_INVALID,)))
+            self._pending_baudrate = BAUD_CODES[data[0]]  # takes effect at the next reset
+            return xbus_frame(mid + 1)
+        if mid == MID_RESET:
+            if self._pending_baudrate:
+                self.baudrate, self._pending_baudrate = self._pending_baudrate, None
+            self._power_up()
+            self._heard_host = True
+            self.state = "waking"  # WakeUp sent; a WakeUpAck within 0.5 s keeps the device in Config
+            self._awaiting_wakeup_ack_until = self.clock.now() + 0.5
+            return xbus_frame(mid + 1) + xbus_frame(MID_WAKEUP)
+        if mid == MID_OUTPUT_CONFIGURATION:
+            if not data:
+                return xbus_frame(mid + 1, b"".join(struct.pack(">HH", x, f) for x, f in self.output))
+            return self._set_output(data)
+        return xbus_frame(MID_ERROR, bytes((ERR_INVALID_MESSAGE,)))
+
+    def _set_output(self, data: bytes) -> bytes:
+        if len(data) % 4 or len(data) > 128:
+            return xbus_frame(MID_ERROR, bytes((ERR_INVALID_PARAM,)))
+        items = [struct.unpack_from(">HH", data, k) for k in range(0, len(data), 4)]
+        applied = []
+        for xdi, freq in items:
+            key = xdi & 0xF8F0
+            if key not in _FLOAT_ITEMS and key not in _INT_ITEMS:
+                continue  # not offered by this device: left out of the applied configuration
+            if key in _ALWAYS:
+                freq = 0xFFFF
+            elif freq not in (0, 0xFFFF) and (freq > self.max_rate_hz or TICKS_PER_S % freq):
+                return xbus_frame(MID_ERROR, bytes((ERR_INVALID_PERIOD,)))
+            applied.append((xdi, freq))
+        rates = {f for _, f in applied if f not in (0, 0xFFFF)}
+        if len(rates) > 1:  # one output rate per device here: the highest asked applies to every item
+            top = max(rates)
+            applied = [(x, top if f not in (0, 0xFFFF) else f) for x, f in applied]
+        self.output = applied
+        return xbus_frame(MID_OUTPUT_CONFIGURATION + 1, b"".join(struct.pack(">HH", x, f) for x, f in applied))
+
+    def _parse_commands(self) -> list[tuple[int, bytes]]:
+        """Complete host frames from the receive buffer; bad checksums are skipped (resync on the next 0xFA)."""
+        buf, out = self._rx, []
+        while True:
+            i = buf.find(0xFA)
+            if i < 0:
+                buf.clear()
+                return out
+            del buf[:i]
+            if len(buf) < 4:
+                return out
+            n, head = buf[3], 4
+            if n == 0xFF:
+                if len(buf) < 6:
+                    return out
+                n, head = (buf[4] << 8) | buf[5], 6
+            if len(buf) < head + n + 1:
+                return out
+            if sum(buf[1 : head + n + 1]) % 256:
+                del buf[:1]
+                continue
+            out.append((buf[2], bytes(buf[head : head + n])))
+            del buf[: head + n + 1]
+
+    # ------------------------------------------------------------------ I/O loop
+    def _baud_matches(self, master: int) -> bool:
+        try:
+            speed = termios.tcgetattr(master)[5]
+        except termios.error:
+            return True
+        want = getattr(termios, f"B{self.baudrate}", None)
+        return want is None or speed == want
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            with self._lock:
+                master = self._master
+            if master is None:
+                time.sleep(self.poll_wall_s)
+                continue
+            try:
+                self._serve_once(master)
+            except OSError as exc:
+                if exc.errno in (errno.EBADF, errno.EIO):  # disconnected meanwhile
+                    time.sleep(self.poll_wall_s)
+                    continue
+                raise
+
+    def _serve_once(self, master: int) -> None:
+        want_write = bool(self._outbox)
+        r, w, _ = select.select([master], [master] if want_write else [], [], self.poll_wall_s)
+        matched = self._baud_matches(master)
+        with self._lock:
+            stalled = self._stall_until is not None and self.clock.now() < self._stall_until
+        if r:
+            try:
+                data = os.read(master, 65536)
+            except BlockingIOError:
+                data = b""
+            if data:
+                self._heard_host = True
+                if matched and not stalled:
+                    self._rx += data
+        out = bytearray()
+        if self._heard_host and not stalled:
+            with self._lock:
+                if self._garbage:
+                    out += self._garbage
+                    self._garbage.clear()
+            if self.state == "measurement":
+                out += self._due_frames()
+            for mid, data in self._parse_commands():
+                out += self._handle(mid, data)
+        elif self.state == "measurement" and self._heard_host:
+            self._due_frames()  # samples of a stall are taken and lost
+        elif self.state == "measurement":
+            # nobody listening yet: samples go nowhere, keep only the most recent few as the host will see them
+            self._k_next = max(self._k_next, _grid_count(
+                int(self.clock.now() * TICKS_PER_S) - self._tick0, self._rate_hz) - 8)
+        if self._awaiting_wakeup_ack_until is not None and self.clock.now() > self._awaiting_wakeup_ack_until:
+            self._awaiting_wakeup_ack_until = None  # no WakeUpAck: the power-on state, stored configuration
+            if self.power_on == "measurement":
+                self._begin_measurement()
+            else:
+                self.state = "config"
+        if out:
+            if not matched:  # a UART at the wrong speed turns every byte into something else
+                out = bytearray((b * 37 + 11) & 0xFF for b in out)
+            self._outbox += out
+            if len(self._outbox) > self.max_outbox_bytes:  # nobody reads: the oldest bytes are lost
+                excess = len(self._outbox) - self.max_outbox_bytes
+                self.outbox_overflow_bytes += excess
+                del self._outbox[:excess]
+        if self._outbox:
+            try:
+                n = os.write(master, self._outbox)
+                del self._outbox[:n]
+            except BlockingIOError:
+                pass
+
+
+def serial_emulator_on_tempdir(source: Source, clock, **kwargs) -> XsensSerialEmulator:
+    """An emulator whose port is a stable symlink in a fresh temporary directory (removed with the link)."""
+    link = os.path.join(tempfile.mkdtemp(prefix="xsens-"), "ttyMTi")
+    return XsensSerialEmulator(source, clock, link_path=link, **kwargs)
