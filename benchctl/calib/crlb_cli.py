@@ -1,0 +1,91 @@
+"""``benchctl crlb (PROCEDURE | RUN)``: the Cramer-Rao lower bound of J1-J3 for a plan or a recording.
+
+Exit status: 0 when every calibration parameter is observable, 1 when the plan cannot calibrate (the
+unobservable parameters are named), 2 for unreadable input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+UNITS = {"accelerometer": ("1", "rad", "m/s^2"), "gyroscope": ("1", "rad", "rad/s")}
+MEANING = {"J1": "scale factors", "J2": "misalignments", "J3": "biases"}
+
+
+def configure_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("source", metavar="PROCEDURE|RUN", help="procedure file (YAML) or run directory")
+    p.add_argument("--sigma-f", type=float, default=None, metavar="S",
+                   help="accelerometer white noise per sample, m/s^2 (procedure default 1e-3; run: from the data)")
+    p.add_argument("--sigma-w", type=float, default=None, metavar="S",
+                   help="gyro white noise per sample, rad/s (procedure default 1e-3; run: from the data)")
+    p.add_argument("--lever-arm", action="store_true", help="bound of the model that also estimates the lever arm")
+    p.add_argument("--harmonics", type=int, default=0, metavar="H",
+                   help="bound of the model with H rate harmonics per spin (default 0: uniform rate)")
+    p.add_argument("--json", action="store_true", help="print the J's (and diagnostics) as JSON")
+
+
+def run(args: argparse.Namespace) -> int:
+    from benchctl.calib.crlb import crlb_for_procedure, crlb_for_recording
+
+    source = Path(args.source)
+    for name, value in (("--sigma-f", args.sigma_f), ("--sigma-w", args.sigma_w)):
+        if value is not None and not (value > 0 and math.isfinite(value)):
+            print(f"benchctl crlb: {name}: expected a positive number, got {value}", file=sys.stderr)
+            return 2
+    if args.harmonics < 0:
+        print(f"benchctl crlb: --harmonics: expected a non-negative integer, got {args.harmonics}", file=sys.stderr)
+        return 2
+    try:
+        if source.is_dir() or source.name == "run.yaml":
+            from benchctl.recording import read_recording
+
+            recording = read_recording(source)
+            result = crlb_for_recording(recording, sigma_f=args.sigma_f, sigma_w=args.sigma_w,
+                                        lever_arm=args.lever_arm, harmonics=args.harmonics)
+            what = f"run {source}"
+        else:
+            from benchctl.procedure import load_procedure
+
+            procedure = load_procedure(source)
+            result = crlb_for_procedure(procedure, sigma_f=1e-3 if args.sigma_f is None else args.sigma_f,
+                                        sigma_w=1e-3 if args.sigma_w is None else args.sigma_w,
+                                        lever_arm=args.lever_arm, harmonics=args.harmonics)
+            what = f"procedure {procedure.name} ({source})"
+    except (OSError, ValueError) as exc:  # ProcedureError and RecordingError are ValueErrors
+        print(f"benchctl crlb: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(result.to_dict(), indent=2))
+    else:
+        print(render(result, what))
+    return 0 if result.ok else 1
+
+
+def render(result, what: str) -> str:
+    """The bound as a technician reads it: one line per J with its unit, then the problems."""
+    lines = [f"Cramer-Rao lower bound for {what}",
+             f"noise per sample: accelerometer {_fmt_vec(result.sigma_f)} m/s^2, gyro {_fmt_vec(result.sigma_w)} "
+             f"rad/s; {result.n_samples} samples; model: "
+             f"{'lever arm, ' if result.lever_arm else ''}{result.harmonics} rate harmonic(s) per spin",
+             f"Fisher information: rank {result.rank} of {result.n_params}, condition {result.condition:.3g}"]
+    for triad in ("accelerometer", "gyroscope"):
+        for (j, value), unit in zip(result.J[triad].items(), UNITS[triad]):
+            shown = "unobservable" if not math.isfinite(value) else f"{value:.3g} {unit}".rstrip(" 1")
+            lines.append(f"  {triad:13s} {j} {MEANING[j]:13s} >= {shown}")
+    if result.problems:
+        lines.append("problems:")
+        lines += [f"  - {p}" for p in result.problems]
+    else:
+        lines.append("every calibration parameter is observable")
+    return "\n".join(lines)
+
+
+def _fmt_vec(v) -> str:
+    import numpy as np
+
+    v = np.atleast_1d(v)
+    return f"{v[0]:.3g}" if np.allclose(v, v[0], rtol=1e-3) else "[" + ", ".join(f"{x:.3g}" for x in v) + "]"

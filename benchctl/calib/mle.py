@@ -1,0 +1,207 @@
+"""Maximum-likelihood calibration: a time-domain batch fit of every raw sample of the steady segments
+(algorithms.md 5.2), with the uncertainty from the inverse Fisher information (5.3, 6.1).
+
+The model and its analytic Jacobian are in ``batch_model.py``. The problem is block-sparse: each segment
+depends on the calibration, the tilt and the lever arm, on its mounting's frame and on its own angle
+parameters only. The fit is a Levenberg-Marquardt iteration that accumulates the whitened normal equations
+J^T J segment by segment (a stop contributes through its mean and scatter alone), so the full Jacobian
+(~200 000 x 60 for the paper's T = 40 run) is never formed; ``scipy.optimize.least_squares`` on the same
+residuals is used in the tests as an independent check of the optimum.
+
+Model selection (stated criterion, reported in ``extra``): the Bayesian information criterion
+BIC = sum over channels of N ln(RSS_c / N) + (number of parameters) ln(6 N). The lever arm is tried only when the
+plan makes it identifiable (the Fisher information with it stays full rank) and the number of rate harmonics
+per spin grows from 0 while BIC falls.
+
+Noise levels are estimated from the data: third differences for the first pass, then the residual RMS of each
+of the six channels, with which the chosen model is refitted and its Fisher information evaluated.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from benchctl.calib.batch_model import (
+    BatchModel, State, initial_state, noise_from_differences, segments_from_recording, site_of,
+)
+from benchctl.calib.model import Calibration
+
+MAX_HARMONICS = 4
+
+
+@dataclass
+class FitResult:
+    state: State
+    cost: float  # whitened sum of squares
+    rss: np.ndarray  # per channel, unweighted (accel x y z, gyro x y z)
+    A: np.ndarray  # whitened J^T J at the solution
+    iterations: int
+    converged: bool
+
+
+def levenberg_marquardt(model: BatchModel, st: State, sigma: np.ndarray, max_iter: int = 50,
+                        decrement_tol: float = 1e-6) -> FitResult:
+    """Minimise the whitened sum of squares over all parameters of ``model`` from ``st``.
+
+    Steps solve (D^-1 A D^-1 + lambda I) z = D^-1 g with D = sqrt(diag A) (Jacobi scaling: the columns range
+    from scale factors to metres); the iteration stops when the Gauss-Newton decrement g.dx, the expected
+    drop of the chi-square, falls below ``decrement_tol`` (parameter changes far below their 1-sigma)."""
+    A, g, cost, rss = model.normal_equations(st, sigma)
+    lam = 1e-9
+    converged = False
+    it = 0
+    for it in range(1, max_iter + 1):
+        D = np.sqrt(np.diag(A))
+        D[D == 0] = 1.0
+        As, gs = A / np.outer(D, D), g / D
+        eye = np.eye(len(D))
+        z = np.linalg.solve(As + lam * eye, gs)
+        if float(gs @ z) < decrement_tol:
+            converged = True
+            break
+        while True:
+            trial = model.retract(st, z / D)
+            A1, g1, cost1, rss1 = model.normal_equations(trial, sigma)
+            if np.isfinite(cost1) and cost1 < cost:
+                break
+            lam = max(lam * 10.0, 1e-6)
+            if lam > 1e10:
+                return FitResult(st, cost, rss, A, it, False)
+            z = np.linalg.solve(As + lam * eye, gs)
+        st, A, g, cost, rss = trial, A1, g1, cost1, rss1
+        lam = max(lam * 0.1, 1e-9)
+    return FitResult(st, cost, rss, A, it, converged)
+
+
+def bic(model: BatchModel, fit: FitResult) -> float:
+    """Bayesian information criterion with per-channel noise profiled out (module docstring)."""
+    n = sum(s.n for s in model.segments)
+    return float(n * np.sum(np.log(fit.rss / n)) + model.n_params * np.log(6 * n))
+
+
+def full_rank(A: np.ndarray, rtol: float = 1e-9) -> bool:
+    """Whether a Fisher information matrix is of full rank after Jacobi scaling."""
+    D = np.sqrt(np.diag(A))
+    if np.any(D == 0):
+        return False
+    ev = np.linalg.eigvalsh(A / np.outer(D, D))
+    return bool(ev[0] > rtol * ev[-1])
+
+
+def solve_mle(recording, init: Calibration, gauge: str = "symmetric", lever_arm="auto", harmonics="auto",
+              max_harmonics: int = MAX_HARMONICS) -> Calibration:
+    """Maximum-likelihood calibration of a recording, started from ``init`` (e.g. the FFT solution).
+
+    lever_arm: True, False or "auto" (estimate when identifiable and BIC prefers it); harmonics: an int
+    (rate harmonics per spin) or "auto" (BIC). Returns a Calibration in ``gauge`` with method "mle", the
+    covariance over model.py's parameter vector from the inverse Fisher information, residual RMS, and the
+    model choice, noise levels, tilt, spin rates and wobble in ``extra``."""
+    t_start = time.perf_counter()
+    if lever_arm not in (True, False, "auto"):
+        raise ValueError(f"lever_arm must be True, False or 'auto', got {lever_arm!r}")
+    if harmonics != "auto" and (not isinstance(harmonics, (int, np.integer)) or harmonics < 0):
+        raise ValueError(f"harmonics must be a non-negative integer or 'auto', got {harmonics!r}")
+    segments = segments_from_recording(recording)
+    site = site_of(recording)
+    start = init.in_gauge(gauge)
+    has_spin = any(s.kind == "spin" for s in segments)
+    H0 = 0 if harmonics == "auto" else int(harmonics)
+    lever0 = bool(lever_arm is True)
+    model = BatchModel(segments, site, gauge, lever_arm=lever0, harmonics=H0 if has_spin else 0)
+    st = initial_state(model, start.S_f, start.b_f, start.S_w, start.b_w,
+                       start.lever_arm_m if lever0 else None)
+    sigma = noise_from_differences(segments)
+    fit = levenberg_marquardt(model, st, sigma)
+    candidates = []
+    best = None  # (bic, model, fit)
+    lever_options = [False, True] if (lever_arm == "auto" and has_spin) else [lever0]
+    for lever in lever_options:
+        m = model if lever == model.lever_arm else model.with_options(lever_arm=lever)
+        f0 = fit if m is model else None
+        if f0 is None:
+            st_m = m.adapt_state(fit.state)
+            if not full_rank(m.normal_equations(st_m, sigma)[0]):
+                candidates.append({"lever_arm": lever, "harmonics": m.harmonics, "bic": None,
+                                   "note": "not identifiable from this plan"})
+                continue
+            f0 = levenberg_marquardt(m, st_m, sigma)
+        ladder = [(bic(m, f0), m, f0)]
+        candidates.append({"lever_arm": lever, "harmonics": m.harmonics, "bic": ladder[0][0]})
+        if harmonics == "auto" and has_spin:
+            # grow the rate harmonics while the criterion falls
+            for H in range(1, max_harmonics + 1):
+                m_h = m.with_options(harmonics=H)
+                f_h = levenberg_marquardt(m_h, m_h.adapt_state(ladder[-1][2].state), sigma)
+                b = bic(m_h, f_h)
+                candidates.append({"lever_arm": lever, "harmonics": H, "bic": b})
+                if b >= ladder[-1][0]:
+                    break
+                ladder.append((b, m_h, f_h))
+        if best is None or ladder[-1][0] < best[0]:
+            best = ladder[-1]
+    _, best_model, best_fit = best
+
+    # final noise levels from the chosen model's residuals; refit with them unless they barely moved (the
+    # optimum then moves by far less than its 1-sigma), and take the Fisher information at them
+    n = sum(s.n for s in segments)
+    sigma_hat = np.sqrt(best_fit.rss / n)
+    if np.max(np.abs(sigma_hat / sigma - 1.0)) > 0.02:
+        final = levenberg_marquardt(best_model, best_fit.state, sigma_hat)
+    else:
+        A, _, cost, rss = best_model.normal_equations(best_fit.state, sigma_hat)
+        final = FitResult(best_fit.state, cost, rss, A, best_fit.iterations, best_fit.converged)
+    sigma = sigma_hat
+    return _calibration(best_model, final, sigma, gauge, recording, candidates, time.perf_counter() - t_start)
+
+
+def covariance_of(model: BatchModel, st: State, A: np.ndarray):
+    """Calibration (S_f, b_f, S_w, b_w, r) at a state and its covariance over model.py's parameter vector
+    from the inverse Fisher information A (marginalised over the nuisance parameters)."""
+    S_f, b_f, S_w, b_w, r, G = model.calibration_of(st)
+    D = np.sqrt(np.diag(A))
+    D[D == 0] = 1.0
+    inv = np.linalg.pinv(A / np.outer(D, D), rcond=1e-13, hermitian=True) / np.outer(D, D)
+    return S_f, b_f, S_w, b_w, r, G @ inv @ G.T, inv
+
+
+def _calibration(model: BatchModel, fit: FitResult, sigma, gauge, recording, candidates, seconds) -> Calibration:
+    st = fit.state
+    S_f, b_f, S_w, b_w, r, cov, inv = covariance_of(model, st, fit.A)
+    n = sum(s.n for s in model.segments)
+    rms = np.sqrt(fit.rss / n)
+    spins = [k for k, s in enumerate(model.segments) if s.kind == "spin"]
+    extra = {
+        "model_selection": {"criterion": "BIC = sum_c N ln(RSS_c/N) + k ln(6N)", "candidates": candidates,
+                            "lever_arm": model.lever_arm, "harmonics": model.harmonics},
+        "noise_std": {"accelerometer_m_s2": sigma[:3], "gyroscope_rad_s": sigma[3:]},
+        "tilt_rad": float(st.beta), "tilt_std_rad": float(np.sqrt(inv[model.beta_col, model.beta_col])),
+        "spin_rates_rad_s": [float(st.omega[k]) for k in spins],
+        "spin_wobble_rad": [np.hypot(st.harm[k][:, 0], st.harm[k][:, 1]).tolist() for k in spins],
+        "iterations": fit.iterations, "converged": fit.converged, "chi2": fit.cost,
+        "n_samples": n, "n_parameters": model.n_params, "solve_time_s": seconds,
+    }
+    imu = _plain_dict(getattr(recording, "imu", None))
+    source = {}
+    for key in ("path", "run_dir", "directory"):
+        if getattr(recording, key, None) is not None:
+            source["run"] = str(getattr(recording, key))
+            break
+    return Calibration(S_f=S_f, b_f=b_f, S_w=S_w, b_w=b_w, gauge=gauge, method="mle", lever_arm_m=r,
+                       covariance=cov,
+                       residuals={"accel_rms": float(np.sqrt(np.mean(rms[:3] ** 2))),
+                                  "gyro_rms": float(np.sqrt(np.mean(rms[3:] ** 2)))},
+                       imu=imu, source=source, extra=extra)
+
+
+def _plain_dict(value) -> dict:
+    if isinstance(value, dict):
+        return dict(value)
+    if value is None:
+        return {}
+    try:
+        return dict(vars(value))
+    except TypeError:
+        return {}
