@@ -590,3 +590,134 @@ def serial_emulator_on_tempdir(source: Source, clock, **kwargs) -> XsensSerialEm
     """An emulator whose port is a stable symlink in a fresh temporary directory (removed with the link)."""
     link = os.path.join(tempfile.mkdtemp(prefix="xsens-"), "ttyMTi")
     return XsensSerialEmulator(source, clock, link_path=link, **kwargs)
+
+
+# ----------------------------------------------------------------------------------------------- CAN device
+CAN_SAMPLE_TIME, CAN_GROUP_COUNTER, CAN_STATUS_WORD = 0x005, 0x006, 0x011
+CAN_RATE_OF_TURN, CAN_ACCELERATION, CAN_TEMPERATURE = 0x032, 0x034, 0x051
+CAN_ACC_LSB_M_S2, CAN_GYR_LSB_RAD_S, CAN_TEMP_LSB_C = 2.0**-8, 2.0**-9, 2.0**-8  # protocols.md section 2
+
+
+def _i16_be(values: np.ndarray, lsb: float) -> tuple[np.ndarray, np.ndarray]:
+    """Big-endian int16 bytes (N, 2*k) of values / lsb, saturated; and which values saturated."""
+    raw = np.round(np.asarray(values, float) / lsb)
+    saturated = (raw > 32767) | (raw < -32768)
+    raw = np.clip(raw, -32768, 32767).astype(">i2")
+    return raw.view(np.uint8).reshape(len(raw), -1), saturated
+
+
+class XsensCanEmulator:
+    """An MTi streaming its CAN output on a python-can ``bus`` (written with struct/numpy, not the DBC).
+
+    Per sample, in this order: SampleTime (0x005, u32 10 kHz ticks), GroupCounter (0x006), StatusWord (0x011),
+    RateOfTurn (0x032, 2^-9 rad/s), Acceleration (0x034, 2^-8 m/s^2), Temperature (0x051, 2^-8 deg C), all
+    big-endian. Over CAN the device streams from power-up (its CAN output is configured over Xbus/MT Manager);
+    ``rate_hz`` is that configuration. A value beyond the sensor range or the int16 range is saturated and
+    flagged in the status word. Faults: ``drop_samples`` (whole groups), ``drop_frames`` (one frame of a
+    group), ``stall``, ``set_ranges``.
+    """
+
+    def __init__(self, source: Source, clock, bus, *, rate_hz: int = 100, sample_time_offset_ticks: int = 0,
+                 poll_wall_s: float = 0.002, **ranges):
+        if TICKS_PER_S % int(rate_hz) or not 1 <= rate_hz <= 2000:
+            raise ValueError(f"CAN output rate must divide 10000 Hz and be <= 2000 Hz, got {rate_hz}")
+        self.sensor = SensorModel(source, **ranges)
+        self.clock, self.bus = clock, bus
+        self.rate_hz = int(rate_hz)
+        self.sample_time_offset_ticks = int(sample_time_offset_ticks)
+        self.poll_wall_s = poll_wall_s
+        self._lock = threading.Lock()
+        self._drop: set[int] = set()
+        self._drop_frames: dict[int, set[int]] = {}
+        self._stall_until: float | None = None
+        self.dropped_counters: list[int] = []
+        self.groups_sent = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> "XsensCanEmulator":
+        self._tick0 = int(np.ceil(self.clock.now() * TICKS_PER_S - 1e-6))
+        self._k_next = 0
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._serve, name="xsens-can-emulator", daemon=True)
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+            self._thread = None
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def drop_samples(self, indices: Iterable[int]) -> None:
+        with self._lock:
+            self._drop.update(int(i) for i in indices)
+
+    def drop_frames(self, can_id: int, indices: Iterable[int]) -> None:
+        """Lose the ``can_id`` frame of these samples (the rest of each group is sent)."""
+        with self._lock:
+            self._drop_frames.setdefault(int(can_id), set()).update(int(i) for i in indices)
+
+    def stall(self, duration_s: float | None = None) -> None:
+        with self._lock:
+            self._stall_until = float("inf") if duration_s is None else self.clock.now() + duration_s
+
+    def set_ranges(self, accel_m_s2: float | None = None, gyro_rad_s: float | None = None) -> None:
+        self.sensor.set_ranges(accel_m_s2, gyro_rad_s)
+
+    def _serve(self) -> None:
+        import can  # only the CAN side needs python-can
+
+        while not self._stop.is_set():
+            now_ticks = int(np.floor(self.clock.now() * TICKS_PER_S + 1e-6))
+            k_end = min(_grid_count(now_ticks - self._tick0, self.rate_hz), self._k_next + 2000)
+            if k_end > self._k_next:
+                for msg in self._frames(can, self._k_next, k_end):
+                    try:
+                        self.bus.send(msg)
+                    except can.CanError:
+                        pass  # a bus error loses the frame, as on a real bus
+                self._k_next = k_end
+            else:
+                time.sleep(self.poll_wall_s)
+
+    def _frames(self, can, k0: int, k1: int):
+        ticks = _grid_ticks(self._tick0, self.rate_hz, k0, k1)
+        accel, gyro, temp, status = self.sensor.block(ticks)
+        acc_b, acc_sat = _i16_be(accel, CAN_ACC_LSB_M_S2)
+        gyr_b, gyr_sat = _i16_be(gyro, CAN_GYR_LSB_RAD_S)
+        tmp_b, _ = _i16_be(temp[:, None], CAN_TEMP_LSB_C)
+        for axis in range(3):
+            status[acc_sat[:, axis]] |= np.uint32(CLIP_ACC_BITS[axis] | STATUS_CLIPPING_DETECTED)
+            status[gyr_sat[:, axis]] |= np.uint32(CLIP_GYR_BITS[axis] | STATUS_CLIPPING_DETECTED)
+        stf = (ticks + self.sample_time_offset_ticks) & 0xFFFFFFFF
+        with self._lock:
+            stalled = self._stall_until is not None and self.clock.now() < self._stall_until
+            drop = set(self._drop)
+            drop_frames = {i: set(v) for i, v in self._drop_frames.items()}
+        out = []
+        for j, k in enumerate(range(k0, k1)):
+            counter = k & 0xFFFF
+            if stalled or k in drop:
+                if not stalled:
+                    self.dropped_counters.append(counter)
+                continue
+            t = float(ticks[j]) / TICKS_PER_S
+            group = ((CAN_SAMPLE_TIME, struct.pack(">I", int(stf[j]))),
+                     (CAN_GROUP_COUNTER, struct.pack(">H", counter)),
+                     (CAN_STATUS_WORD, struct.pack(">I", int(status[j]))),
+                     (CAN_RATE_OF_TURN, gyr_b[j].tobytes()),
+                     (CAN_ACCELERATION, acc_b[j].tobytes()),
+                     (CAN_TEMPERATURE, tmp_b[j].tobytes()))
+            for can_id, data in group:
+                if k in drop_frames.get(can_id, ()):
+                    continue
+                out.append(can.Message(arbitration_id=can_id, is_extended_id=False, data=data, timestamp=t))
+            self.groups_sent += 1
+        return out

@@ -1,0 +1,281 @@
+"""Xsens MTi CAN output via python-can (any interface) decoded with cantools from ``dbc/xsens_mti.dbc``.
+
+protocols.md section 2: the CAN ID is the data identifier, values are big-endian int16 with power-of-two
+scales. A sample is a *group* of frames: SampleTime (10 kHz ticks), GroupCounter, StatusWord, RateOfTurn,
+Acceleration, Temperature (HR variants accepted). Groups are told apart by arrival: a frame of a kind already in
+the current group starts the next group (this works for any fixed order the device sends in), and a group is
+complete as soon as it holds every kind the previous complete group held. A group without SampleTime,
+Acceleration or RateOfTurn is not a sample; the GroupCounter gap it leaves is counted in ``stats``.
+
+The MTi's CAN output (rate, IDs) is configured over Xbus or MT Manager, not over CAN; ``configure(rate)``
+therefore states the expected rate, and ``start`` checks the stream against it.
+"""
+
+from __future__ import annotations
+
+import collections
+import os
+import queue
+import time
+
+import can
+import cantools
+
+from drivers import xbus
+from drivers.base import (DeviceInfo, Disconnected, DriverError, DriverTimeout, ImuDriver, ImuSample,
+                          ProtocolError, StreamStats)
+
+DBC_PATH = os.path.join(os.path.dirname(__file__), "dbc", "xsens_mti.dbc")
+SAMPLE_TIME, GROUP_COUNTER, STATUS_WORD = "SampleTime", "GroupCounter", "StatusWord"
+ACCELERATION, RATE_OF_TURN, TEMPERATURE = "Acceleration", "RateOfTurn", "Temperature"
+# message -> (kind in a group, signal names)
+_MESSAGES = {
+    SAMPLE_TIME: ("time", ("SampleTimeFine",)),
+    GROUP_COUNTER: ("counter", ("GroupCounter",)),
+    STATUS_WORD: ("status", None),
+    ACCELERATION: ("accel", ("accX", "accY", "accZ")),
+    "AccelerationHR": ("accel", ("accHrX", "accHrY", "accHrZ")),
+    RATE_OF_TURN: ("gyro", ("gyrX", "gyrY", "gyrZ")),
+    "RateOfTurnHR": ("gyro", ("gyrHrX", "gyrHrY", "gyrHrZ")),
+    TEMPERATURE: ("temp", ("Temperature",)),
+}
+_REQUIRED = {"time", "accel", "gyro"}
+# StatusWord signals -> (first bit in the u32, width) (protocols.md 1.7)
+STATUS_BITS = {
+    "SelfTestOk": (0, 1), "OrientationValid": (1, 1), "GpsValid": (2, 1), "NoRotation": (3, 2),
+    "RepresentativeMotion": (5, 1), "ExternalClockSynced": (6, 1),
+    "ClipAccX": (8, 1), "ClipAccY": (9, 1), "ClipAccZ": (10, 1), "ClipGyrX": (11, 1), "ClipGyrY": (12, 1),
+    "ClipGyrZ": (13, 1), "ClipMagX": (14, 1), "ClipMagY": (15, 1), "ClipMagZ": (16, 1),
+    "Retransmitted": (18, 1), "ClippingDetected": (19, 1), "Interpolated": (20, 1), "SyncIn": (21, 1),
+    "SyncOut": (22, 1), "FilterMode": (23, 3), "HaveGnssTimePulse": (26, 1), "RtkStatus": (27, 2),
+}
+
+
+def load_dbc(path: str = DBC_PATH):
+    """The MTi CAN database (cantools)."""
+    return cantools.database.load_file(path)
+
+
+def status_word(signals: dict) -> int:
+    """The u32 status word from the decoded StatusWord signals."""
+    word = 0
+    for name, (bit, width) in STATUS_BITS.items():
+        word |= (int(signals.get(name, 0)) & ((1 << width) - 1)) << bit
+    return word
+
+
+class _Deadline:
+    def __init__(self, clock, timeout_s: float, min_wall_s: float):
+        self._clock, self._end = clock, clock.now() + timeout_s
+        self._wall_end = time.monotonic() + min_wall_s
+
+    def expired(self) -> bool:
+        return self._clock.now() >= self._end and time.monotonic() >= self._wall_end
+
+
+class _QueueListener(can.Listener):
+    """Frames (and a bus failure, as the exception) into a queue, from the Notifier's thread."""
+
+    def __init__(self, q: queue.Queue):
+        self.q = q
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.q.put(msg)
+
+    def on_error(self, exc: Exception) -> None:
+        self.q.put(exc)
+
+
+class _MonotonicClock:
+    def now(self) -> float:
+        return time.monotonic()
+
+    def sleep(self, seconds: float) -> None:
+        if seconds > 0:
+            time.sleep(seconds)
+
+
+class XsensCanImu(ImuDriver):
+    """An Xsens MTi on CAN: ``interface``/``channel``/``bitrate`` as for ``can.Bus`` (socketcan, pcan, kvaser,
+    slcan, virtual, ...), or an existing ``bus`` (left open on close). ``serial``: the DUT serial to report (CAN
+    frames carry no device identity). ``id_base``: added to every DBC ID, for a device configured with other
+    IDs. ``bus_kwargs``: passed to ``can.Bus`` (e.g. ``sleep_after_open`` for slcan).
+    """
+
+    def __init__(self, interface: str = "socketcan", channel: str = "can0", bitrate: int | None = None, bus=None,
+                 clock=None, timeout_s: float = 1.0, *, serial: str = "", dbc_path: str = DBC_PATH,
+                 id_base: int = 0, min_wall_timeout_s: float = 0.25, bus_kwargs: dict | None = None):
+        self.interface, self.channel, self.bitrate = interface, channel, bitrate
+        self.clock = clock or _MonotonicClock()
+        self.timeout_s = float(timeout_s)
+        self.serial = serial
+        self.min_wall_timeout_s = float(min_wall_timeout_s)
+        self.bus_kwargs = dict(bus_kwargs or {})
+        self.db = load_dbc(dbc_path)
+        self._by_id = {}
+        for name, (kind, signals) in _MESSAGES.items():
+            msg = self.db.get_message_by_name(name)
+            self._by_id[msg.frame_id + id_base] = (msg, kind, signals)
+        self._given_bus = bus
+        self._bus = None
+        self._notifier = None
+        self._frames: queue.Queue = queue.Queue()
+        self.stats = StreamStats()
+        self.rate_hz: float | None = None
+        self.incomplete_groups = 0
+        self._streaming = False
+        self._reset_stream()
+
+    @property
+    def where(self) -> str:
+        return f"CAN {self.interface}:{self.channel}"
+
+    # ------------------------------------------------------------------ bus
+    def open(self) -> None:
+        if self._bus is not None:
+            return
+        if self._given_bus is not None:
+            self._bus = self._given_bus
+        else:
+            kwargs = dict(self.bus_kwargs)
+            if self.bitrate is not None:
+                kwargs["bitrate"] = self.bitrate
+            try:
+                self._bus = can.Bus(interface=self.interface, channel=self.channel, **kwargs)
+            except (can.CanError, OSError, ValueError, ImportError) as exc:
+                raise Disconnected(f"{self.where}: cannot open the CAN bus ({exc}); is the adapter plugged in, "
+                                   f"the interface up and the bitrate right?") from None
+        self._frames = queue.Queue()
+        self._notifier = can.Notifier(self._bus, [_QueueListener(self._frames)], timeout=0.05)
+
+    def close(self) -> None:
+        notifier, self._notifier = self._notifier, None
+        if notifier is not None:
+            notifier.stop(timeout=1.0)
+        bus, self._bus = self._bus, None
+        if bus is not None and bus is not self._given_bus:
+            try:
+                bus.shutdown()
+            except (can.CanError, OSError):
+                pass
+        self._streaming = False
+
+    def device_info(self) -> DeviceInfo:
+        return DeviceInfo(serial=self.serial, model="Xsens MTi (CAN)", firmware="",
+                          extra={"interface": self.interface, "channel": self.channel, "bitrate": self.bitrate})
+
+    def configure(self, rate_hz: float) -> None:
+        if not 0 < rate_hz <= 2000:
+            raise ValueError(f"{self.where}: rate must be in (0, 2000] Hz, got {rate_hz}")
+        self.rate_hz = float(rate_hz)
+
+    def start(self) -> None:
+        if self._bus is None:
+            raise DriverError(f"{self.where}: the bus is not open (call open() first)")
+        self._drain()
+        self._reset_stream()
+        self._streaming = True
+        if self.rate_hz:
+            first, second = self.read(), self.read()
+            self._queue.extendleft((second, first))
+            period = round(1e4 / self.rate_hz)
+            got = round((second.t - first.t) * 1e4 / max(1, ((second.counter or 0) - (first.counter or 0)) & 0xFFFF))
+            if abs(got - period) > 1:
+                rate = 1e4 / got if got else float("inf")
+                raise ProtocolError(f"{self.where}: the MTi streams at {rate:g} Hz, {self.rate_hz:g} Hz expected; "
+                                    f"set its CAN output rate over Xbus (SetCanOutputConfig) or MT Manager")
+
+    def stop(self) -> None:
+        self._streaming = False
+
+    def _drain(self) -> None:
+        while True:
+            try:
+                self._frames.get_nowait()
+            except queue.Empty:
+                return
+
+    # ------------------------------------------------------------------ stream
+    def _reset_stream(self) -> None:
+        self._queue: collections.deque[ImuSample] = collections.deque()
+        self._group: dict = {}
+        self._expected: set = set()
+        self._last_time: int | None = None
+        self._ticks = 0
+        self._last_counter: int | None = None
+        self.stats = StreamStats()
+
+    def read(self, timeout_s: float | None = None) -> ImuSample:
+        if self._queue:
+            return self._queue.popleft()
+        if self._bus is None or not self._streaming:
+            raise DriverError(f"{self.where}: not streaming (call open() and start() first)")
+        deadline = _Deadline(self.clock, self.timeout_s if timeout_s is None else timeout_s, self.min_wall_timeout_s)
+        while not self._queue:
+            try:
+                msg = self._frames.get(timeout=0.02)
+            except queue.Empty:
+                if deadline.expired():
+                    raise DriverTimeout(f"{self.where}: no complete IMU sample within "
+                                        f"{timeout_s or self.timeout_s} s (expected SampleTime, Acceleration and "
+                                        f"RateOfTurn frames): device silent, unpowered, wrong bitrate or "
+                                        f"bus off?") from None
+                continue
+            if isinstance(msg, BaseException):
+                raise Disconnected(f"{self.where}: the bus failed ({msg})")
+            self._on_frame(msg)
+        return self._queue.popleft()
+
+    def _on_frame(self, msg: can.Message) -> None:
+        if msg.is_error_frame or msg.is_remote_frame:
+            return
+        entry = self._by_id.get(msg.arbitration_id)
+        if entry is None:
+            return
+        spec, kind, names = entry
+        try:
+            values = spec.decode(msg.data, decode_choices=False)
+        except Exception:  # noqa: BLE001 - cantools raises several types for a short/odd frame
+            self.stats.discarded_bytes += len(msg.data)
+            return
+        if kind in self._group:
+            self._finish()
+        if names is None:
+            value = status_word(values)
+        elif len(names) == 1:
+            value = values[names[0]]
+        else:
+            value = tuple(float(values[n]) for n in names)
+        self._group[kind] = value
+        if self._expected and self._expected <= self._group.keys():
+            self._finish()
+
+    def _finish(self) -> None:
+        group, self._group = self._group, {}
+        if not _REQUIRED <= group.keys():
+            self.incomplete_groups += 1
+            return
+        self._expected = set(group)
+        stf = int(group["time"])
+        if self._last_time is None:
+            self._ticks = stf
+        else:
+            self._ticks += (stf - self._last_time) & 0xFFFFFFFF
+        self._last_time = stf
+        counter = group.get("counter")
+        stats = self.stats
+        if counter is not None:
+            counter = int(counter)
+            if self._last_counter is not None:
+                step = (counter - self._last_counter) & 0xFFFF
+                if step != 1:
+                    stats.gaps += 1
+                    stats.lost_samples += (step - 1) if step else 0
+            self._last_counter = counter
+        status = group.get("status")
+        if status is not None and status & xbus.STATUS_CLIPPING_MASK:
+            stats.clipped_samples += 1
+        stats.samples += 1
+        temp = group.get("temp")
+        self._queue.append(ImuSample(self._ticks / xbus.SAMPLE_TIME_FINE_HZ, group["accel"], group["gyro"],
+                                     None if temp is None else float(temp), counter, status))
