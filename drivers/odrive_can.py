@@ -13,7 +13,9 @@ call raises :class:`TableFault`.
 Acceleration limit: CAN Simple has no message for ``controller.config.vel_ramp_rate``. When the firmware's endpoint
 id of that property is given (``vel_ramp_rate_endpoint``, from the firmware's flat_endpoints.json), it is written
 with RxSdo and the drive ramps by itself (exact). Otherwise the driver ramps the setpoint on the host, advancing it
-by ``accel * dt`` at every feed; the drive's VEL_RAMP rate then only caps the steps.
+by ``accel * dt`` at every feed (dt capped at two feed periods, so a stalled host slows the ramp rather than
+steepening it); the drive's VEL_RAMP rate then only caps the steps. The limit holds over the whole ramp and, over
+any window w, on average within accel * (w + 2 p) / w (p: feed period).
 """
 
 from __future__ import annotations
@@ -278,6 +280,7 @@ class ODriveCanTable(TurntableDriver):
 
     def _supervise(self) -> None:
         """Feed the drive's watchdog with the (ramped) setpoint and watch the heartbeat."""
+        next_feed = self._clock.now()
         while not self._stop_event.is_set():
             now = self._clock.now()
             with self._lock:
@@ -297,14 +300,20 @@ class ODriveCanTable(TurntableDriver):
                     self._send(CMD_SET_INPUT_VEL, encode_set_input_vel(self._to_motor(setpoint)))
                 except DriverError as exc:
                     self._latch_fault(str(exc))
-            self._clock.sleep(self.feed_period_s)
+            # on a schedule, so that sleep overheads do not add up and stretch the ramps
+            next_feed += self.feed_period_s
+            if next_feed <= self._clock.now():
+                next_feed = self._clock.now() + self.feed_period_s
+            self._clock.sleep(next_feed - self._clock.now())
 
     def _advance_setpoint(self, now: float) -> float:
         """Host-side ramp toward the target (the whole step when the drive ramps by itself)."""
         if self.vel_ramp_rate_endpoint is not None or self._accel_rad_s2 is None:
             self._setpoint_rad_s = self._target_rad_s
         else:
-            step = self._accel_rad_s2 * max(0.0, now - self._setpoint_t)
+            # a feed after a stall (busy host) must not make a big step: beyond two feed periods the ramp
+            # takes longer instead
+            step = self._accel_rad_s2 * min(max(0.0, now - self._setpoint_t), 2 * self.feed_period_s)
             delta = self._target_rad_s - self._setpoint_rad_s
             self._setpoint_rad_s += max(-step, min(step, delta))
         self._setpoint_t = now

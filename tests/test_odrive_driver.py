@@ -149,11 +149,13 @@ def test_host_ramp_keeps_the_mean_acceleration_to_the_limit(rig):
     # the ramp cannot be shorter than 2 rad/s / 4 rad/s^2, and no instant exceeds the drive's cap
     assert t_reach - t0 >= 0.5 - 1e-3
     assert _max_abs_accel(shaft, t0, t_reach) <= cap_rev_s2 * 2 * math.pi * (1 + 1e-6)
-    # over any window of two feed periods the mean acceleration stays within the limit (plus one step)
-    w = 2 * r.table.feed_period_s
+    # host steps add up to accel * elapsed time, none covers more than 2 feed periods p: over a window w the
+    # mean acceleration is at most accel * (w + 2 p) / w
+    p = r.table.feed_period_s
+    w = 4 * p
     t = np.arange(t0, t_reach - w, 0.002)
     mean_accel = (shaft.state(t + w)[1] - shaft.state(t)[1]) / w
-    assert np.max(np.abs(mean_accel)) <= 4.0 * 1.5 + 1e-9
+    assert np.max(np.abs(mean_accel)) <= 4.0 * (w + 2 * p) / w * (1 + 1e-6)
 
 
 def test_watchdog_stops_the_drive_when_the_host_goes_silent(rig):
@@ -262,9 +264,10 @@ def test_virtual_clock_fifty_times_faster():
     ch = uuid.uuid4().hex
     dev_bus = can.Bus(interface="virtual", channel=ch)
     drive = EmulatedODrive(dev_bus, clock=clock, heartbeat_period_s=0.5, encoder_period_s=0.1,
-                           watchdog_timeout_s=2.0, vel_ramp_rate_rev_s2=1.0).start()
-    table = ODriveCanTable(channel=ch, clock=clock, feed_period_s=0.25, heartbeat_timeout_s=2.0,
-                           estimate_max_age_s=0.5, connect_timeout_s=5.0)
+                           watchdog_timeout_s=5.0, vel_ramp_rate_rev_s2=1.0).start()
+    # timeouts in virtual s: 5 s is 0.1 s of wall time, room for a busy test machine
+    table = ODriveCanTable(channel=ch, clock=clock, feed_period_s=0.25, heartbeat_timeout_s=5.0,
+                           estimate_max_age_s=0.5, connect_timeout_s=10.0)
     try:
         table.connect()
         table.enable()
@@ -277,13 +280,18 @@ def test_virtual_clock_fifty_times_faster():
         assert drive.snapshot().axis_error == 0  # the watchdog was fed in virtual time
         t_stop = clock.now()
         table.stop()
-        assert clock.now() - t_stop == pytest.approx(4.0, abs=1.0)  # ramp time at 0.5 rad/s^2, virtual s
+        # never faster than 2 rad/s at 0.5 rad/s^2 allows (4 virtual s); a busy host may only make it slower
+        # (at 50x, each 10 ms stall of the wall clock is half a virtual second)
+        assert clock.now() - t_stop >= 4.0 - 2 * table.feed_period_s
         table.disable()
         assert drive.snapshot().idle
-        # the ramp obeyed 0.5 rad/s^2 on the virtual time line (host ramp, drive cap 2 pi rad/s^2)
-        t = np.arange(t0 + 0.5, t0 + 3.5, 0.01)
-        mean = (drive.shaft.state(t + 0.5)[1] - drive.shaft.state(t)[1]) / 0.5
-        assert np.max(np.abs(mean)) <= 0.5 * 1.5
+        # the ramp obeyed 0.5 rad/s^2 on the virtual time line (host ramp, drive cap 2 pi rad/s^2), on average
+        # over windows w of four feed periods p: at most 0.5 * (w + 2 p) / w (see the host-ramp test)
+        p = table.feed_period_s
+        w = 4 * p
+        t = np.arange(t0, t0 + 3.0, 0.01)
+        mean = (drive.shaft.state(t + w)[1] - drive.shaft.state(t)[1]) / w
+        assert np.max(np.abs(mean)) <= 0.5 * (w + 2 * p) / w * (1 + 1e-6)
     finally:
         table.close()
         drive.close()

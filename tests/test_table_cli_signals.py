@@ -80,7 +80,9 @@ def test_signal_brings_the_table_to_rest_and_idle_within_the_ramp_time(station, 
     proc.send_signal(sig)
     snap = wait_for(drive, lambda s: s.idle, RAMP_S + LATENCY_S, "idle after the signal")
     elapsed = time.monotonic() - t_sig
-    assert abs(snap.rate_rad_s) <= 0.01, f"went idle while turning at {snap.rate_rad_s} rad/s"
+    if abs(snap.rate_rad_s) > 0.01:
+        out, err = proc.communicate(timeout=10)
+        raise AssertionError(f"went idle while turning at {snap.rate_rad_s} rad/s; benchctl said:\n{err}")
     assert snap.axis_error == 0, "a controlled stop, not the watchdog or an estop"
     assert snap.input_vel_rev_s == 0.0
     assert elapsed >= RAMP_S * 0.9  # it ramped down, it did not cut the motor
