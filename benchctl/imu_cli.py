@@ -1,0 +1,226 @@
+"""`benchctl imu info|record`: talk to an IMU by hand.
+
+    benchctl imu info   --driver xsens-serial --port PORT [--baudrate B]
+    benchctl imu record --driver xsens-serial --port PORT [--baudrate B] --rate HZ --samples N --out FILE.csv
+    benchctl imu record --driver xsens-can --interface I --channel C [--bitrate B] --rate HZ --samples N --out F
+
+``record`` writes the recording's ``imu.csv`` columns (t s, ax ay az m/s^2, gx gy gz rad/s) plus ``temp`` (deg C),
+``counter`` and ``status``, flushed as it goes, and prints what it saw on the wire. ``--port sim`` /
+``--channel sim`` starts an emulated MTi in this process (fed by sim.physics, table at rest); ``--sim-speed``
+runs it on a virtual clock that many times faster than real time.
+Exit codes: 0 done, 1 device or port error (the message says which port and what was expected), 2 a setting
+refused, 130 Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import math
+import sys
+import uuid
+
+from drivers import load_imu_driver
+from drivers.base import DriverError
+
+CSV_COLUMNS = ("t", "ax", "ay", "az", "gx", "gy", "gz", "temp", "counter", "status")
+EXIT_OK, EXIT_DEVICE, EXIT_USAGE, EXIT_SIGINT = 0, 1, 2, 130
+FLUSH_EVERY = 200  # samples between flushes of the CSV file
+
+
+def _bus_option(text: str) -> tuple[str, object]:
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"--bus-opt expects KEY=VALUE, got {text!r}")
+    for convert in (int, float):
+        try:
+            return key, convert(value)
+        except ValueError:
+            pass
+    return key, {"true": True, "false": False}.get(value.lower(), value)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n <= 0:
+        raise argparse.ArgumentTypeError(f"expected a whole number > 0, got {text!r}")
+    return n
+
+
+def _positive_float(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        x = math.nan
+    if not x > 0 or math.isinf(x):
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
+    return x
+
+
+def configure_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("action", choices=["info", "record"])
+    p.add_argument("--driver", default="xsens-serial", choices=["xsens-serial", "xsens-can"])
+    serial = p.add_argument_group("xsens-serial")
+    serial.add_argument("--port", help="serial port or pyserial URL (socket://host:port); 'sim' runs an emulated MTi")
+    serial.add_argument("--baudrate", type=_positive_int, default=115200, help="serial baud rate (default 115200)")
+    serial.add_argument("--precision", default="f32", choices=["f32", "fp1220", "fp1632", "f64"],
+                        help="number format asked for accelerations and rates (default f32)")
+    can_group = p.add_argument_group("xsens-can")
+    can_group.add_argument("--interface", default="socketcan", help="python-can interface (socketcan, slcan, ...)")
+    can_group.add_argument("--channel", help="python-can channel (can0, /dev/ttyACM0, ...); 'sim' runs an emulated MTi")
+    can_group.add_argument("--bitrate", type=_positive_int, default=None, help="CAN bitrate, bit/s")
+    can_group.add_argument("--serial", default="", help="DUT serial to report (CAN frames carry no identity)")
+    can_group.add_argument("--bus-opt", type=_bus_option, action="append", default=[], metavar="KEY=VALUE",
+                           help="extra python-can bus argument, e.g. sleep_after_open=0.1 for slcan (repeatable)")
+    rec = p.add_argument_group("record")
+    rec.add_argument("--rate", type=_positive_float, default=100.0, help="output rate, Hz (default 100)")
+    rec.add_argument("--samples", type=_positive_int, help="number of samples to record")
+    rec.add_argument("--out", help="CSV file to write")
+    p.add_argument("--timeout", type=_positive_float, default=2.0, help="bound of every wait for the device, s")
+    p.add_argument("--sim-speed", type=_positive_float, default=1.0,
+                   help="with 'sim': virtual clock speed (1 = real time)")
+    p.add_argument("--sim-seed", type=int, default=1, help="with 'sim': seed of the simulated sensor errors")
+
+
+@contextlib.contextmanager
+def _open_driver(args):
+    """Yield (driver, description); starts and stops the emulator for 'sim'."""
+    from benchctl.clock import RealClock, VirtualClock
+
+    clock = RealClock() if args.sim_speed == 1.0 else VirtualClock(speed=args.sim_speed)
+    cls = load_imu_driver(args.driver)
+    with contextlib.ExitStack() as stack:
+        if args.driver == "xsens-serial":
+            if not args.port:
+                raise SystemExit("benchctl imu: --port is required for --driver xsens-serial (or --port sim)")
+            port = args.port
+            if port == "sim":
+                emu = _sim_serial(args, clock)
+                stack.callback(emu.close)
+                port = emu.start()
+            imu = cls(port=port, baudrate=args.baudrate, clock=clock, timeout_s=args.timeout,
+                      precision=args.precision)
+            where = f"{args.port}" + (f" ({port})" if args.port == "sim" else "") + f" at {args.baudrate} baud"
+        else:
+            if not args.channel:
+                raise SystemExit("benchctl imu: --channel is required for --driver xsens-can (or --channel sim)")
+            interface, channel = args.interface, args.channel
+            if channel == "sim":
+                interface, channel = "virtual", f"benchctl-imu-sim-{uuid.uuid4().hex}"
+                stack.enter_context(_sim_can(args, clock, channel))
+            imu = cls(interface=interface, channel=channel, bitrate=args.bitrate, clock=clock,
+                      timeout_s=args.timeout, serial=args.serial or ("SIM-0001" if args.channel == "sim" else ""),
+                      bus_kwargs=dict(args.bus_opt))
+            where = f"CAN {interface}:{channel}"
+        stack.callback(imu.close)
+        imu.open()
+        yield imu, where
+
+
+def _sim_world(args):
+    from sim.physics import World
+
+    return World.default(seed=args.sim_seed)
+
+
+def _sim_serial(args, clock):
+    from sim.xsens_device import XsensSerialEmulator
+
+    return XsensSerialEmulator(_sim_world(args).imu_raw, clock, baudrate=args.baudrate,
+                               device_id=0x03700000 + args.sim_seed % 0x10000)
+
+
+@contextlib.contextmanager
+def _sim_can(args, clock, channel):
+    import can
+
+    from sim.xsens_device import XsensCanEmulator
+
+    bus = can.Bus(interface="virtual", channel=channel)
+    emu = XsensCanEmulator(_sim_world(args).imu_raw, clock, bus, rate_hz=int(args.rate))
+    try:
+        emu.start()
+        yield emu
+    finally:
+        emu.close()
+        bus.shutdown()
+
+
+def _fmt(x) -> str:
+    if x is None:
+        return "nan"
+    return repr(float(x)) if isinstance(x, float) else str(x)
+
+
+def _row(s) -> str:
+    return ",".join((repr(s.t), *map(repr, s.accel), *map(repr, s.gyro), _fmt(s.temperature), _fmt(s.counter),
+                     _fmt(s.status))) + "\n"
+
+
+def _info(imu, where: str) -> None:
+    info = imu.device_info()
+    print(f"device: {where}")
+    print(f"  serial:   {info.serial or '(not reported)'}")
+    print(f"  model:    {info.model}")
+    if info.firmware:
+        print(f"  firmware: {info.firmware}")
+
+
+def _record(args, imu, where: str) -> int:
+    if args.samples is None or not args.out:
+        raise SystemExit("benchctl imu record: --samples N and --out FILE.csv are required")
+    _info(imu, where)
+    imu.configure(args.rate)
+    n = 0
+    first = last = None
+    interrupted = False
+    with open(args.out, "w", encoding="utf-8") as out:
+        out.write(",".join(CSV_COLUMNS) + "\n")
+        imu.start()
+        try:
+            while n < args.samples:
+                s = imu.read(args.timeout)
+                out.write(_row(s))
+                n += 1
+                first = first or s
+                last = s
+                if n % FLUSH_EVERY == 0:
+                    out.flush()
+        except KeyboardInterrupt:
+            interrupted = True
+        finally:
+            out.flush()
+            with contextlib.suppress(DriverError):
+                imu.stop()
+    st = imu.stats
+    span = (last.t - first.t) if first and last else 0.0
+    print(f"recorded {n} samples to {args.out}" + (" (interrupted)" if interrupted else ""))
+    if n > 1:
+        print(f"  time:     {first.t:.4f} .. {last.t:.4f} s ({span:.3f} s, {(n - 1) / span:.2f} Hz)")
+    print(f"  gaps:     {st.gaps} ({st.lost_samples} samples lost by the packet counter)")
+    print(f"  checksum errors: {st.checksum_errors}, discarded bytes: {st.discarded_bytes}")
+    print(f"  clipped samples: {st.clipped_samples}")
+    return EXIT_SIGINT if interrupted else EXIT_OK
+
+
+def run(args) -> int:
+    try:
+        with _open_driver(args) as (imu, where):
+            if args.action == "info":
+                _info(imu, where)
+                return EXIT_OK
+            return _record(args, imu, where)
+    except DriverError as exc:
+        print(f"benchctl imu: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return EXIT_DEVICE
+    except ValueError as exc:  # a setting the driver refuses (e.g. a fractional rate)
+        print(f"benchctl imu: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        return EXIT_SIGINT
+    except OSError as exc:
+        print(f"benchctl imu: {exc}", file=sys.stderr)
+        return EXIT_DEVICE
