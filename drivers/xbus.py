@@ -18,9 +18,10 @@ from __future__ import annotations
 
 import enum
 import math
+import operator
 import struct
 from dataclasses import dataclass
-from typing import Any, Iterable
+from typing import Any, Iterable, NamedTuple
 
 from drivers.base import ProtocolError
 
@@ -203,9 +204,9 @@ BAUD_CODE_TO_RATE = {code: rate for rate, code in BAUD_RATE_TO_CODE.items()} | {
 
 
 # ----------------------------------------------------------------------------------------------- framing
-@dataclass(frozen=True, slots=True)
-class Message:
-    """One Xbus message (the frame without preamble, length and checksum)."""
+class Message(NamedTuple):
+    """One Xbus message (the frame without preamble, length and checksum). A named tuple: cheap to make at
+    hundreds of thousands per second."""
 
     mid: int
     data: bytes = b""
@@ -253,13 +254,14 @@ class XbusParser:
     ``discarded_bytes`` (bytes that belong to no accepted frame; bytes still pending are not counted).
     """
 
-    __slots__ = ("_buf", "_bids", "_check", "_offset", "_bad_until", "frames", "checksum_errors", "header_errors",
-                 "discarded_bytes")
+    __slots__ = ("_buf", "_bids", "_check", "_tile_cache", "_offset", "_bad_until", "frames", "checksum_errors",
+                 "header_errors", "discarded_bytes")
 
     def __init__(self, bids: "set[int] | frozenset[int] | None" = None, check_mtdata2: bool = False) -> None:
         self._buf = bytearray()
         self._bids = None if bids is None else frozenset(bids)
         self._check = check_mtdata2
+        self._tile_cache: dict = {}
         self._offset = 0  # stream offset of _buf[0]
         self._bad_until = 0  # stream offset where the last frame counted as bad ends
         self.frames = 0
@@ -296,23 +298,25 @@ class XbusParser:
         buf += data
         n = len(buf)
         out: list[Message] = []
+        append = out.append
         pos = 0
         find = buf.find
         bids = self._bids
         check = self._check
+        discarded = header_errors = 0
         while True:
             i = find(0xFA, pos)
             if i < 0:
-                self.discarded_bytes += n - pos
+                discarded += n - pos
                 pos = n
                 break
-            self.discarded_bytes += i - pos
+            discarded += i - pos
             pos = i
             if n - i < 4:
                 break
             if bids is not None and buf[i + 1] not in bids:
-                self.header_errors += 1
-                self.discarded_bytes += 1
+                header_errors += 1
+                discarded += 1
                 pos = i + 1
                 continue
             length = buf[i + 3]
@@ -321,8 +325,8 @@ class XbusParser:
                     break
                 length = (buf[i + 4] << 8) | buf[i + 5]
                 if length > MAX_EXTENDED_LENGTH:
-                    self.header_errors += 1
-                    self.discarded_bytes += 1
+                    header_errors += 1
+                    discarded += 1
                     pos = i + 1
                     continue
                 start = i + 6
@@ -335,25 +339,45 @@ class XbusParser:
                 if self._offset + i >= self._bad_until:
                     self.checksum_errors += 1
                     self._bad_until = self._offset + end
-                self.discarded_bytes += 1
+                discarded += 1
                 pos = i + 1
                 continue
-            if check and buf[i + 2] == 0x36:
-                j, last = start, end - 1
-                while j + 3 <= last:
-                    j += 3 + buf[j + 2]
-                if j != last:
-                    self.header_errors += 1
-                    self.discarded_bytes += 1
-                    pos = i + 1
-                    continue
-            out.append(Message(buf[i + 2], bytes(buf[start : end - 1]), buf[i + 1]))
+            data_bytes = bytes(buf[start : end - 1])
+            mid = buf[i + 2]
+            if check and mid == 0x36 and not _tiles(data_bytes, self._tile_cache):
+                header_errors += 1
+                discarded += 1
+                pos = i + 1
+                continue
+            append(Message(mid, data_bytes, buf[i + 1]))
             pos = end
         if pos:
             del buf[:pos]
             self._offset += pos
+        self.discarded_bytes += discarded
+        self.header_errors += header_errors
         self.frames += len(out)
         return out
+
+
+def _tiles(payload: bytes, cache: dict) -> bool:
+    """Whether MTData2 packets (XDI u16, size u8, data) cover ``payload`` exactly. A stream repeats one layout,
+    so the size bytes of the last layout seen at this length (``cache``: length -> (itemgetter of the size
+    bytes, their values)) are checked in one step before walking."""
+    n = len(payload)
+    cached = cache.get(n)
+    if cached is not None and cached[0](payload) == cached[1]:
+        return True
+    j, positions = 0, []
+    while j + 3 <= n:
+        positions.append(j + 2)
+        j += 3 + payload[j + 2]
+    if j != n:
+        return False
+    if len(positions) >= 2:  # itemgetter of one index returns an int, not a tuple
+        getter = operator.itemgetter(*positions)
+        cache[n] = (getter, getter(payload))
+    return True
 
 
 # ----------------------------------------------------------------------------------------------- numbers
@@ -493,6 +517,55 @@ def encode_mtdata2_packet(xdi: int, value: Any) -> bytes:
 def encode_mtdata2(packets: Iterable[tuple[int, Any]]) -> bytes:
     """MTData2 payload from ``(xdi, value)`` pairs, in the given order."""
     return b"".join(encode_mtdata2_packet(x, v) for x, v in packets)
+
+
+class Mtdata2Decoder:
+    """:func:`decode_mtdata2` with a cache for a stream that repeats one layout (the usual case).
+
+    The layout of the last payload of each length is remembered when every packet is an integer or an f32/f64
+    float XDI; a payload whose XDI and size bytes equal it (checked in one C-level step) is unpacked with one
+    precompiled struct. Anything else takes the general path, so the result is always that of
+    ``decode_mtdata2``.
+    """
+
+    def __init__(self) -> None:
+        self._layouts: dict[int, tuple] = {}
+
+    def __call__(self, payload: bytes) -> dict[int, Any]:
+        layout = self._layouts.get(len(payload))
+        if layout is not None:
+            check, headers, unpack, fields = layout
+            if check(payload) == headers:
+                vals = unpack(payload)
+                return {key: vals[a] if b == 0 else vals[a:b] for key, a, b in fields}
+        out = decode_mtdata2(payload)
+        self._learn(payload)
+        return out
+
+    def _learn(self, payload: bytes) -> None:
+        fmt, positions, fields, j, nvals = [">"], [], [], 0, 0
+        while j < len(payload):
+            xdi, size = (payload[j] << 8) | payload[j + 1], payload[j + 2]
+            key, precision = xdi & XDI_TYPE_MASK, xdi & XDI_FORMAT_MASK
+            positions += (j, j + 1, j + 2)
+            fmt.append("3x")
+            if key in INT_XDI_STRUCT:
+                fmt.append(INT_XDI_STRUCT[key].format.lstrip(">"))
+                fields.append((key, nvals, 0))
+                nvals += 1
+            elif key in FLOAT_XDI_COUNT and precision in (Precision.F32, Precision.F64):
+                count = FLOAT_XDI_COUNT[key]
+                fmt.append(f"{count}{'f' if precision == Precision.F32 else 'd'}")
+                fields.append((key, nvals, nvals + count))
+                nvals += count
+            else:
+                return  # fixed point, UtcTime or unknown packets: always the general path
+            j += 3 + size
+        s = struct.Struct("".join(fmt))
+        if s.size != len(payload) or len(positions) < 2:
+            return
+        getter = operator.itemgetter(*positions)
+        self._layouts[len(payload)] = (getter, getter(payload), s.unpack, tuple(fields))
 
 
 # ----------------------------------------------------------------------------------------------- other payloads

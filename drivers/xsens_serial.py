@@ -102,6 +102,7 @@ class XsensSerialImu(ImuDriver):
             raise Disconnected(f"{self.port}: cannot open the port ({exc})") from None
         self._ser = ser
         self._parser = xbus.XbusParser(bids={xbus.BID_MASTER}, check_mtdata2=True)
+        self._decode = xbus.Mtdata2Decoder()
         self._info = None
         self._bytes_in = 0
         self._reset_stream()
@@ -281,7 +282,7 @@ class XsensSerialImu(ImuDriver):
     def _on_message(self, msg: xbus.Message) -> None:
         if msg.mid == Mid.MT_DATA2:
             try:
-                d = xbus.decode_mtdata2(msg.data)
+                d = self._decode(msg.data)
             except xbus.XbusFormatError:
                 self.format_errors += 1
                 return

@@ -120,3 +120,23 @@ def test_frame_round_trip_in_any_chunking(mid, bid, data, cuts):
     # a frame could only be preceded by garbage here if it started earlier; it starts at byte 0
     assert out == [xbus.Message(mid, data, bid)]
     assert parser.pending == 0 and parser.discarded_bytes == 0
+
+
+@given(st.lists(mtdata2_packets(), min_size=1, max_size=8), st.lists(st.integers(0, 7), max_size=30))
+def test_cached_decoder_equals_the_general_decoder(layouts, order):
+    """Mtdata2Decoder remembers a layout per payload length; any sequence of payloads, repeated or not, with
+    equal lengths or not, decodes exactly as decode_mtdata2 does."""
+    payloads = [xbus.encode_mtdata2(p) for p in layouts]
+    decoder = xbus.Mtdata2Decoder()
+    for k in list(range(len(payloads))) + order:
+        payload = payloads[k % len(payloads)]
+        assert decoder(payload) == xbus.decode_mtdata2(payload)
+
+
+def test_cached_decoder_tells_equal_length_layouts_apart():
+    a = xbus.encode_mtdata2([(Xdi.ACCELERATION, (1.0, 2.0, 3.0)), (Xdi.PACKET_COUNTER, 5)])
+    b = xbus.encode_mtdata2([(Xdi.RATE_OF_TURN, (1.0, 2.0, 3.0)), (Xdi.PACKET_COUNTER, 5)])
+    assert len(a) == len(b)
+    decoder = xbus.Mtdata2Decoder()
+    assert decoder(a) == decoder(a) == {Xdi.ACCELERATION: (1.0, 2.0, 3.0), Xdi.PACKET_COUNTER: 5}
+    assert decoder(b) == {Xdi.RATE_OF_TURN: (1.0, 2.0, 3.0), Xdi.PACKET_COUNTER: 5}
