@@ -47,6 +47,9 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate", type=float, default=None, help="spin rate, rad/s (positive: right-handed about s1)")
     p.add_argument("--seconds", type=float, default=None, help="spin duration at rate, s")
     p.add_argument("--accel", type=float, default=1.0, help="acceleration limit of ramps and stop, rad/s^2")
+    p.add_argument("--ramp-endpoint", type=int, default=None, metavar="ID",
+                   help="ODrive: endpoint id of axis0.controller.config.vel_ramp_rate in the firmware's "
+                        "flat_endpoints.json, so that the drive ramps at --accel itself (default: host-side ramp)")
     p.add_argument("--bus-opt", type=_bus_option, action="append", default=[], metavar="KEY=VALUE",
                    help="extra python-can bus argument, e.g. sleep_after_open=0.1 for slcan (repeatable)")
 
@@ -92,12 +95,19 @@ def run(args) -> int:
         return 2
     node = args.node if args.node is not None else (0 if args.driver == "odrive-can" else 1)
     interface, channel, close_sim = args.interface, args.channel, None
+    extra = {}
+    if args.driver == "odrive-can":
+        extra["vel_ramp_rate_endpoint"] = args.ramp_endpoint
     if channel == "sim":
         interface = "virtual"
         channel, close_sim = _start_sim(args.driver, node)
+        if args.driver == "odrive-can" and args.ramp_endpoint is None:
+            from sim.odrive_device import VEL_RAMP_RATE_ENDPOINT
+
+            extra["vel_ramp_rate_endpoint"] = VEL_RAMP_RATE_ENDPOINT
     cls = load_table_driver(args.driver)
     table = cls(interface=interface, channel=channel, bitrate=args.bitrate, node=node,
-                gear_ratio=args.gear_ratio, bus_kwargs=dict(args.bus_opt))
+                gear_ratio=args.gear_ratio, bus_kwargs=dict(args.bus_opt), **extra)
     previous = signal.signal(signal.SIGTERM, _on_sigterm)
     estopped: list[str] = []  # filled when the controlled stop failed and the emergency stop was used
     outcome = lambda: ("controlled stop failed, drive emergency-stopped" if estopped

@@ -218,6 +218,8 @@ class ODriveCanTable(TurntableDriver):
     def _send(self, cmd: int, data: bytes = b"", remote: bool = False) -> None:
         msg = can.Message(arbitration_id=arbitration_id(self.node, cmd), is_extended_id=False,
                           data=b"" if remote else data, dlc=8 if remote else len(data), is_remote_frame=remote)
+        if self._bus is None:
+            raise DriverError(f"{self.where}: not connected")
         with self._send_lock:
             try:
                 self._bus.send(msg, timeout=0.2)
@@ -321,7 +323,7 @@ class ODriveCanTable(TurntableDriver):
 
     def _wait_for(self, predicate, timeout_s: float, what: str):
         deadline = self._clock.now() + timeout_s
-        poll = min(self.feed_period_s, timeout_s / 10)
+        poll = min(self.feed_period_s / 4, timeout_s / 10)
         while True:
             with self._lock:
                 value = predicate()
@@ -443,6 +445,7 @@ class ODriveCanTable(TurntableDriver):
             t_cmd = self._clock.now()
         self._send(CMD_SET_INPUT_VEL, encode_set_input_vel(0.0))
         self._send(CMD_SET_AXIS_STATE, encode_set_axis_state(AXIS_STATE_IDLE))
+        self._send(CMD_HEARTBEAT, remote=True)  # ask rather than wait up to a heartbeat period
         self._wait_for(lambda: self._heartbeat_t is not None and self._heartbeat_t > t_cmd
                        and self._heartbeat.axis_state == AXIS_STATE_IDLE,
                        self.heartbeat_timeout_s + self.connect_timeout_s, "drive did not report IDLE")

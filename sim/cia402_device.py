@@ -120,7 +120,7 @@ class EmulatedCia402Drive:
         self._error_code = 0
         self._commanded: tuple[float, float] | None = None
         self._quick_stop_until: float | None = None
-        self._t_reach = self.clock.now()
+        self._t_reach = self._shaft_t = self.clock.now()
         self._fault_braking = False
         self._consumer: tuple[int, float] | None = None  # (host node, timeout s)
         self._host_seen: float | None = None
@@ -202,7 +202,8 @@ class EmulatedCia402Drive:
         if accel <= 0:
             accel = self.coast_decel_rad_s2
         if self._commanded != (rate, accel):
-            self._t_reach = self.shaft.command_rate(t, rate, accel)
+            self._shaft_t = max(t, self._shaft_t)  # the shaft takes commands in time order only
+            self._t_reach = self.shaft.command_rate(self._shaft_t, rate, accel)
             self._commanded = (rate, accel)
         if self._state == "QUICK STOP ACTIVE" and self._quick_stop_until is None:
             self._quick_stop_until = self._t_reach
@@ -250,8 +251,8 @@ class EmulatedCia402Drive:
         self._command_shaft(t)
 
     def _on_write(self, index, subindex, od, data):
-        t = self.clock.now()
         with self._lock:
+            t = self.clock.now()
             if index == 0x6040:
                 # store first so that _command_shaft sees the new word, then run the state machine
                 self.local.data_store.setdefault(index, {})[subindex] = bytes(data)
@@ -270,8 +271,8 @@ class EmulatedCia402Drive:
                 self._command_shaft(t)
 
     def _on_read(self, index, subindex, od):
-        t = self.clock.now()
         with self._lock:
+            t = self.clock.now()
             self._tick(t)
             if index == 0x6041:
                 return SW[self._state]

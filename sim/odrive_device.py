@@ -46,6 +46,9 @@ ERR_CURRENT_LIMIT_VIOLATION = 0x1000
 ERR_WATCHDOG_TIMER_EXPIRED = 0x01000000
 ERR_ESTOP_REQUESTED = 0x02000000
 DISARM_REASONS = {"over_current": ERR_CURRENT_LIMIT_VIOLATION}
+# endpoint id of axis0.controller.config.vel_ramp_rate in the emulated firmware's flat_endpoints.json (a real
+# firmware has its own; the driver takes it as `vel_ramp_rate_endpoint`)
+VEL_RAMP_RATE_ENDPOINT = 401
 
 
 @dataclass(frozen=True)
@@ -82,13 +85,14 @@ class EmulatedODrive:
     gear_ratio: motor turns per table turn (the mechanical truth). vel_ramp_rate_rev_s2: the drive's
     ``controller.config.vel_ramp_rate`` (ODrive default 1 rev/s^2). watchdog_timeout_s: 0 disables it.
     heartbeat_period_s / encoder_period_s: cyclic message periods (ODrive defaults 0.1 s / 0.01 s; 0 disables).
+    vel_ramp_rate_endpoint: RxSdo endpoint id that sets vel_ramp_rate (None: not settable over CAN).
     """
 
     def __init__(self, bus: can.BusABC, node: int = 0, clock=None, shaft: ShaftTrajectory | None = None,
                  gear_ratio: float = 1.0, vel_ramp_rate_rev_s2: float = 1.0, watchdog_timeout_s: float = 0.5,
                  heartbeat_period_s: float = 0.1, encoder_period_s: float = 0.01,
                  coast_decel_rad_s2: float = 0.5, max_accel_rad_s2: float = 100.0,
-                 vel_ramp_rate_endpoint: int | None = None):
+                 vel_ramp_rate_endpoint: int | None = VEL_RAMP_RATE_ENDPOINT):
         self.bus = bus
         self.node = node
         self.clock = clock or _WallClock()
@@ -112,6 +116,7 @@ class EmulatedODrive:
         self._input_vel = 0.0  # rev/s (motor)
         self._last_feed = self.clock.now()
         self._commanded: tuple[float, float] | None = None  # (table rad/s, rad/s^2) last sent to the shaft
+        self._shaft_t = self.clock.now()  # time of the last shaft command
         self._bus_lost = False
         self.frames_received = 0
         self._notifier: can.Notifier | None = None
@@ -175,7 +180,8 @@ class EmulatedODrive:
         else:  # unpowered: coasts to rest
             rate, accel = 0.0, self.coast_decel_rad_s2
         if self._commanded != (rate, accel):
-            self.shaft.command_rate(t, rate, accel)
+            self._shaft_t = max(t, self._shaft_t)  # the shaft takes commands in time order only
+            self.shaft.command_rate(self._shaft_t, rate, accel)
             self._commanded = (rate, accel)
 
     def _error(self, bit: int, t: float) -> None:
@@ -189,7 +195,8 @@ class EmulatedODrive:
     def _check_watchdog(self, t: float) -> None:
         if (self.watchdog_timeout_s > 0 and self._axis_state == CLOSED_LOOP
                 and t - self._last_feed > self.watchdog_timeout_s):
-            self._error(ERR_WATCHDOG_TIMER_EXPIRED, self._last_feed + self.watchdog_timeout_s)
+            # at detection time, not at the deadline: an emulated IMU may have sampled the shaft up to now
+            self._error(ERR_WATCHDOG_TIMER_EXPIRED, t)
 
     # ------------------------------------------------------------------ frames
     def _frame(self, cmd: int, data: bytes) -> can.Message:

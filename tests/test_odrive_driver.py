@@ -11,7 +11,8 @@ import pytest
 from benchctl.clock import VirtualClock
 from drivers.base import DriverTimeout, TableFault, table_safe_state
 from drivers.odrive_can import ODriveCanTable
-from sim.odrive_device import ERR_CURRENT_LIMIT_VIOLATION, ERR_WATCHDOG_TIMER_EXPIRED, EmulatedODrive
+from sim.odrive_device import (ERR_CURRENT_LIMIT_VIOLATION, ERR_WATCHDOG_TIMER_EXPIRED, VEL_RAMP_RATE_ENDPOINT,
+                               EmulatedODrive)
 
 F32_REL = 2.0**-23  # f32 rounding of rev/s on the wire
 
@@ -120,7 +121,7 @@ def _max_abs_accel(shaft, t0, t1, n=4000):
 
 
 def test_acceleration_limit_is_exact_when_the_drive_ramps(rig):
-    endpoint = 401  # stands for the firmware's flat_endpoints.json id of controller.config.vel_ramp_rate
+    endpoint = VEL_RAMP_RATE_ENDPOINT  # the emulated firmware's id of controller.config.vel_ramp_rate
     r = rig(drive_kw=dict(vel_ramp_rate_endpoint=endpoint, vel_ramp_rate_rev_s2=100.0),
             driver_kw=dict(vel_ramp_rate_endpoint=endpoint))
     r.table.connect()
