@@ -188,8 +188,9 @@ class ImuRecorder:
     """
 
     def __init__(self, imu, writer: RecordingWriter, sample_rate_hz: float, on_event: Callable[..., None],
-                 *, time_offset_s: float = 0.0, batch_wall_s: float = 0.05, read_timeout_s: float = 1.0):
+                 *, clock=None, time_offset_s: float = 0.0, batch_wall_s: float = 0.05, read_timeout_s: float = 1.0):
         self.imu = imu
+        self.clock = clock
         self.writer = writer
         self.period_s = 1.0 / sample_rate_hz
         self.on_event = on_event
@@ -197,12 +198,16 @@ class ImuRecorder:
         self.batch_wall_s = batch_wall_s
         self.read_timeout_s = read_timeout_s
         self.error: BaseException | None = None
+        self.gaps: list[tuple[float | None, float]] = []  # (last sample before, first sample after), IMU clock s
         self.n_samples = 0
         self.n_gaps = 0
         self.lost_samples = 0
         self.latest_t: float | None = None
         self.first_t: float | None = None
         self._recent: collections.deque[float] = collections.deque(maxlen=4096)
+        # host clock at arrival minus IMU time, per recent sample: the smallest is the clock offset plus the
+        # least transport latency (a window, so that a real IMU's clock drift does not go stale)
+        self._arrival_offsets: collections.deque[float] = collections.deque(maxlen=1024)
         self._buffer: list = []
         self._lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
@@ -240,7 +245,10 @@ class ImuRecorder:
 
     def _take(self, s) -> None:
         t = float(s.t) + self.time_offset_s
+        arrival = self.clock.now() if self.clock is not None else None
         with self._cond:
+            if arrival is not None:
+                self._arrival_offsets.append(arrival - t)
             prev = self.latest_t
             if prev is not None and t <= prev:
                 self.on_event("imu_time_not_increasing", level="warning", t=t, previous_t=prev,
@@ -257,6 +265,7 @@ class ImuRecorder:
             if gap_samples > 0:
                 self.n_gaps += 1
                 self.lost_samples += gap_samples
+                self.gaps.append((prev, t))
             self._buffer.append((t, s.accel, s.gyro, s.temperature, s.counter, s.status))
             self.latest_t = t
             if self.first_t is None:
@@ -283,6 +292,14 @@ class ImuRecorder:
                 "status": np.array([-1 if r[5] is None else r[5] for r in rows], dtype=np.int64),
             }
             self.writer.append_imu(t, accel, gyro, **extra)
+
+    def imu_time_of(self, host_t: float) -> float:
+        """The IMU clock reading at host clock time ``host_t`` (never later than the truth by more than the least
+        transport latency seen; see ``_arrival_offsets``)."""
+        with self._lock:
+            if not self._arrival_offsets:
+                raise RunAborted("no IMU sample yet to relate the IMU clock to the host clock")
+            return host_t - min(self._arrival_offsets)
 
     def wait_after(self, t_mark: float | None, timeout_wall_s: float, check: Callable[[], None]) -> float:
         """The time of the first sample after ``t_mark`` (any sample if None), waiting for it if need be."""
@@ -499,7 +516,7 @@ class Runner:
         with table_safe_state(table, log_fn=lambda text: self.event("safe_stop", level="warning", message=text)):
             table.enable()
             imu.start()
-            self.recorder = ImuRecorder(imu, self.writer, proc.sample_rate_hz, self.event,
+            self.recorder = ImuRecorder(imu, self.writer, proc.sample_rate_hz, self.event, clock=self.clock,
                                         read_timeout_s=getattr(imu, "timeout_s", 1.0))
             self._align_clock_on_resume()
             self.recorder.start()
@@ -532,6 +549,10 @@ class Runner:
     def _mounting(self, index: int, mounting: Mounting) -> None:
         total = len(self.procedure.mountings)
         number = index + 1
+        # Hands go on the table now: the motor is unpowered (idle) until the operator confirms.
+        table = self.station.table
+        self._stop_table()
+        table.disable()
         self.event("prompt", mounting=number, name=mounting.name, axis=mounting.axis, prompt=mounting.prompt)
         self._handle_interrupt_at_rest()
         if not self.operator.confirm_mounting(index, total, mounting):
@@ -539,6 +560,7 @@ class Runner:
             raise RunAborted(f"operator aborted at mounting {number} ({mounting.name})")
         self.event("answer", mounting=number, answer="mounted")
         self.station.remount(mounting.axis)
+        table.enable()
         while True:
             try:
                 self.event("mounting_start", mounting=number, name=mounting.name)
@@ -568,8 +590,7 @@ class Runner:
                 self._stop_table(accel)
                 target = 0.0
             self._wait_virtual(step.settle_s, label + " settling", target)
-            start = self.recorder.wait_after(self.recorder.latest_t, 10.0, self._check_recorder)
-            self._hold(start, step.duration_s, target, label)
+            start = self._hold(step.duration_s, target, label)
             end = self.recorder.last_at_or_before(start + step.duration_s)
             self.recorder.flush()  # the segment must lie within the data on disk
             seg = Segment(mounting=number, kind=step.kind, start=start, end=end,
@@ -606,13 +627,14 @@ class Runner:
         current = table.state().rate_rad_s
         ramp_s = abs(rate - current) / accel
         table.set_rate(rate, accel)
-        deadline = self.clock.now() + 1.5 * ramp_s + 20 * self.poll_s + 2.0
+        timeout_s = 1.5 * ramp_s + 20 * self.poll_s + 2.0
+        deadline = self.clock.now() + timeout_s
         while True:
             measured = self._poll(label + " ramp", rate)
             if abs(measured - rate) <= self._tolerance(rate):
                 break
             if self.clock.now() > deadline:
-                raise RunAborted(f"{label}: the table did not reach {rate} rad/s within {deadline - self.clock.now() + 1.5 * ramp_s:.1f} s "
+                raise RunAborted(f"{label}: the table did not reach {rate} rad/s within {timeout_s:.1f} s "
                                  f"(rate {measured:.4f} rad/s)")
             self.clock.sleep(self.poll_s)
         self._bench_done_s += ramp_s
@@ -636,21 +658,39 @@ class Runner:
             self._poll(label, target, left)
             self.clock.sleep(min(self.poll_s, left))
 
-    def _hold(self, start: float, duration: float, target: float, label: str) -> None:
-        """Wait until the IMU clock has passed ``start + duration``, watching the table rate."""
-        end = start + duration
+    MAX_SEGMENT_RETRIES = 3
+
+    def _hold(self, duration: float, target: float, label: str) -> float:
+        """Record ``duration`` s of IMU clock from the next sample on, watching the table rate; returns the
+        segment's start. A segment holds no IMU gap: when samples go missing inside it, it starts again after
+        the gap (solvers may assume a uniform sample grid within a segment), up to MAX_SEGMENT_RETRIES times."""
         tol = 5 * self._tolerance(target)
         warned = False
-        while True:
-            latest = self.recorder.latest_t
-            if latest is not None and latest >= end:
-                return
-            measured = self._poll(label, target, None if latest is None else end - latest)
-            if abs(measured - target) > tol and not warned:
-                warned = True
-                self.event("rate_deviation", level="warning", target_rad_s=target, measured_rad_s=measured,
-                           message=f"{label}: table rate {measured:.4f} rad/s, commanded {target} rad/s")
-            self.clock.sleep(self.poll_s)
+        for attempt in range(self.MAX_SEGMENT_RETRIES + 1):
+            # The segment starts with the first sample *measured* after now (the settling time is over), not the
+            # first to arrive: under a fast virtual clock samples arrive seconds of virtual time late.
+            t_now = self.recorder.imu_time_of(self.clock.now())
+            start = self.recorder.wait_after(t_now, 10.0, self._check_recorder)
+            n_gaps = len(self.recorder.gaps)
+            end = start + duration
+            while True:
+                new_gaps = [g for g in self.recorder.gaps[n_gaps:] if g[1] <= end]
+                if new_gaps:
+                    break
+                latest = self.recorder.latest_t
+                if latest is not None and latest >= end:
+                    return start
+                measured = self._poll(label, target, None if latest is None else end - latest)
+                if abs(measured - target) > tol and not warned:
+                    warned = True
+                    self.event("rate_deviation", level="warning", target_rad_s=target, measured_rad_s=measured,
+                               message=f"{label}: table rate {measured:.4f} rad/s, commanded {target} rad/s")
+                self.clock.sleep(self.poll_s)
+            if attempt < self.MAX_SEGMENT_RETRIES:
+                self.event("segment_retry", level="warning", start=start, gap=list(new_gaps[0]),
+                           message=f"{label}: IMU samples missing inside the segment; recording it again")
+        raise RunAborted(f"{label}: IMU samples kept going missing ({self.MAX_SEGMENT_RETRIES + 1} attempts); "
+                         f"check the IMU cable and port")
 
     # ------------------------------------------------------------------ Ctrl-C
     def _handle_interrupt_in_motion(self) -> None:

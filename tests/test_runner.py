@@ -275,3 +275,37 @@ def test_operator_abort_at_a_prompt(tmp_path, short_procedure):
     result, snapshot, _ = _run(short_procedure, tmp_path / "run", operator=ScriptedOperator(["yes", "abort"]))
     assert result.exit_code == EXIT_ABORTED and "operator aborted at mounting 2" in result.message
     _assert_aborted_cleanly(tmp_path / "run", snapshot, completed=[1])
+
+
+def test_imu_gap_in_a_spin_is_journaled_and_the_segment_recorded_again(tmp_path, short_procedure):
+    run = tmp_path / "run"
+
+    def drop(st):  # ten consecutive samples, about 3 s ahead: inside the spin's segment
+        k = st.imu_emulator.frames_sent
+        st.imu_emulator.drop_samples(range(k + 300, k + 310))
+
+    result, snapshot, hook = _run(short_procedure, run, hook=Hook(2, drop))
+    assert result.exit_code == EXIT_PASS, result.message
+    journal = _journal(run)
+    gaps = [e for e in journal if e["event"] == "imu_gap"]
+    assert len(gaps) == 1 and gaps[0]["lost_samples"] == 10 and gaps[0]["level"] == "warning"
+    retries = [e for e in journal if e["event"] == "segment_retry"]
+    assert len(retries) == 1 and retries[0]["gap"] == [gaps[0]["previous_t"], gaps[0]["t"]]
+    rec = read_recording(run)
+    spin = [s for s in rec.segments if s.mounting == 2 and s.kind == "spin"][0]
+    assert spin.start > gaps[0]["t"] and spin.end - spin.start == pytest.approx(12.0, abs=0.015)
+    for seg in rec.segments:  # no segment holds a gap
+        assert np.diff(rec.t[rec.segment_samples(seg)]).max() < 1.5 / 100
+    _assert_agrees_with_truth(result.calibration, Calibration.read(run / "sim-truth.yaml"))
+
+
+def test_resume_refuses_a_different_imu(tmp_path, short_procedure):
+    run = tmp_path / "run"
+    result, _, _ = _run(short_procedure, run, seed=3, operator=ScriptedOperator(["yes", "abort"]))
+    assert result.exit_code == EXIT_ABORTED
+    info = resume_info(run)
+    result, snapshot, _ = _run(short_procedure, run, seed=4, resume=ResumeState(info["completed"]))
+    assert result.exit_code == EXIT_ABORTED
+    assert result.message == ("the connected IMU reports serial 03700004, the run was started with 03700003; "
+                              "connect the same unit to resume")
+    assert snapshot.idle
