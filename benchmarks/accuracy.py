@@ -56,7 +56,11 @@ def one_trial(args):
     for method in methods:
         t0 = time.perf_counter()
         try:
-            cal = solve_recording(recording, method, lever_arm=lever)
+            if method == "fft-closed":  # the closed form alone, without the feature-level polish
+                from benchctl.calib.fft import solve_fft
+                cal = solve_fft(recording, lever_arm=lever, refine=False)
+            else:
+                cal = solve_recording(recording, method, lever_arm=lever)
             out[method] = (parameter_errors(cal, truth), time.perf_counter() - t0)
         except Exception as exc:  # a failed trial is counted, not hidden
             out[method] = (f"{type(exc).__name__}: {exc}", time.perf_counter() - t0)
@@ -88,7 +92,8 @@ def fmt(row):
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--method", default="fft", help="comma-separated: fft, ekf, mle, auto")
+    p.add_argument("--method", default="fft", help="comma-separated: fft, ekf, mle, auto, fft-closed (closed "
+                   "form without the polish)")
     p.add_argument("--trials", type=int, default=50)
     p.add_argument("--T", default="40,80,160", help="comma-separated spin/stop durations, s")
     p.add_argument("--variant", choices=sorted(VARIANTS), default="paper")
