@@ -364,8 +364,13 @@ class ODriveCanTable(TurntableDriver):
         t_clear = self._clock.now()
         self._send(CMD_CLEAR_ERRORS, encode_clear_errors())
         self._send(CMD_HEARTBEAT, remote=True)
-        self._wait_for(lambda: self._heartbeat_t > t_clear and self._heartbeat.axis_error == 0,
-                       self.connect_timeout_s, "axis errors did not clear")
+        try:
+            self._wait_for(lambda: self._heartbeat_t > t_clear and self._heartbeat.axis_error == 0,
+                           self.connect_timeout_s, "axis errors did not clear")
+        except DriverTimeout:
+            bits = self._heartbeat.axis_error
+            raise TableFault(f"{self.where}: Clear_Errors did not clear axis error {error_names(bits)} "
+                             f"(0x{bits:08x}) within {self.connect_timeout_s} s") from None
         with self._lock:
             self._fault = None  # faults latched before the clear are history now
         self._send(CMD_SET_CONTROLLER_MODE, encode_set_controller_mode(CONTROL_MODE_VELOCITY, INPUT_MODE_VEL_RAMP))
