@@ -34,8 +34,7 @@ from benchctl.calib.batch_model import (
 
 NULL_RTOL = 1e-10
 NULL_FRACTION = 1e-3  # share of a parameter (scaled) in the null space above which it is called unobservable
-START_ANGLE_DRAWS = 32
-_GOLDEN = 0.6180339887498949  # spreads the start angles of different mountings independently
+START_ANGLE_DRAWS = 64
 WEAK_INFLATION = 1e4
 _OFF = ~np.eye(3, dtype=bool)
 _AXES = "xyz"
@@ -282,6 +281,14 @@ def plan_geometry(procedure, harmonics: int = 0):
     return segments, st
 
 
+def _start_angles(n_mountings: int, n_draws: int) -> np.ndarray:
+    """(n_draws, n_mountings) start angles in [0, 2 pi), independent across mountings and evenly spread
+    (a deterministic Halton sequence: the same plan always gives the same bound)."""
+    from scipy.stats import qmc
+
+    return 2 * np.pi * qmc.Halton(d=max(n_mountings, 1), scramble=False).random(n_draws + 1)[1:, :n_mountings]
+
+
 def crlb_for_procedure(procedure, sigma_f: float = 1e-3, sigma_w: float = 1e-3, lever_arm: bool = False,
                        harmonics: int = 0, gauge: str = "symmetric", earth_rate: bool | None = None,
                        tilt_rad: float = 0.0) -> CrlbResult:
@@ -301,20 +308,35 @@ def crlb_for_procedure(procedure, sigma_f: float = 1e-3, sigma_w: float = 1e-3, 
     # The table angle at which a mounting starts is not planned; the stops' gravity directions in the IMU
     # depend on it, and so does the bound. Report the mean bound over START_ANGLE_DRAWS evenly spread start
     # angles per mounting (the spins' information, nearly independent of the phase, is computed once).
-    A_spin = model.normal_equations(st, sigma, kinds=("spin",))[0]
-    fishers = []
-    for j in range(START_ANGLE_DRAWS):
-        st_j = st.copy()
-        for k, s in enumerate(segments):
-            if s.kind != "stop":
-                continue
-            alpha = 2 * np.pi * ((j + 0.5) / START_ANGLE_DRAWS + s.mounting * _GOLDEN) % (2 * np.pi)
-            st_j.theta[k] = st.theta[k] + alpha
-            if k in st_j.d:
-                c, sn = np.cos(st_j.theta[k]), np.sin(st_j.theta[k])
-                st_j.d[k] = st.C[s.mounting] @ np.array([0.0, c, -sn])
-        fishers.append(A_spin + model.normal_equations(st_j, sigma, kinds=("stop",))[0])
-    return bound_from_fisher(model, st, fishers[0], sigma, fishers[1:])
+    draws = _start_angles(len(procedure.mountings), START_ANGLE_DRAWS)
+    fishers = np.broadcast_to(model.normal_equations(st, sigma, kinds=("spin",))[0],
+                              (START_ANGLE_DRAWS, model.n_params, model.n_params)).copy()
+    wt = 1.0 / sigma
+    for k, seg in enumerate(segments):
+        if seg.kind != "stop":
+            continue
+        cols = model.columns(k)
+        angles = st.theta[k] + draws[:, seg.mounting]
+        if k in st.d:  # stop-only mounting: the direction parameterisation is not linear in the angle
+            rows = []
+            for a in angles:
+                st_a = st.copy()
+                st_a.d[k] = st.C[seg.mounting] @ np.array([0.0, np.cos(a), -np.sin(a)])
+                rows.append(model.jacobian(k, st_a)[0])
+            J = np.array(rows)
+        else:
+            # a stop's Jacobian row is exactly linear in (1, cos theta, sin theta): three evaluations suffice
+            def at(a):
+                st_a = st.copy()
+                st_a.theta[k] = a
+                return model.jacobian(k, st_a)[0]
+            J0, Jpi, Jhalf = at(0.0), at(np.pi), at(0.5 * np.pi)
+            Ja, Jb = 0.5 * (J0 + Jpi), 0.5 * (J0 - Jpi)
+            Jc = Jhalf - Ja
+            J = Ja + np.cos(angles)[:, None, None] * Jb + np.sin(angles)[:, None, None] * Jc
+        Jw = J * wt[None, :, None]
+        fishers[np.ix_(np.arange(START_ANGLE_DRAWS), cols, cols)] += seg.n * np.einsum("dri,drj->dij", Jw, Jw)
+    return bound_from_fisher(model, st, fishers[0], sigma, list(fishers[1:]))
 
 
 def crlb_for_recording(recording, sigma_f: float | None = None, sigma_w: float | None = None,

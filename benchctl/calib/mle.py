@@ -30,6 +30,9 @@ from benchctl.calib.batch_model import (
 from benchctl.calib.model import Calibration
 
 MAX_HARMONICS = 4
+# floors on the estimated noise (m/s^2 x3, rad/s x3): noise-free (simulated) data stay solvable, far below
+# any real sensor's noise so that no real weighting is affected
+SIGMA_FLOOR = np.array([1e-9, 1e-9, 1e-9, 1e-10, 1e-10, 1e-10])
 
 
 @dataclass
@@ -79,7 +82,7 @@ def levenberg_marquardt(model: BatchModel, st: State, sigma: np.ndarray, max_ite
 def bic(model: BatchModel, fit: FitResult) -> float:
     """Bayesian information criterion with per-channel noise profiled out (module docstring)."""
     n = sum(s.n for s in model.segments)
-    return float(n * np.sum(np.log(fit.rss / n)) + model.n_params * np.log(6 * n))
+    return float(n * np.sum(np.log(np.maximum(fit.rss / n, SIGMA_FLOOR**2))) + model.n_params * np.log(6 * n))
 
 
 def full_rank(A: np.ndarray, rtol: float = 1e-9) -> bool:
@@ -113,41 +116,59 @@ def solve_mle(recording, init: Calibration, gauge: str = "symmetric", lever_arm=
     model = BatchModel(segments, site, gauge, lever_arm=lever0, harmonics=H0 if has_spin else 0)
     st = initial_state(model, start.S_f, start.b_f, start.S_w, start.b_w,
                        start.lever_arm_m if lever0 else None)
-    sigma = noise_from_differences(segments)
+    sigma = np.maximum(noise_from_differences(segments), SIGMA_FLOOR)
     fit = levenberg_marquardt(model, st, sigma)
+    n = sum(s.n for s in segments)
+    penalty = np.log(6 * n)  # BIC cost of one parameter
     candidates = []
-    best = None  # (bic, model, fit)
-    lever_options = [False, True] if (lever_arm == "auto" and has_spin) else [lever0]
-    for lever in lever_options:
-        m = model if lever == model.lever_arm else model.with_options(lever_arm=lever)
-        f0 = fit if m is model else None
-        if f0 is None:
-            st_m = m.adapt_state(fit.state)
-            if not full_rank(m.normal_equations(st_m, sigma)[0]):
-                candidates.append({"lever_arm": lever, "harmonics": m.harmonics, "bic": None,
-                                   "note": "not identifiable from this plan"})
-                continue
-            f0 = levenberg_marquardt(m, st_m, sigma)
-        ladder = [(bic(m, f0), m, f0)]
-        candidates.append({"lever_arm": lever, "harmonics": m.harmonics, "bic": ladder[0][0]})
-        if harmonics == "auto" and has_spin:
+
+    def attempt(m: BatchModel, base: tuple):
+        """(bic, model, fit) of an extension of ``base``, or None when it is not identifiable or a score test
+        shows it cannot lower the BIC: the Gauss-Newton step from the base optimum predicts the chi-square
+        drop; fitting is skipped when that drop is below half the penalty of the added parameters."""
+        st_m = m.adapt_state(base[2].state)
+        A, g, _, _ = m.normal_equations(st_m, sigma)
+        entry = {"lever_arm": m.lever_arm, "harmonics": m.harmonics}
+        if not full_rank(A):
+            candidates.append({**entry, "bic": None, "note": "not identifiable from this plan"})
+            return None
+        D = np.sqrt(np.diag(A))
+        z = np.linalg.solve(A / np.outer(D, D) + 1e-12 * np.eye(len(D)), g / D)
+        drop = float((g / D) @ z)
+        extra_params = m.n_params - base[1].n_params
+        if drop < 0.5 * extra_params * penalty:
+            candidates.append({**entry, "bic": None, "note": f"score test: predicted chi-square drop {drop:.3g} "
+                               f"< half the penalty {0.5 * extra_params * penalty:.3g}"})
+            return None
+        f = levenberg_marquardt(m, st_m, sigma)
+        b = bic(m, f)
+        candidates.append({**entry, "bic": b})
+        return (b, m, f)
+
+    base = (bic(model, fit), model, fit)
+    candidates.append({"lever_arm": model.lever_arm, "harmonics": model.harmonics, "bic": base[0]})
+    starts = [base]
+    if lever_arm == "auto" and has_spin:
+        with_lever = attempt(model.with_options(lever_arm=True), base)
+        if with_lever is not None:
+            starts.append(with_lever)
+    best = min(starts, key=lambda c: c[0])
+    if harmonics == "auto" and has_spin:
+        for start_point in starts:
             # grow the rate harmonics while the criterion falls
+            current = start_point
             for H in range(1, max_harmonics + 1):
-                m_h = m.with_options(harmonics=H)
-                f_h = levenberg_marquardt(m_h, m_h.adapt_state(ladder[-1][2].state), sigma)
-                b = bic(m_h, f_h)
-                candidates.append({"lever_arm": lever, "harmonics": H, "bic": b})
-                if b >= ladder[-1][0]:
+                nxt = attempt(current[1].with_options(harmonics=H), current)
+                if nxt is None or nxt[0] >= current[0]:
                     break
-                ladder.append((b, m_h, f_h))
-        if best is None or ladder[-1][0] < best[0]:
-            best = ladder[-1]
+                current = nxt
+            if current[0] < best[0]:
+                best = current
     _, best_model, best_fit = best
 
     # final noise levels from the chosen model's residuals; refit with them unless they barely moved (the
     # optimum then moves by far less than its 1-sigma), and take the Fisher information at them
-    n = sum(s.n for s in segments)
-    sigma_hat = np.sqrt(best_fit.rss / n)
+    sigma_hat = np.maximum(np.sqrt(best_fit.rss / n), SIGMA_FLOOR)
     if np.max(np.abs(sigma_hat / sigma - 1.0)) > 0.02:
         final = levenberg_marquardt(best_model, best_fit.state, sigma_hat)
     else:
