@@ -241,6 +241,7 @@ class XsensSerialEmulator:
         self.sample_time_offset_ticks = int(sample_time_offset_ticks)
         self.max_rate_hz = int(max_rate_hz)
         self.link_path = link_path
+        self._own_dir: str | None = None  # a directory made for the link, removed on close
         self.poll_wall_s = poll_wall_s
         self.max_outbox_bytes = max_outbox_bytes
         # what the tests look at
@@ -278,6 +279,11 @@ class XsensSerialEmulator:
         self._close_pty()
         if self.link_path and os.path.islink(self.link_path):
             os.unlink(self.link_path)
+        if self._own_dir:
+            try:
+                os.rmdir(self._own_dir)
+            except OSError:
+                pass
 
     def __enter__(self):
         self.start()
@@ -588,8 +594,10 @@ class XsensSerialEmulator:
 
 def serial_emulator_on_tempdir(source: Source, clock, **kwargs) -> XsensSerialEmulator:
     """An emulator whose port is a stable symlink in a fresh temporary directory (removed with the link)."""
-    link = os.path.join(tempfile.mkdtemp(prefix="xsens-"), "ttyMTi")
-    return XsensSerialEmulator(source, clock, link_path=link, **kwargs)
+    directory = tempfile.mkdtemp(prefix="xsens-")
+    emulator = XsensSerialEmulator(source, clock, link_path=os.path.join(directory, "ttyMTi"), **kwargs)
+    emulator._own_dir = directory
+    return emulator
 
 
 # ----------------------------------------------------------------------------------------------- CAN device
