@@ -7,8 +7,9 @@ Safety design (issue 6): the drive's own watchdog is configured (over USB, ``axi
 disarm the axis when Set_Input_* stops arriving. This driver re-sends Set_Input_Vel every ``feed_period_s`` from a
 supervision thread, so a dead benchctl (SIGKILL, crash, cable) stops the motor within the drive's timeout. The same
 thread supervises the heartbeat: an axis error, an unexpected fall out of closed loop, or no heartbeat for
-``heartbeat_timeout_s`` latches a fault; the driver then stops feeding, commands zero and idle, and every later
-call raises :class:`TableFault`.
+``heartbeat_timeout_s`` latches a fault and every later call raises :class:`TableFault`. After an axis error the
+driver commands zero and idle at once (the drive has disarmed anyway); after a lost heartbeat it keeps feeding a
+ramp to zero and then commands idle (the drive may still hear us), and ``stop()`` waits for that before it raises.
 
 Acceleration limit: CAN Simple has no message for ``controller.config.vel_ramp_rate``. When the firmware's endpoint
 id of that property is given (``vel_ramp_rate_endpoint``, from the firmware's flat_endpoints.json), it is written
@@ -202,6 +203,8 @@ class ODriveCanTable(TurntableDriver):
         self._seen_closed_loop = False
         # command state (table frame, rad/s)
         self._feeding = False
+        self._halting = False  # ramping to zero blind after a lost heartbeat
+        self._halt_end_t = 0.0
         self._target_rad_s = 0.0
         self._setpoint_rad_s = 0.0
         self._setpoint_t = 0.0
@@ -257,12 +260,27 @@ class ODriveCanTable(TurntableDriver):
                 self._latch_fault(f"{self.where}: drive left closed loop without an error "
                                   f"(now {AXIS_STATE_NAMES.get(hb.axis_state, hb.axis_state)})")
 
-    def _latch_fault(self, text: str) -> None:
-        """Record the first fault, stop feeding the watchdog and command zero and idle (best effort)."""
+    def _latch_fault(self, text: str, blind: bool = False) -> None:
+        """Record the first fault and stop the motor.
+
+        A drive that disarmed itself (axis error, out of closed loop) gets zero and IDLE at once. A drive that
+        cannot be heard (``blind``: heartbeat lost) may still hear us: the supervisor keeps feeding a ramp to
+        zero at the last acceleration limit and then sends IDLE, a controlled stop instead of a coast; if the
+        drive hears nothing either, its own watchdog disarms it.
+        """
         with self._lock:
             if self._fault is None:
                 self._fault = text
-            was_feeding, self._feeding = self._feeding, False
+            if blind and self._feeding:
+                if not self._halting:
+                    self._halting = True
+                    self._target_rad_s = 0.0
+                    accel = self._accel_rad_s2 = self._accel_rad_s2 or self.stop_accel_rad_s2
+                    seen = abs(self._to_table(self._estimate[1])) if self._estimate else 0.0
+                    self._halt_end_t = (self._clock.now() + max(abs(self._setpoint_rad_s), seen) / accel
+                                        + self.feed_period_s)
+                return
+            was_feeding, self._feeding, self._halting = self._feeding, False, False
         if was_feeding:
             self._halt_quietly()
 
@@ -295,8 +313,11 @@ class ODriveCanTable(TurntableDriver):
                 feeding = self._feeding
                 if feeding:
                     setpoint = self._advance_setpoint(now)
+                    if self._halting and setpoint == 0.0 and now >= self._halt_end_t:
+                        self._feeding = self._halting = feeding = False  # blind halt done
+                        self._halt_quietly()
             if fault:
-                self._latch_fault(fault)
+                self._latch_fault(fault, blind=True)
             elif feeding:
                 try:
                     self._send(CMD_SET_INPUT_VEL, encode_set_input_vel(self._to_motor(setpoint)))
@@ -360,7 +381,7 @@ class ODriveCanTable(TurntableDriver):
         if self._heartbeat is None:
             raise DriverError(f"{self.where}: enable() before connect()")
         with self._lock:
-            self._feeding = False
+            self._feeding = self._halting = False
         t_clear = self._clock.now()
         self._send(CMD_CLEAR_ERRORS, encode_clear_errors())
         self._send(CMD_HEARTBEAT, remote=True)
@@ -417,6 +438,10 @@ class ODriveCanTable(TurntableDriver):
         self._send(CMD_SET_INPUT_VEL, encode_set_input_vel(self._to_motor(setpoint)))
 
     def stop(self, accel_rad_s2: float | None = None, timeout_s: float = 30.0) -> None:
+        with self._lock:
+            halting = self._halting
+        if halting:  # let the blind halt finish (a controlled stop if the drive hears us), then report the fault
+            self._wait_for(lambda: not self._halting, timeout_s, "halt after the lost heartbeat did not end")
         self._raise_if_fault()
         with self._lock:
             feeding = self._feeding
@@ -433,6 +458,10 @@ class ODriveCanTable(TurntableDriver):
                                                and self._estimate_t > t_cmd
                                                and abs(self._to_table(self._estimate[1])) <= self.rest_rate_rad_s),
                        timeout_s, f"table not at rest (|rate| <= {self.rest_rate_rad_s} rad/s)")
+        with self._lock:
+            halting = self._halting
+        if halting:  # the heartbeat went during the stop: finish the ramp blind, then report
+            self._wait_for(lambda: not self._halting, timeout_s, "halt after the lost heartbeat did not end")
         self._raise_if_fault()
 
     def _take_over(self) -> None:
@@ -457,7 +486,7 @@ class ODriveCanTable(TurntableDriver):
 
     def emergency_stop(self) -> None:
         with self._lock:
-            self._feeding = False
+            self._feeding = self._halting = False
         try:
             self._send(CMD_ESTOP)
         except Exception:  # noqa: BLE001 - never raises; the watchdog is the last line
@@ -471,12 +500,14 @@ class ODriveCanTable(TurntableDriver):
             hb_t, est_t = self._heartbeat_t, self._estimate_t
         if hb_t is None or now - hb_t > self.heartbeat_timeout_s:
             self._latch_fault(f"{self.where}: no heartbeat for "
-                              f"{'ever' if hb_t is None else f'{now - hb_t:.3f} s'} (limit {self.heartbeat_timeout_s} s)")
+                              f"{'ever' if hb_t is None else f'{now - hb_t:.3f} s'} (limit {self.heartbeat_timeout_s} s)",
+                              blind=True)
             self._raise_if_fault()
         if est_t is None or now - est_t > self.estimate_max_age_s:
             self._send(CMD_GET_ENCODER_ESTIMATES, remote=True)
-            self._wait_for(lambda: self._estimate_t is not None and self._estimate_t > now,
-                           self.heartbeat_timeout_s, "no encoder estimates")
+            self._wait_for(lambda: self._fault or (self._estimate_t is not None and self._estimate_t > now),
+                           self.heartbeat_timeout_s + self.feed_period_s, "no encoder estimates")
+            self._raise_if_fault()  # the drive fell silent altogether (the supervisor saw the heartbeat go)
         with self._lock:
             pos, vel = self._estimate
             hb = self._heartbeat

@@ -12,7 +12,8 @@ that a codec mistake in the driver is not mirrored here. What it models:
 * watchdog: in closed loop, no Set_Input_* (or Set_Axis_State) for ``watchdog_timeout_s`` -> WATCHDOG_TIMER_EXPIRED;
 * cyclic Heartbeat and Get_Encoder_Estimates, and answers to RTRs (heartbeat, estimates, version, error);
 * faults on request: ``inject_fault("over_current")`` (CURRENT_LIMIT_VIOLATION), ``inject_fault("lost_bus")``
-  (the node goes deaf and mute until ``restore_bus()``, as with a pulled cable; its watchdog then expires).
+  (the node goes deaf and mute until ``restore_bus()``, as with a pulled cable; its watchdog then expires),
+  ``inject_fault("mute")`` (it stops sending but still obeys).
 
 Times (periods, timeouts) are seconds of the duck-typed ``clock`` (``now()``/``sleep()``), so a virtual clock
 that runs 50x faster makes them virtual seconds. The shaft (``sim.physics.ShaftTrajectory``) is commanded on the
@@ -118,6 +119,7 @@ class EmulatedODrive:
         self._commanded: tuple[float, float] | None = None  # (table rad/s, rad/s^2) last sent to the shaft
         self._shaft_t = self.clock.now()  # time of the last shaft command
         self._bus_lost = False
+        self._mute = False
         self.frames_received = 0
         self._notifier: can.Notifier | None = None
         self._thread: threading.Thread | None = None
@@ -144,18 +146,22 @@ class EmulatedODrive:
 
     # ------------------------------------------------------------------ faults on request
     def inject_fault(self, kind: str) -> None:
-        """``over_current``: CURRENT_LIMIT_VIOLATION, disarm. ``lost_bus``: stop hearing and sending frames."""
+        """``over_current``: CURRENT_LIMIT_VIOLATION, disarm. ``lost_bus``: stop hearing and sending frames.
+        ``mute``: stop sending but keep hearing (a broken TX line: the host loses the heartbeat, the drive obeys)."""
         with self._lock:
             if kind == "lost_bus":
                 self._bus_lost = True
+            elif kind == "mute":
+                self._mute = True
             elif kind in DISARM_REASONS:
                 self._error(DISARM_REASONS[kind], self.clock.now())
             else:
-                raise ValueError(f"unknown fault {kind!r}; expected 'lost_bus' or one of {sorted(DISARM_REASONS)}")
+                raise ValueError(f"unknown fault {kind!r}; expected 'lost_bus', 'mute' or one of "
+                                 f"{sorted(DISARM_REASONS)}")
 
     def restore_bus(self) -> None:
         with self._lock:
-            self._bus_lost = False
+            self._bus_lost = self._mute = False
 
     def snapshot(self) -> DriveSnapshot:
         with self._lock:
@@ -213,6 +219,8 @@ class EmulatedODrive:
         return self._frame(GET_ENCODER_ESTIMATES, struct.pack("<ff", pos_rev, vel_rev_s))
 
     def _send(self, frames: list[can.Message]) -> None:
+        if self._mute:
+            return
         for frame in frames:
             try:
                 self.bus.send(frame)

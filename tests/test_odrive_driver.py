@@ -297,3 +297,26 @@ def test_virtual_clock_fifty_times_faster():
         table.close()
         drive.close()
         dev_bus.shutdown()
+
+
+def test_lost_heartbeat_from_a_drive_that_still_hears_is_a_controlled_halt(rig):
+    """Broken drive TX: the driver cannot hear the drive but the drive hears it; ramp to zero, not coast."""
+    r = rig(drive_kw=dict(watchdog_timeout_s=0.3, vel_ramp_rate_rev_s2=10.0, coast_decel_rad_s2=0.25))
+    r.table.connect()
+    r.table.enable()
+    warnings = []
+    with pytest.raises(TableFault, match="no heartbeat"):
+        with table_safe_state(r.table, log_fn=warnings.append):
+            r.table.set_rate(2.0, 4.0)
+            r.wait_drive(lambda s: s.rate_rad_s > 1.99, 1.0, "spinning")
+            t_mute = r.drive.clock.now()
+            r.drive.inject_fault("mute")
+            while True:
+                r.table.state()
+                time.sleep(0.01)
+    snap = r.drive.snapshot()
+    assert snap.idle and snap.rate_rad_s == 0.0
+    # it was stopped by commands (a coast from 2 rad/s at 0.25 rad/s^2 would take 8 s), never by its watchdog
+    assert not snap.axis_error & ERR_WATCHDOG_TIMER_EXPIRED
+    assert r.drive.clock.now() - t_mute < r.table.heartbeat_timeout_s + 2.0 / 4.0 + 0.3
+    assert warnings and "no heartbeat" in warnings[0]
