@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import collections
 import logging
+import math
 import platform
 import threading
 import time
@@ -187,6 +188,8 @@ class ImuRecorder:
     kept in ``error`` for the runner.
     """
 
+    OFFSET_WINDOW_S = 120.0
+
     def __init__(self, imu, writer: RecordingWriter, sample_rate_hz: float, on_event: Callable[..., None],
                  *, clock=None, time_offset_s: float = 0.0, batch_wall_s: float = 0.05, read_timeout_s: float = 1.0):
         self.imu = imu
@@ -205,9 +208,13 @@ class ImuRecorder:
         self.latest_t: float | None = None
         self.first_t: float | None = None
         self._recent: collections.deque[float] = collections.deque(maxlen=4096)
-        # host clock at arrival minus IMU time, per recent sample: the smallest is the clock offset plus the
-        # least transport latency (a window, so that a real IMU's clock drift does not go stale)
-        self._arrival_offsets: collections.deque[float] = collections.deque(maxlen=1024)
+        self._recent_rate: collections.deque[float] = collections.deque(maxlen=4096)  # |gyro|, rad/s
+        # Host clock at arrival minus IMU time, per sample: the smallest is the clock offset plus the least
+        # transport latency. The window is long (OFFSET_WINDOW_S of IMU time) so that a backlog (an overloaded
+        # host, a fast virtual clock) does not pass for a clock offset, and short enough that a real IMU's
+        # clock drift against the host (~1e-4) stays far below the settling times.
+        self._arrival_offsets: collections.deque[float] = collections.deque(
+            maxlen=max(1000, int(self.OFFSET_WINDOW_S * sample_rate_hz)))
         self._buffer: list = []
         self._lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
@@ -271,6 +278,7 @@ class ImuRecorder:
             if self.first_t is None:
                 self.first_t = t
             self._recent.append(t)
+            self._recent_rate.append(math.sqrt(sum(x * x for x in s.gyro)))
             self.n_samples += 1
             self._cond.notify_all()
         if gap_samples > 0:
@@ -316,6 +324,12 @@ class ImuRecorder:
             check()
             if time.monotonic() > deadline:
                 raise RunAborted(f"no IMU sample after t = {t_mark} s within {timeout_wall_s} s of wall time")
+
+    def mean_rate(self, t0: float, t1: float) -> float | None:
+        """Mean |gyro| (rad/s) of the recent samples with t0 <= t <= t1, or None if there are none."""
+        with self._lock:
+            values = [w for t, w in zip(self._recent, self._recent_rate) if t0 <= t <= t1]
+        return sum(values) / len(values) if values else None
 
     def last_at_or_before(self, t_limit: float) -> float:
         with self._lock:
@@ -661,11 +675,12 @@ class Runner:
     MAX_SEGMENT_RETRIES = 3
 
     def _hold(self, duration: float, target: float, label: str) -> float:
-        """Record ``duration`` s of IMU clock from the next sample on, watching the table rate; returns the
-        segment's start. A segment holds no IMU gap: when samples go missing inside it, it starts again after
-        the gap (solvers may assume a uniform sample grid within a segment), up to MAX_SEGMENT_RETRIES times."""
+        """Record ``duration`` s of IMU clock from the first sample measured after now; returns the segment's
+        start. A segment is recorded again (up to MAX_SEGMENT_RETRIES times, then the run aborts) when IMU
+        samples go missing inside it (solvers may assume a uniform grid), when the table rate feedback leaves
+        the tolerance, or when the IMU itself did not see steady motion (:func:`unsteady_segment`)."""
         tol = 5 * self._tolerance(target)
-        warned = False
+        problem: dict = {}
         for attempt in range(self.MAX_SEGMENT_RETRIES + 1):
             # The segment starts with the first sample *measured* after now (the settling time is over), not the
             # first to arrive: under a fast virtual clock samples arrive seconds of virtual time late.
@@ -673,24 +688,36 @@ class Runner:
             start = self.recorder.wait_after(t_now, 10.0, self._check_recorder)
             n_gaps = len(self.recorder.gaps)
             end = start + duration
+            edge = min(0.5, duration / 4)  # s of IMU clock at each end of the segment for the steadiness check
+            rate_at_start = None
             while True:
                 new_gaps = [g for g in self.recorder.gaps[n_gaps:] if g[1] <= end]
                 if new_gaps:
+                    problem = dict(gap=list(new_gaps[0]), message=f"{label}: IMU samples missing inside the "
+                                                                  "segment; recording it again")
                     break
                 latest = self.recorder.latest_t
+                if rate_at_start is None and latest is not None and latest >= start + edge:
+                    rate_at_start = self.recorder.mean_rate(start, start + edge)
                 if latest is not None and latest >= end:
-                    return start
+                    rate_at_end = self.recorder.mean_rate(end - edge, end)
+                    problem = unsteady_segment(target, rate_at_start, rate_at_end, label)
+                    if problem is None:
+                        return start
+                    break
                 measured = self._poll(label, target, None if latest is None else end - latest)
-                if abs(measured - target) > tol and not warned:
-                    warned = True
-                    self.event("rate_deviation", level="warning", target_rad_s=target, measured_rad_s=measured,
-                               message=f"{label}: table rate {measured:.4f} rad/s, commanded {target} rad/s")
+                if abs(measured - target) > tol:
+                    problem = dict(target_rad_s=target, measured_rad_s=measured,
+                                   message=f"{label}: table rate {measured:.4f} rad/s, commanded {target} rad/s "
+                                           f"(tolerance {tol:.3g} rad/s); recording it again")
+                    self.event("rate_deviation", level="warning", **problem)
+                    self._wait_virtual(1.0, label + " settling again", target)
+                    break
                 self.clock.sleep(self.poll_s)
             if attempt < self.MAX_SEGMENT_RETRIES:
-                self.event("segment_retry", level="warning", start=start, gap=list(new_gaps[0]),
-                           message=f"{label}: IMU samples missing inside the segment; recording it again")
-        raise RunAborted(f"{label}: IMU samples kept going missing ({self.MAX_SEGMENT_RETRIES + 1} attempts); "
-                         f"check the IMU cable and port")
+                self.event("segment_retry", level="warning", start=start, attempt=attempt + 1, **problem)
+        raise RunAborted(f"{label}: no clean segment in {self.MAX_SEGMENT_RETRIES + 1} attempts "
+                         f"({problem['message']})")
 
     # ------------------------------------------------------------------ Ctrl-C
     def _handle_interrupt_in_motion(self) -> None:
@@ -748,6 +775,22 @@ class Runner:
         self.event("verdict", verdict=verdict, checks=[list(v) for v in verdicts])
         return RunResult(EXIT_FAIL if verdict == "FAIL" else EXIT_PASS, "complete", verdict, verdicts,
                          self.run_dir, cal)
+
+
+def unsteady_segment(target: float, rate_at_start: float | None, rate_at_end: float | None,
+                     label: str) -> dict | None:
+    """None if the IMU saw steady motion over a segment: |gyro| (rad/s) the same at both ends (within 1 % of the
+    commanded rate + 0.02 rad/s) and, in a spin, within 20 % of the commanded rate (scale errors are far smaller).
+    Otherwise what was wrong. This catches a segment that caught the end of a ramp, whatever the reason."""
+    if rate_at_start is None or rate_at_end is None:
+        return None  # too few samples kept to judge (very long segments); the table rate was watched
+    spread = abs(rate_at_end - rate_at_start)
+    if spread > 0.01 * abs(target) + 0.02 or (target and abs(rate_at_end - abs(target)) > 0.2 * abs(target)):
+        return dict(rate_at_start=rate_at_start, rate_at_end=rate_at_end,
+                    message=f"{label}: the IMU rate was {rate_at_start:.4f} rad/s at the start and "
+                            f"{rate_at_end:.4f} rad/s at the end (commanded {target} rad/s): not steady; "
+                            "recording it again")
+    return None
 
 
 # ============================================================================================== resume

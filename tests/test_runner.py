@@ -309,3 +309,52 @@ def test_resume_refuses_a_different_imu(tmp_path, short_procedure):
     assert result.message == ("the connected IMU reports serial 03700004, the run was started with 03700003; "
                               "connect the same unit to resume")
     assert snapshot.idle
+
+
+def test_a_slip_of_the_table_inside_a_segment_records_it_again(tmp_path, short_procedure):
+    """The table slips to 2.3 rad/s for a moment inside the spin (the drive's own feedback shows it): that
+    attempt is discarded, the segment recorded again once the rate is back."""
+    run = tmp_path / "run"
+
+    def slip(st):
+        t = st.clock.now()
+        st.world.shaft.command_rate(t + 1.5, 2.3, 5.0)
+        st.world.shaft.command_rate(t + 2.5, 2.0, 5.0)
+
+    result, snapshot, hook = _run(short_procedure, run, hook=Hook(2, slip))
+    assert result.exit_code == EXIT_PASS, result.message
+    journal = _journal(run)
+    retries = [e for e in journal if e["event"] == "segment_retry"]
+    assert retries and retries[0]["measured_rad_s"] > 2.05
+    spin = [s for s in read_recording(run).segments if s.mounting == 2 and s.kind == "spin"][0]
+    assert spin.start > retries[0]["start"]
+    _assert_agrees_with_truth(result.calibration, Calibration.read(run / "sim-truth.yaml"))
+
+
+def test_a_table_that_cannot_hold_its_rate_aborts_after_the_retries(tmp_path, short_procedure):
+    run = tmp_path / "run"
+    hook = Hook(2, lambda st: st.world.shaft.command_rate(st.clock.now() + 1.5, 2.3, 5.0))
+    result, snapshot, _ = _run(short_procedure, run, hook=hook)
+    assert result.exit_code == EXIT_ABORTED
+    assert result.message.startswith("mounting 2 step 2/3: no clean segment in 4 attempts (mounting 2 step 2/3: "
+                                     "table rate 2.3000 rad/s, commanded 2.0 rad/s")
+    assert len([e for e in _journal(run) if e["event"] == "segment_retry"]) == 3
+    _assert_aborted_cleanly(run, snapshot, completed=[1])
+
+
+@pytest.mark.parametrize("target, start, end, steady", [
+    (2.0, 1.99, 2.0, True),     # steady spin, a scale error of 0.5 %
+    (2.0, 2.1, 2.1, True),      # 5 % scale error: still steady
+    (2.0, 1.5, 2.0, False),     # the segment caught the end of the ramp
+    (2.0, 0.003, 0.004, False),  # the IMU never saw the spin
+    (0.0, 0.004, 0.005, True),  # at rest (gyro bias and noise)
+    (0.0, 0.4, 0.004, False),   # the end of a ramp down at the start of a stop
+    (2.0, None, 2.0, True),     # nothing to judge by
+])
+def test_unsteady_segment(target, start, end, steady):
+    from benchctl.runner import unsteady_segment
+
+    problem = unsteady_segment(target, start, end, "m1 s2")
+    assert (problem is None) == steady
+    if problem:
+        assert problem["message"].startswith("m1 s2: the IMU rate was") and "not steady" in problem["message"]
