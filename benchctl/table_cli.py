@@ -110,15 +110,24 @@ def run(args) -> int:
                 gear_ratio=args.gear_ratio, bus_kwargs=dict(args.bus_opt), **extra)
     previous = signal.signal(signal.SIGTERM, _on_sigterm)
     estopped: list[str] = []  # filled when the controlled stop failed and the emergency stop was used
-    outcome = lambda: ("controlled stop failed, drive emergency-stopped" if estopped
-                       else "table brought to rest and left idle")
+
+    def outcome() -> str:
+        if estopped:
+            return "controlled stop failed, drive emergency-stopped"
+        return "table brought to rest and left idle" if args.action == "spin" else "nothing was commanded to move"
+
     try:
         table.connect()
         if args.action == "status":
             _print_state(table)
         elif args.action == "stop":
-            table.stop(accel_rad_s2=args.accel)
-            table.disable()
+            try:
+                table.stop(accel_rad_s2=args.accel)
+                table.disable()
+            except BaseException as exc:
+                estopped.append(str(exc))
+                table.emergency_stop()
+                raise
             _print_state(table)
         else:
             _spin(table, args, estopped)
