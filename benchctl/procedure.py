@@ -112,15 +112,6 @@ def parse_quantity(value: Any, kind: str) -> float:
     return result
 
 
-def format_duration(seconds: float) -> str:
-    """``391.0`` -> ``"6 min 31 s"``."""
-    seconds = float(seconds)
-    if seconds < 60:
-        return f"{seconds:.1f} s"
-    minutes, rest = divmod(round(seconds), 60)
-    return f"{minutes} min {rest} s"
-
-
 # ============================================================================================== model
 @dataclass(frozen=True)
 class StopStep:

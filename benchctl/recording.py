@@ -427,13 +427,16 @@ class RecordingWriter:
         self.last_table_t: float | None = None
         self.n_samples = 0
         self.closed = False
+        if not _reopen:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+        self._lock_file = _lock_run_dir(self.run_dir)
         if _reopen:
             self._imu = open(self.run_dir / "imu.csv", "a", encoding="utf-8")
             table_path = self.run_dir / "table.csv"
             self._table = open(table_path, "a", encoding="utf-8") if table_path.exists() else None
         else:
-            self.run_dir.mkdir(parents=True, exist_ok=True)
             if (self.run_dir / "imu.csv").exists():
+                self._lock_file.close()
                 raise FileExistsError(f"{self.run_dir}: already holds a recording (imu.csv); choose a new "
                                       "directory or resume it")
             self._imu = open(self.run_dir / "imu.csv", "w", encoding="utf-8")
@@ -582,7 +585,7 @@ class RecordingWriter:
         if self.closed:
             return
         self.closed = True
-        for fh in (self._imu, self._table, self._journal):
+        for fh in (self._imu, self._table, self._journal, self._lock_file):
             if fh is not None:
                 fh.close()
 
@@ -591,6 +594,27 @@ class RecordingWriter:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _lock_run_dir(run_dir: Path):
+    """Hold ``RUN/.lock`` exclusively while writing (the OS drops it if the process dies): two processes
+    never write one run directory (say, a ``--resume`` of a run that is still going)."""
+    import fcntl
+
+    fh = open(run_dir / ".lock", "a+", encoding="utf-8")
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        fh.seek(0)
+        holder = fh.read().strip() or "?"
+        fh.close()
+        raise RecordingError(f"{run_dir}: is being written by another process (pid {holder}); wait for it to end "
+                             "or stop it first") from None
+    fh.seek(0)
+    fh.truncate()
+    fh.write(f"{os.getpid()}\n")
+    fh.flush()
+    return fh
 
 
 def _truncate_partial_line(path: Path) -> None:

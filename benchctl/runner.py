@@ -28,7 +28,7 @@ from typing import Any, Callable, Protocol
 import numpy as np
 
 from benchctl import __version__
-from benchctl.procedure import Mounting, Procedure, SpinStep, StopStep, Verdict, overall_verdict
+from benchctl.procedure import Mounting, Procedure, SpinStep, Verdict, overall_verdict
 from benchctl.recording import RecordingWriter, Segment, read_recording, utc_now_iso
 from drivers.base import DriverError, TableFault, table_safe_state
 
@@ -409,6 +409,8 @@ class Runner:
         self._completed: list[int] = list(resume.completed) if resume else []
         speed = float(getattr(self.clock, "speed", 1.0))
         self.poll_s = max(0.05, 0.005 * speed)  # virtual s between table polls (~5 ms of wall time)
+        # slack added to every motion timeout: 10 s, and at least 2 s of wall time under a fast virtual clock
+        self.slack_s = max(10.0, 2.0 * speed)
         self._bench_done_s = 0.0
         self._plan = procedure.plan()
 
@@ -641,7 +643,7 @@ class Runner:
         current = table.state().rate_rad_s
         ramp_s = abs(rate - current) / accel
         table.set_rate(rate, accel)
-        timeout_s = 1.5 * ramp_s + 20 * self.poll_s + 2.0
+        timeout_s = 1.5 * ramp_s + self.slack_s
         deadline = self.clock.now() + timeout_s
         while True:
             measured = self._poll(label + " ramp", rate)
@@ -659,7 +661,7 @@ class Runner:
         state = table.state()
         a = accel or 1.0
         ramp_s = abs(state.rate_rad_s) / a
-        table.stop(a, timeout_s=1.5 * ramp_s + 10.0)
+        table.stop(a, timeout_s=1.5 * ramp_s + self.slack_s)
         self._bench_done_s += ramp_s
         self._handle_interrupt_in_motion()
 
@@ -727,7 +729,7 @@ class Runner:
         self.event("interrupt", level="warning", message="Ctrl-C: bringing the table to a safe stop")
         table = self.station.table
         rate = abs(table.state().rate_rad_s)
-        table.stop(None, timeout_s=rate / 0.5 + 10.0)
+        table.stop(None, timeout_s=rate / 0.5 + self.slack_s)
         self.event("table_stopped", message="safe stop after Ctrl-C")
         self._ask_after_interrupt()
 

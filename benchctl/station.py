@@ -135,7 +135,6 @@ def load_station(path: str | os.PathLike) -> StationConfig:
         for key, value in sim.items():
             if key not in SIM_KEYS:
                 raise doc.error(("simulated", key), f"unknown key {key!r}; expected one of {', '.join(SIM_KEYS)}")
-            default = SIM_DEFAULTS[key]
             if key == "grade":
                 from sim.physics import SensorErrors
 
@@ -149,7 +148,6 @@ def load_station(path: str | os.PathLike) -> StationConfig:
                     key != "tilt_deg" and value < 0):
                 what = "a speed-up factor > 0" if key == "speed" else "a number" if key == "tilt_deg" else "a number >= 0"
                 raise doc.error(("simulated", key), f"expected {what}, got {value!r}")
-            del default
         return StationConfig(id=str(station_id), imu=None, table=None, site=site,
                              simulated={**SIM_DEFAULTS, **sim}, path=path, sha256=sha)
 
@@ -338,7 +336,7 @@ def _build_simulated(config: StationConfig, clock, site: dict, sample_rate_hz: f
     # a garbage collection) by its speed, and that must not pass for a silent device.
     speed = float(getattr(clock, "speed", 1.0))
     period = max(0.1, 0.01 * speed)
-    timeout = max(5 * period, 0.5 * speed)  # 0.5 s of wall time at any speed
+    timeout = max(5 * period, 2.0 * speed)  # 2 s of wall time at any speed: a loaded CI host stalls threads
     try:
         channel = f"benchctl-sim-{uuid.uuid4().hex}"
         drive_bus = can.Bus(interface="virtual", channel=channel)
@@ -359,7 +357,7 @@ def _build_simulated(config: StationConfig, clock, site: dict, sample_rate_hz: f
         port = emulator.start()
         closers.append(emulator.close)
         imu = XsensSerialImu(port=emulator.link_path or port, clock=clock, timeout_s=timeout,
-                             min_wall_timeout_s=0.5)
+                             min_wall_timeout_s=2.0)
         closers.append(imu.close)
     except BaseException:
         for closer in reversed(closers):

@@ -308,3 +308,15 @@ def test_yaml_syntax_error_and_missing_files(run, tmp_path):
         read_recording(run)
     with pytest.raises(RecordingError, match="no such file; expected a benchctl-recording/1 run directory"):
         read_recording(tmp_path / "nowhere")
+
+
+def test_one_writer_per_run_directory(tmp_path):
+    import os
+
+    first = RecordingWriter(tmp_path / "run", {"sample_rate_hz": 100.0})
+    with pytest.raises(RecordingError) as exc:
+        RecordingWriter.reopen(tmp_path / "run")
+    assert str(exc.value) == (f"{tmp_path / 'run'}: is being written by another process (pid {os.getpid()}); "
+                              "wait for it to end or stop it first")
+    first.close()
+    RecordingWriter.reopen(tmp_path / "run").close()  # free again once the first writer is closed

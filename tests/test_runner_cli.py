@@ -4,7 +4,6 @@ outside, and `--resume` of the aborted run."""
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -107,3 +106,32 @@ def test_check_prints_the_plan_or_the_located_error(tmp_path):
                                      "'duraton'; expected one of duration, settle")
     station = _benchctl("check", ROOT / "stations" / "bench-example.yaml")
     assert station.returncode == 0 and "table: odrive-can interface=socketcan" in station.stdout
+
+
+def test_sigkill_mid_run_leaves_a_resumable_recording(tmp_path):
+    """A crash (SIGKILL: no handler runs) loses at most the unflushed tail; --resume continues the run."""
+    proc_file = _procedure(tmp_path)
+    run = tmp_path / "run"
+    child = subprocess.Popen(BENCHCTL + ["run", str(proc_file), "--yes", "--json", "--out", str(run)],
+                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=ROOT)
+    mounting = 0
+    try:
+        for line in child.stdout:
+            entry = json.loads(line)
+            if entry["event"] == "mounting_start":
+                mounting = entry["mounting"]
+            if mounting == 2 and entry["event"] == "step_end" and entry["step"] == 1:
+                child.kill()
+                break
+        child.wait(timeout=30)
+    finally:
+        if child.poll() is None:
+            child.kill()
+    meta = yaml.safe_load((run / "run.yaml").read_text())
+    assert meta["status"] == "running"  # nobody could mark it
+    assert meta["progress"]["completed_mountings"] == [1]
+    resumed = _benchctl("run", "--resume", run, "--yes")
+    assert resumed.returncode == 0, resumed.stderr
+    assert "RESULT: PASS" in resumed.stdout
+    meta = yaml.safe_load((run / "run.yaml").read_text())
+    assert [s["mounting"] for s in meta["segments"]] == [1, 1, 1, 2, 2, 2, 3, 3, 3]
