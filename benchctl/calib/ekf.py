@@ -1,0 +1,904 @@
+"""Parusnikov's generalized (extended) Kalman filter (seed paper section 3; algorithms.md section 4).
+
+The filter runs through the continuous record of every mounting (stops, ramps and spins):
+
+* **Attitude** L~ (IMU z -> local level n, ENU) is propagated by Poisson's equation dL/dt = L [w~ x] with the
+  *corrected* rate w~ = S_w w' + b_w of the current estimate, at the full sample rate: each step is the exact
+  rotation of the trapezoidal rate increment plus the coning term (w_{j-1} x w_j) dt^2 / 12.
+* **Measurement** (seed paper eq. 3, generalized form) Z_f = L~ (S_f f' + b_f) + g_n, g_n = (0, 0, -g): the
+  calibrated specific force against gravity, zero for the true calibration and attitude. Linearised with
+  errors delta = true - estimate and L~ = exp([beta x]) L (algorithms.md 4.2):
+
+      Z_f ~ [g_n x] beta - L (dS_f f' + db_f) + L [w x]^2 dr + v,      d beta / dt = -L (dS_w w' + db_w) + L n_w.
+
+* **State**: beta (3), S_f in the requested gauge (6: symmetric or upper-triangular entries), b_f (3), S_w (9),
+  b_w (3) [, lever arm r (3)]; parameters are constants. After every update the estimated errors are folded
+  into L~ and the parameters (feedback form).
+* **Restart** at every mounting: static alignment of the tilt on the first second of its first stop, with the
+  alignment error's cross-covariance with the parameters (algorithms.md 4.2): beta = K_h L H_f dtheta + noise,
+  P_bt = K_h L H_f P_tt, P_bb = K_h L H_f P_tt H_f^T L^T K_h^T + P_align. Parameters and their covariance are
+  kept. The azimuth is arbitrary (Earth rate neglected, as in the paper): its error is an unobservable sink.
+
+Three things make the textbook filter work on this bench (each was found necessary; see README_ekf.md):
+
+1. **First-estimate Jacobians on fixed references** (:class:`_Reference`). Jacobians evaluated on raw samples
+   regress noise on noise (errors in variables: S_f and S_w are pulled towards zero); evaluated on the running
+   estimate they make unobservable directions look observable, so the filter grows over-confident and
+   diverges at the next mounting (the EKF inconsistency known from SLAM). Per mounting the Jacobians use a
+   noise-free fit of the raw specific force in the table-angle domain, the rate along the shaft, and the
+   alignment attitude turned by the table angle.
+2. **Annealed passes.** The first pass assumes ``anneal`` times the sensor noise (at least ANNEAL_MIN_*): with
+   moderate gains the linearisation errors of a nominal start cannot throw it out of the linear zone. The last
+   pass starts again from the prior covariance, about the previous pass's estimate, with the real noise; its
+   estimate and covariance are the result, so no data are counted twice (algorithms.md 4.3 "repeated passes").
+3. **Block measurements.** The covariance is updated on the mean of the per-sample Z_f over short blocks
+   (0.1 s while the table moves, 0.5 s at rest) while the attitude is propagated at the full rate. The block
+   model is exact to first order: its Jacobian is the block mean of the per-sample ones (including the drift
+   that the gyro errors cause inside the block), its noise the averaged accelerometer noise plus the averaged
+   attitude random walk, whose correlation with the block's process noise is carried in the update (the joint
+   Gaussian of the block-end state and the block measurement). Only the variation of the Jacobian inside a
+   block is lost; it carries the signal at w and 2w, a fraction of about (k w T_b)^2 / 12 of it for harmonic
+   k: 0.5 % at 2 rad/s and T_b = 0.1 s.
+
+The recursion is compiled with numba (plain Python without it, ~100x slower): its cost is the overhead of
+tiny 3x3 and 24x24 operations, which numpy cannot vectorise across the sequential blocks.
+
+**Consistency and divergence.** The normalised innovation squared (NIS; chi^2 with 3 degrees of freedom per
+block for a consistent filter) is reported per mounting in ``extra``. Innovations beyond the linear zone, NIS
+far above its expectation over a window, or absurd parameters raise :class:`SolverDiverged`, never a result.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from benchctl.calib.model import Calibration
+
+# ----------------------------------------------------------------------------------------------- constants
+ALIGN_S = 1.0  # s of the first stop used by the static alignment
+BLOCK_MOVING_S = 0.1  # s per measurement block while the table may move (ramps, spins)
+BLOCK_STOP_S = 0.5  # s per measurement block inside a stop segment
+SIGMA_FLOOR_F = 1e-4  # m/s^2 per sample: least noise assumed (noise-free simulations: the model error; P conditioning)
+SIGMA_FLOOR_W = 1e-5  # rad/s per sample
+ANNEAL_MIN_F = 0.03  # m/s^2 per sample: least noise assumed by the first of several passes
+ANNEAL_MIN_W = 0.03  # rad/s per sample
+CHI2_3DOF_99 = 11.345  # 99 % point of chi^2 with 3 degrees of freedom
+
+
+@dataclass(frozen=True)
+class Prior:
+    """1-sigma of the initial parameter errors around the starting point (a datasheet-level MEMS prior).
+
+    matrix: entries of S_f and S_w (scale factors and misalignments, dimensionless); accel_bias m/s^2;
+    gyro_bias rad/s; lever_arm m.
+    """
+
+    matrix: float = 0.05
+    accel_bias_m_s2: float = 0.5
+    gyro_bias_rad_s: float = 0.05
+    lever_arm_m: float = 0.1
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Divergence tests. innovation_rad: largest tolerated block innovation in units of g (the attitude error
+    at which the linearisation fails); nis_window_s / nis_limit: the NIS per degree of freedom averaged over a
+    window of this length must stay below the limit; matrix / accel_bias / gyro_bias: physically sane
+    parameters (|S - I| entries, |b| in m/s^2 and rad/s)."""
+
+    innovation_rad: float = 0.2
+    nis_window_s: float = 10.0
+    nis_limit: float = 25.0
+    matrix: float = 0.5
+    accel_bias_m_s2: float = 5.0
+    gyro_bias_rad_s: float = 0.5
+
+
+class SolverDiverged(RuntimeError):
+    """The filter left its linear zone or became inconsistent; the message says where and what to try."""
+
+
+# ----------------------------------------------------------------------------------------------- helpers
+def _rotations(phi: np.ndarray) -> np.ndarray:
+    """exp([phi x]) for rotation vectors phi (M,3): Rodrigues, R = cos a I + sinc a [phi x] + b phi phi^T."""
+    a2 = np.einsum("ij,ij->i", phi, phi)
+    a = np.sqrt(a2)
+    small = a < 1e-4
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sinc = np.where(small, 1.0 - a2 / 6.0 + a2 * a2 / 120.0, np.sin(a) / np.where(small, 1.0, a))
+        b = np.where(small, 0.5 - a2 / 24.0 + a2 * a2 / 720.0, (1.0 - np.cos(a)) / np.where(small, 1.0, a2))
+    R = b[:, None, None] * phi[:, :, None] * phi[:, None, :]
+    c = np.cos(a)
+    R[:, 0, 0] += c
+    R[:, 1, 1] += c
+    R[:, 2, 2] += c
+    sp = sinc[:, None] * phi
+    R[:, 0, 1] -= sp[:, 2]
+    R[:, 1, 0] += sp[:, 2]
+    R[:, 0, 2] += sp[:, 1]
+    R[:, 2, 0] -= sp[:, 1]
+    R[:, 1, 2] -= sp[:, 0]
+    R[:, 2, 1] += sp[:, 0]
+    return R
+
+
+def _rotation(phi: np.ndarray) -> np.ndarray:
+    return _rotations(phi[None, :])[0]
+
+
+def _align(f_body: np.ndarray) -> np.ndarray:
+    """Attitude L (z -> n) that puts the body vector f_body (measured specific force at rest) on the up axis;
+    the azimuth is the one of the smallest such rotation."""
+    u = f_body / np.linalg.norm(f_body)
+    up = np.array([0.0, 0.0, 1.0])
+    axis = np.cross(u, up)
+    s, c = np.linalg.norm(axis), float(u @ up)
+    if s < 1e-12:
+        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    return _rotation(axis / s * np.arctan2(s, c))
+
+
+def gauge_basis(gauge: str) -> np.ndarray:
+    """D (9x6): vec_row(S_f) = D p for the 6 free entries p = (S11, S22, S33, S12, S13, S23) of the gauge."""
+    D = np.zeros((9, 6))
+    for k, (i, j) in enumerate(((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))):
+        D[3 * i + j, k] = 1.0
+        if gauge == "symmetric":
+            D[3 * j + i, k] = 1.0
+        elif gauge != "upper-triangular":
+            raise ValueError(f"gauge must be 'symmetric' or 'upper-triangular', got {gauge!r}")
+    return D
+
+
+def estimate_noise(recording) -> tuple[float, float]:
+    """White-noise 1-sigma per sample (accelerometer m/s^2, gyro rad/s) from the stop segments: the RMS over
+    the three axes of std(first difference) / sqrt(2), which ignores a slow drift of the mean."""
+    df, dw = [], []
+    for seg in recording.segments:
+        if seg.kind != "stop":
+            continue
+        sl = recording.segment_samples(seg)
+        if sl.stop - sl.start >= 3:
+            df.append(np.diff(recording.accel[sl], axis=0))
+            dw.append(np.diff(recording.gyro[sl], axis=0))
+    if not df:
+        raise ValueError("the recording has no stop segment to estimate the sensor noise from; "
+                         "pass noise=(sigma_f m/s^2, sigma_w rad/s)")
+    sf = float(np.sqrt(np.mean(np.concatenate(df) ** 2) / 2.0))
+    sw = float(np.sqrt(np.mean(np.concatenate(dw) ** 2) / 2.0))
+    return max(sf, SIGMA_FLOOR_F), max(sw, SIGMA_FLOOR_W)
+
+
+# ----------------------------------------------------------------------------------------------- kernel
+# The block recursion is compiled with numba when it is installed (about 30x faster than numpy on 3x3
+# and 24x24 operations, whose cost is call overhead); without numba the same code runs as plain Python.
+try:
+    from numba import njit
+except ImportError:  # pragma: no cover - exercised only where numba is missing
+    def njit(*args, **kwargs):
+        return (lambda f: f) if not args or not callable(args[0]) else args[0]
+
+
+@njit(cache=True)
+def _rodrigues(p0, p1, p2, out):
+    """exp([p x]) into out (3x3)."""
+    a2 = p0 * p0 + p1 * p1 + p2 * p2
+    if a2 < 1e-8:
+        s = 1.0 - a2 / 6.0 + a2 * a2 / 120.0
+        b = 0.5 - a2 / 24.0 + a2 * a2 / 720.0
+        c = 1.0 - a2 / 2.0 + a2 * a2 / 24.0
+    else:
+        a = np.sqrt(a2)
+        s = np.sin(a) / a
+        b = (1.0 - np.cos(a)) / a2
+        c = np.cos(a)
+    out[0, 0] = c + b * p0 * p0
+    out[1, 1] = c + b * p1 * p1
+    out[2, 2] = c + b * p2 * p2
+    out[0, 1] = b * p0 * p1 - s * p2
+    out[1, 0] = b * p0 * p1 + s * p2
+    out[0, 2] = b * p0 * p2 + s * p1
+    out[2, 0] = b * p0 * p2 - s * p1
+    out[1, 2] = b * p1 * p2 - s * p0
+    out[2, 1] = b * p1 * p2 + s * p0
+
+
+@njit(cache=True)
+def _linearise_block(k, e, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, S_f, b_f, S_w, b_w, r, L, D, lever,
+                     g, sigma_w, H, Phi_end, L_end):
+    """Propagate the attitude L from sample k through e (Poisson's equation with the corrected rate: exact
+    rotation of the trapezoidal increment plus coning) and linearise the block-mean measurement
+    Z_f = L~ (S_f f' + b_f) + g_n about the estimate, with the Jacobians on the mounting's fixed references.
+
+    The Jacobians are evaluated at the reference attitude L_ref (see :class:`_Reference`).
+    Fills H (3,n) w.r.t. the state at sample k, Phi_end (3,12) (beta at e from the gyro errors) and L_end;
+    returns (z0, z1, z2, Q_end, s_cross, s_mean, azimuth): the innovation in the reference level frame, the
+    attitude random walk's variance over the block, its covariance with the block mean and the block mean's
+    own variance (rad^2 per axis), and the running attitude's azimuth relative to the reference.
+    """
+    M = e - k
+    # azimuth of the running attitude relative to the reference (see _Filter.block)
+    e10 = 0.0
+    e01 = 0.0
+    e00 = 0.0
+    e11 = 0.0
+    for c in range(3):
+        e10 += L[1, c] * L_ref[k, 0, c]
+        e01 += L[0, c] * L_ref[k, 1, c]
+        e00 += L[0, c] * L_ref[k, 0, c]
+        e11 += L[1, c] * L_ref[k, 1, c]
+    az = np.arctan2(e10 - e01, e00 + e11)
+
+    z = np.zeros(3)
+    F4 = np.zeros((3, 3, 4))
+    G0 = np.zeros((3, 3, 4))
+    G1 = np.zeros((3, 3, 4))
+    A = np.zeros((3, 3))
+    R = np.empty((3, 3))
+    Lc = L.copy()
+    Lt = np.empty((3, 3))
+    Lj = np.empty((3, 3))  # attitude of the Jacobians at sample i
+    Lmid = np.empty((3, 3))  # ... and between samples i-1 and i
+    wp = np.empty(3)
+    wc = np.empty(3)
+    fc = np.empty(3)
+    for a in range(3):
+        wp[a] = b_w[a] + S_w[a, 0] * w_raw[k, 0] + S_w[a, 1] * w_raw[k, 1] + S_w[a, 2] * w_raw[k, 2]
+    q_end = 0.0
+    s_cross = 0.0
+    s_mean = 0.0
+    for j in range(1, M + 1):
+        i = k + j
+        dt = t[i] - t[i - 1]
+        for a in range(3):
+            wc[a] = b_w[a] + S_w[a, 0] * w_raw[i, 0] + S_w[a, 1] * w_raw[i, 1] + S_w[a, 2] * w_raw[i, 2]
+        h = dt * dt / 12.0
+        p0 = 0.5 * (wp[0] + wc[0]) * dt + (wp[1] * wc[2] - wp[2] * wc[1]) * h
+        p1 = 0.5 * (wp[1] + wc[1]) * dt + (wp[2] * wc[0] - wp[0] * wc[2]) * h
+        p2 = 0.5 * (wp[2] + wc[2]) * dt + (wp[0] * wc[1] - wp[1] * wc[0]) * h
+        _rodrigues(p0, p1, p2, R)
+        for a in range(3):
+            for b in range(3):
+                Lt[a, b] = Lc[a, 0] * R[0, b] + Lc[a, 1] * R[1, b] + Lc[a, 2] * R[2, b]
+        Lc[:, :] = Lt
+        for a in range(3):
+            for b in range(3):
+                Lj[a, b] = L_ref[i, a, b]
+                Lmid[a, b] = 0.5 * (L_ref[i - 1, a, b] + L_ref[i, a, b])
+        for a in range(3):
+            fc[a] = b_f[a] + S_f[a, 0] * f_raw[i, 0] + S_f[a, 1] * f_raw[i, 1] + S_f[a, 2] * f_raw[i, 2]
+        if lever:  # remove the centripetal term of the current lever-arm estimate: f - [w x]^2 r
+            wr_dot = wc[0] * r[0] + wc[1] * r[1] + wc[2] * r[2]
+            w2 = wc[0] * wc[0] + wc[1] * wc[1] + wc[2] * wc[2]
+            for a in range(3):
+                fc[a] -= wc[a] * wr_dot - w2 * r[a]
+        for a in range(3):
+            z[a] += Lc[a, 0] * fc[0] + Lc[a, 1] * fc[1] + Lc[a, 2] * fc[2]
+        # Jacobians on the references
+        ci = (M - j + 1) / M  # weight of this increment in the block mean of beta
+        for nn in range(3):
+            for a in range(3):
+                lr = Lj[nn, a]
+                for c in range(3):
+                    F4[nn, a, c] += lr * f_reg[i, c]
+                F4[nn, a, 3] += lr
+                lg = Lmid[nn, a] * dt
+                for c in range(3):
+                    v = lg * 0.5 * (w_reg[i - 1, c] + w_reg[i, c])
+                    G0[nn, a, c] += v
+                    G1[nn, a, c] += ci * v
+                G0[nn, a, 3] += lg
+                G1[nn, a, 3] += ci * lg
+        if lever:
+            w2 = w_ref[i, 0] ** 2 + w_ref[i, 1] ** 2 + w_ref[i, 2] ** 2
+            for nn in range(3):
+                lw = Lj[nn, 0] * w_ref[i, 0] + Lj[nn, 1] * w_ref[i, 1] + Lj[nn, 2] * w_ref[i, 2]
+                for b in range(3):
+                    A[nn, b] += lw * w_ref[i, b] - w2 * Lj[nn, b]
+        q = (sigma_w * dt) ** 2
+        q_end += q
+        s_cross += q * ci
+        s_mean += q * ci * ci
+        wp[:] = wc
+    L_end[:, :] = Lc
+    ca = np.cos(az)
+    sa = np.sin(az)
+    z0 = z[0] / M
+    z1 = z[1] / M
+    z2 = z[2] / M - g
+    # innovation back into the reference level frame (rotation by -az about the vertical)
+    zr0 = ca * z0 + sa * z1
+    zr1 = -sa * z0 + ca * z1
+
+    n = H.shape[1]
+    for a in range(3):
+        for b in range(n):
+            H[a, b] = 0.0
+    H[0, 1] = g  # [g_n x], g_n = (0, 0, -g)
+    H[1, 0] = -g
+    for nn in range(3):
+        for p in range(6):
+            acc = 0.0
+            for a in range(3):
+                for c in range(3):
+                    acc += F4[nn, a, c] * D[3 * a + c, p]
+            H[nn, 3 + p] = -acc / M
+        for a in range(3):
+            H[nn, 9 + a] = -F4[nn, a, 3] / M
+        for a in range(3):
+            for c in range(3):
+                Phi_end[nn, 3 * a + c] = -G0[nn, a, c]
+            Phi_end[nn, 9 + a] = -G0[nn, a, 3]
+    # H_beta @ Phi_mean: row 0 = g * Phi_mean[1], row 1 = -g * Phi_mean[0]
+    for a in range(3):
+        for c in range(3):
+            H[0, 12 + 3 * a + c] = -g * G1[1, a, c]
+            H[1, 12 + 3 * a + c] = g * G1[0, a, c]
+        H[0, 21 + a] = -g * G1[1, a, 3]
+        H[1, 21 + a] = g * G1[0, a, 3]
+    if lever:
+        for nn in range(3):
+            for b in range(3):
+                H[nn, 24 + b] = A[nn, b] / M
+    return zr0, zr1, z2, q_end, s_cross, s_mean, az
+
+
+@njit(cache=True)
+def _run_blocks(ends, update, k_start, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, S_f, b_f, S_w, b_w, r, L,
+                P, D, lever, g, sigma_f, sigma_w, innovation_limit, m0, nis_out, znorm_out):
+    """The filter over one mounting's blocks (end indices ``ends``, from sample k_start); updates the state
+    (S_f, b_f, S_w, b_w, r, L, P) in place. m0: the error state's mean at the start (zero, except when the
+    mounting is re-run about a new linearisation point). Returns (status, block): status 0 = done,
+    1 = non-finite state, 2 = innovation beyond ``innovation_limit`` (m/s^2) at that block."""
+    n = P.shape[0]
+    H = np.zeros((3, n))
+    Phi = np.zeros((3, 12))
+    L_end = np.empty((3, 3))
+    Rfb = np.empty((3, 3))
+    m = m0.copy()  # error-state mean (zero after the first feedback)
+    k = k_start
+    for bi in range(len(ends)):
+        e = ends[bi]
+        z0, z1, z2, q_end, s_cross, s_mean, az = _linearise_block(
+            k, e, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, S_f, b_f, S_w, b_w, r, L, D, lever, g, sigma_w,
+            H, Phi, L_end)
+        M = e - k
+        k = e
+        z = np.array([z0, z1, z2]) - H @ m  # innovation against the mean
+        znorm_out[bi] = np.sqrt(z0 * z0 + z1 * z1 + z2 * z2)
+        m_end = m.copy()
+        m_end[0:3] += Phi @ m[12:24]
+        PH = P @ np.ascontiguousarray(H.T)  # (n,3), the prior at the block start
+        # prediction to the block end: only the beta rows change (parameters are constants)
+        T = P[0:3, :] + Phi @ np.ascontiguousarray(P[12:24, :])
+        Pbb = T[:, 0:3] + np.ascontiguousarray(T[:, 12:24]) @ np.ascontiguousarray(Phi.T)
+        for a in range(3):
+            Pbb[a, a] += q_end
+        P[0:3, :] = T
+        P[:, 0:3] = T.T
+        P[0:3, 0:3] = 0.5 * (Pbb + Pbb.T)
+        if update[bi]:
+            # joint Gaussian of (block-end state, block-mean measurement), conditioned on the measurement
+            S = H @ PH
+            rm = sigma_f * sigma_f / M
+            S[0, 0] += rm + s_mean * g * g
+            S[1, 1] += rm + s_mean * g * g
+            S[2, 2] += rm
+            cross = PH.copy()
+            cross[0:3, :] += Phi @ np.ascontiguousarray(PH[12:24, :])
+            cross[0, 1] -= s_cross * g  # + s_cross H_beta^T
+            cross[1, 0] += s_cross * g
+            Sinv = np.linalg.inv(S)
+            K = cross @ Sinv
+            dx = m_end + K @ z
+            P -= K @ np.ascontiguousarray(cross.T)
+            for a in range(n):
+                for b in range(a + 1, n):
+                    v = 0.5 * (P[a, b] + P[b, a])
+                    P[a, b] = v
+                    P[b, a] = v
+            nis_out[bi] = z @ (Sinv @ z)
+            if not np.isfinite(nis_out[bi]):
+                return 1, bi
+        else:
+            nis_out[bi] = np.nan
+            dx = m_end
+        if not np.all(np.isfinite(dx)):
+            return 1, bi
+        if znorm_out[bi] > innovation_limit:
+            return 2, bi
+        m[:] = 0.0  # the feedback below folds the mean into the estimate
+        # beta_3 (azimuth) is a sink: neither fed back nor kept (see _Filter.run)
+        for a in range(n):
+            P[2, a] = 0.0
+            P[a, 2] = 0.0
+        # feedback, the attitude correction turned from the reference level frame into the running one
+        ca = np.cos(az)
+        sa = np.sin(az)
+        _rodrigues(-(ca * dx[0] - sa * dx[1]), -(sa * dx[0] + ca * dx[1]), 0.0, Rfb)
+        L[:, :] = Rfb @ L_end
+        for p in range(9):
+            acc = 0.0
+            for q6 in range(6):
+                acc += D[p, q6] * dx[3 + q6]
+            S_f[p // 3, p % 3] += acc
+        for a in range(3):
+            b_f[a] += dx[9 + a]
+            b_w[a] += dx[21 + a]
+        for p in range(9):
+            S_w[p // 3, p % 3] += dx[12 + p]
+        if lever:
+            for a in range(3):
+                r[a] += dx[24 + a]
+    return 0, len(ends)
+
+
+# ----------------------------------------------------------------------------------------------- references
+@dataclass
+class _Reference:
+    """The fixed references of one mounting, arrays over its samples (index 0 = the mounting's first sample).
+
+    The Jacobians are evaluated on these (first-estimate Jacobians), never on the raw samples or on the
+    running estimate:
+
+    * raw samples as regressors: their noise is also in the innovation, and regressing one on the other pulls
+      S_f and S_w towards zero along every direction the signal does not excite (errors in variables);
+    * the running estimate (attitude, parameters): it moves with every update, so that directions which are
+      unobservable (tilt against accelerometer bias at a stop, shaft tilt against the bias along the shaft in a
+      spin) look observable after a few updates; the filter grows over-confident and diverges at the next
+      mounting (the EKF inconsistency known from SLAM).
+
+    f_reg: raw specific force, the angle-domain fit of :func:`_mounting_reference`; w_reg: raw rate, its part
+    along the shaft only; L_ref: the attitude of the alignment turned about the shaft axis by the table angle
+    kappa psi; w_ref: the calibrated table rate along that axis (lever-arm term). L_ref and w_ref depend on the
+    estimate at the mounting's start and are set by :meth:`attach`; a mounting is therefore filtered twice, the
+    second time about the first run's result (:func:`_filter_pass`).
+    """
+
+    f_reg: np.ndarray
+    w_reg: np.ndarray
+    steady: np.ndarray
+    axis_raw: np.ndarray | None  # shaft axis in raw gyro coordinates (None: the mounting does not turn)
+    psi: np.ndarray  # table angle (rad), kappa-scaled
+    rate: np.ndarray  # table rate (rad/s), kappa-scaled
+    fit_rms: float
+    kappa: float
+    L_ref: np.ndarray | None = None
+    w_ref: np.ndarray | None = None
+
+    def attach(self, L0: np.ndarray, k0: int, S_w: np.ndarray) -> None:
+        """References for the alignment L0 at sample k0 and the gyro calibration S_w (for the axis)."""
+        n = len(self.psi)
+        if self.axis_raw is None:
+            self.L_ref = np.ascontiguousarray(np.broadcast_to(L0, (n, 3, 3)))
+            self.w_ref = np.zeros((n, 3))
+            return
+        u = S_w @ self.axis_raw
+        u /= np.linalg.norm(u)
+        self.L_ref = np.ascontiguousarray(L0[None] @ _rotations(np.outer(self.psi - self.psi[k0], u)))
+        self.w_ref = np.ascontiguousarray(self.rate[:, None] * u)
+
+
+def _moving_average(x: np.ndarray, h: int) -> np.ndarray:
+    """Centred moving average of +-h samples (shorter at the ends), (N,k)."""
+    n = len(x)
+    c = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(x, axis=0)])
+    i = np.arange(n)
+    lo, hi = np.clip(i - h, 0, n), np.clip(i + h + 1, 0, n)
+    return (c[hi] - c[lo]) / (hi - lo)[:, None]
+
+
+def _gyro_regressor(recording, sl: slice, half_window_s: float = 0.5):
+    """Raw gyro rate (N,3) for the Jacobians of one mounting and the mask of its steady samples: the mean over
+    each steady segment (the true rate is constant there), a moving average of +-half_window_s elsewhere
+    (ramps, settling), so that the regressor's noise is not that of the block it is used in."""
+    w = recording.gyro[sl]
+    fs = 1.0 / np.median(np.diff(recording.t[sl]))
+    reg = _moving_average(w, max(1, int(round(half_window_s * fs))))
+    steady = np.zeros(len(w), bool)
+    for seg in recording.segments:
+        ss = recording.segment_samples(seg)
+        lo, hi = max(ss.start, sl.start) - sl.start, min(ss.stop, sl.stop) - sl.start
+        if hi > lo:
+            reg[lo:hi] = w[lo:hi].mean(axis=0)
+            steady[lo:hi] = True
+    return reg, steady
+
+
+def _mounting_reference(recording, m, sl: slice, lever_arm: bool) -> _Reference:
+    """The fixed regressors of mounting ``m`` (see :class:`_Reference`).
+
+    The accelerometer regressor fits the whole continuous record to y = A + R cos(psi) + I sin(psi)
+    [+ C rate^2] (algorithms.md 2.3, in the angle domain): while the IMU turns about the fixed shaft that is the
+    exact form of the raw signal, so the fit is clean (noise averaged over the mounting) and fixed.
+    psi = kappa * the integral of the raw rate about the shaft axis (minus its value at rest); kappa, the raw
+    gyro scale about the shaft, starts from the spin rate of the accelerometer spectrum (fft.spin_rate) and is
+    polished by Gauss-Newton on the angle-domain fit.
+    """
+    from benchctl.calib.fft import spin_rate
+
+    t, f, w = recording.t[sl], recording.accel[sl], recording.gyro[sl]
+    n = len(t)
+    w_reg, steady = _gyro_regressor(recording, sl)
+    segs = [s for s in recording.segments if s.mounting == m]
+    local = [(s, recording.segment_samples(s)) for s in segs]
+    local = [(s, slice(ss.start - sl.start, ss.stop - sl.start)) for s, ss in local]
+    stops = [ss for s, ss in local if s.kind == "stop"]
+    spins = [(s, ss) for s, ss in local if s.kind == "spin" and ss.stop - ss.start >= 10]
+    rest = np.concatenate([w[ss] for ss in stops]).mean(axis=0) if stops else np.zeros(3)
+    if not spins:
+        fs = 1.0 / np.median(np.diff(t))
+        reg = _moving_average(f, max(1, int(round(0.5 * fs))))
+        for ss in stops:
+            reg[ss] = f[ss].mean(axis=0)
+        return _Reference(reg, w_reg, steady, None, np.zeros(n), np.zeros(n), float("nan"), float("nan"))
+
+    u = np.concatenate([w[ss] for _, ss in spins]).mean(axis=0) - rest
+    u /= np.linalg.norm(u)
+    # table rate and angle: the raw rate about the axis (it follows ramps and any rate wobble), zero in stops
+    # so that the reference is exactly constant there
+    rate = (w - rest) @ u
+    for ss in stops:
+        rate[ss] = 0.0
+    psi = np.concatenate([[0.0], np.cumsum(0.5 * (rate[1:] + rate[:-1]) * np.diff(t))])
+    # the true raw rate is rest + u * rate: the gyro regressor keeps only the along-shaft noise, where the
+    # signal (the table rate) dwarfs it
+    w_reg = rest + rate[:, None] * u
+    kappas, weights = [], []
+    for seg, ss in spins:
+        i0, i1 = ss.start, ss.stop - 1
+        raw_mean_rate = (psi[i1] - psi[i0]) / (t[i1] - t[i0])
+        kappas.append(spin_rate(t[ss], f[ss], seg.rate) / abs(raw_mean_rate))
+        weights.append(i1 - i0)
+    kappa = float(np.average(kappas, weights=weights))
+    fit = steady if lever_arm else np.ones(n, bool)
+    extra_cols = [rate**2] if lever_arm else []
+    psi_c = psi - psi[fit].mean()  # centred: the amplitudes and kappa decouple
+
+    def design(k):
+        return np.column_stack([np.ones(n), np.cos(k * psi_c), np.sin(k * psi_c), *extra_cols])
+
+    for _ in range(8):  # Gauss-Newton on kappa with the linear amplitudes projected out
+        G = design(kappa)[fit]
+        coef, *_ = np.linalg.lstsq(G, f[fit], rcond=None)
+        r = f[fit] - G @ coef
+        d = psi_c[fit, None] * (-coef[1] * G[:, 2:3] + coef[2] * G[:, 1:2])
+        d = d - G @ np.linalg.lstsq(G, d, rcond=None)[0]
+        step = float(np.sum(d * r) / np.sum(d * d))
+        kappa += float(np.clip(step, -1e-3, 1e-3))
+        if abs(step) < 1e-14:
+            break
+    G = design(kappa)
+    coef, *_ = np.linalg.lstsq(G[fit], f[fit], rcond=None)
+    f_reg = G @ coef
+    rms = float(np.sqrt(np.mean((f[fit] - f_reg[fit]) ** 2)))
+    return _Reference(np.ascontiguousarray(f_reg), np.ascontiguousarray(w_reg), steady, u, kappa * psi,
+                      kappa * rate, rms, kappa)
+
+
+# ----------------------------------------------------------------------------------------------- filter
+class _Filter:
+    """State, covariance and the block recursion; one instance per solve."""
+
+    def __init__(self, S_f, b_f, S_w, b_w, r, gauge, lever_arm, g, sigma_f, sigma_w, prior: Prior):
+        self.S_f, self.b_f = np.array(S_f, float), np.array(b_f, float)
+        self.S_w, self.b_w = np.array(S_w, float), np.array(b_w, float)
+        self.r = np.array(r, float)
+        self.D = gauge_basis(gauge)
+        self.lever = lever_arm
+        self.n = 27 if lever_arm else 24
+        self.g = g
+        self.K_h = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]]) / g
+        self.sigma_f, self.sigma_w = sigma_f, sigma_w
+        p = np.zeros(self.n)
+        p[3:9] = prior.matrix
+        p[9:12] = prior.accel_bias_m_s2
+        p[12:21] = prior.matrix
+        p[21:24] = prior.gyro_bias_rad_s
+        if lever_arm:
+            p[24:27] = prior.lever_arm_m
+        self.P = np.diag(p**2)
+        self.L = np.eye(3)
+
+    # -- restart -----------------------------------------------------------------------------------------
+    def align(self, accel_raw_window: np.ndarray, accel_regressor: np.ndarray) -> None:
+        """Static alignment on a window of raw accelerometer samples at rest; resets beta with the
+        cross-covariance of the alignment error with the accelerometer parameters (algorithms.md 4.2):
+        beta = K_h L H_f theta + noise, H_f theta = dS_f f' + db_f, with f' the mounting's regressor over the
+        window (the same the later Jacobians use, so that the tilt-bias combination stays unobservable)."""
+        fbar = accel_raw_window.mean(axis=0)
+        self.L = _align(self.S_f @ fbar + self.b_f)
+        H = np.zeros((3, self.n - 3))
+        H[:, 0:6] = np.kron(np.eye(3), accel_regressor.mean(axis=0)[None, :]) @ self.D
+        H[:, 6:9] = np.eye(3)
+        A = self.K_h @ self.L @ H
+        P = self.P
+        Pt = P[3:, 3:]
+        P[0:3, 3:] = A @ Pt
+        P[3:, 0:3] = P[0:3, 3:].T
+        align_var = self.sigma_f**2 / (self.g**2 * len(accel_raw_window))
+        P[0:3, 0:3] = A @ Pt @ A.T + np.diag([align_var, align_var, 0.0])
+        return A
+
+    # -- parameters as the (gauge-fixed) state vector -----------------------------------------------------
+    def theta(self) -> np.ndarray:
+        """The parameters in the state's order: S_f gauge entries (6), b_f, vec_row(S_w), b_w[, r]."""
+        p_f = self.S_f[[0, 1, 2, 0, 0, 1], [0, 1, 2, 1, 2, 2]]
+        parts = [p_f, self.b_f, self.S_w.ravel(), self.b_w] + ([self.r] if self.lever else [])
+        return np.concatenate(parts)
+
+    def set_theta(self, th: np.ndarray) -> None:
+        self.S_f[:] = (self.D @ th[0:6]).reshape(3, 3)
+        self.b_f[:] = th[6:9]
+        self.S_w[:] = th[9:18].reshape(3, 3)
+        self.b_w[:] = th[18:21]
+        if self.lever:
+            self.r[:] = th[21:24]
+
+    # -- the recursion ---------------------------------------------------------------------------------------
+    def run(self, t, f_raw, w_raw, ref: _Reference, ends: np.ndarray, update: np.ndarray, k_start: int,
+            innovation_limit: float, m0: np.ndarray | None = None):
+        """Filter one mounting's blocks (mounting-local sample indices); returns (status, block, NIS per
+        block, |innovation| per block), status as in :func:`_run_blocks`.
+
+        The errors live in the reference's level frame. The running attitude's azimuth may differ from the
+        reference's by a large angle (it is unobservable: an uncorrected vertical gyro bias turns it freely at a
+        stop), which no small-angle linearisation covers; instead the innovation is rotated back by that angle
+        about the vertical (gravity and the isotropic noise do not change) and the attitude correction
+        forward. The azimuth error beta_3 enters neither the measurement nor any other state's dynamics
+        (Earth rate neglected): it is a sink, neither fed back (a large vertical part of one rotation vector
+        would tilt the attitude) nor kept in the covariance.
+        """
+        nis = np.full(len(ends), np.nan)
+        znorm = np.full(len(ends), np.nan)
+        status, block = _run_blocks(
+            np.asarray(ends, np.int64), np.asarray(update, np.bool_), int(k_start), t, f_raw, w_raw, ref.f_reg,
+            ref.w_reg, ref.L_ref, ref.w_ref, self.S_f, self.b_f, self.S_w, self.b_w, self.r, self.L, self.P,
+            self.D, self.lever, self.g, self.sigma_f, self.sigma_w, innovation_limit,
+            np.zeros(self.n) if m0 is None else m0, nis, znorm)
+        return int(status), int(block), nis, znorm
+
+    def renormalise(self) -> None:
+        u, _, vt = np.linalg.svd(self.L)
+        self.L = u @ vt
+
+
+# ----------------------------------------------------------------------------------------------- driver
+def _blocks(t: np.ndarray, in_stop: np.ndarray, k0: int, k1: int, fs: float):
+    """Block end indices from sample k0 (exclusive) to k1 (inclusive): BLOCK_STOP_S inside stops,
+    BLOCK_MOVING_S elsewhere, never straddling a stop boundary."""
+    m_stop = max(1, int(round(BLOCK_STOP_S * fs)))
+    m_move = max(1, int(round(BLOCK_MOVING_S * fs)))
+    change = np.flatnonzero(np.diff(in_stop[k0 + 1:k1 + 1].astype(np.int8))) + k0 + 1  # last index of a run
+    ends = []
+    k = k0
+    ci = 0
+    while k < k1:
+        m = m_stop if in_stop[k + 1] else m_move
+        e = min(k + m, k1)
+        while ci < len(change) and change[ci] <= k:
+            ci += 1
+        if ci < len(change) and change[ci] < e:
+            e = change[ci]
+        ends.append(e)
+        k = e
+    return ends
+
+
+@dataclass
+class _Mounting:
+    """What a pass needs of one mounting: its samples, alignment window, reference and blocks."""
+
+    number: int
+    sl: slice
+    align: slice  # the alignment window (recording indices)
+    ref: _Reference
+    ends: np.ndarray  # block end indices, mounting-local
+    update: np.ndarray  # per block: take the measurement (False: propagate only)
+
+
+def _prepare(recording, lever_arm: bool) -> list[_Mounting]:
+    t = recording.t
+    in_stop = np.zeros(len(t), bool)
+    for seg in recording.segments:
+        if seg.kind == "stop":
+            in_stop[recording.segment_samples(seg)] = True
+    fs = float(getattr(recording, "sample_rate_hz", 0.0) or 1.0 / np.median(np.diff(t)))
+    n_align = max(2, int(round(ALIGN_S * fs)))
+    out = []
+    for m in recording.mountings:
+        segs = [s for s in recording.segments if s.mounting == m]
+        first = min(segs, key=lambda s: s.start)
+        if first.kind != "stop":
+            raise ValueError(f"{recording.path}: mounting {m} starts with a {first.kind} at t = {first.start} s; "
+                             "the EKF needs a stop first for the static alignment")
+        sl = recording.mounting_samples(m)
+        stop_sl = recording.segment_samples(first)
+        k_align_end = min(stop_sl.start + n_align, stop_sl.stop) - 1
+        if k_align_end >= sl.stop - 1:
+            raise ValueError(f"{recording.path}: mounting {m} has no samples after its alignment window")
+        ref = _mounting_reference(recording, m, sl, lever_arm)
+        ends = np.asarray(_blocks(t, in_stop, k_align_end, sl.stop - 1, fs)) - sl.start
+        # with the lever arm modelled, ramps are only propagated: their tangential term [w_dot x] r needs a
+        # rate derivative that the gyros give only noisily (and they carry little information)
+        update = ref.steady[ends] if lever_arm else np.ones(len(ends), bool)
+        out.append(_Mounting(m, sl, slice(stop_sl.start, k_align_end + 1), ref, ends, update))
+    return out
+
+
+def _filter_pass(recording, mountings: list[_Mounting], filt: "_Filter", limits: Limits,
+                 iterations: int, final: bool = True) -> list[dict]:
+    """One pass of the filter over every mounting; returns per-mounting diagnostics (NIS per block...).
+
+    Each mounting is filtered ``iterations`` times from the same starting covariance: the first run
+    linearises (alignment, references) about the estimate the mounting starts with, every further run about
+    the previous run's result, with the starting estimate kept as the prior mean (the error state starts at
+    start - linearisation point), as in an iterated EKF; nothing is counted twice.
+    """
+    g = filt.g
+    out = []
+    for mt in mountings:
+        sl = mt.sl
+        t, f, w = recording.t[sl], np.ascontiguousarray(recording.accel[sl]), np.ascontiguousarray(recording.gyro[sl])
+        k_start = mt.align.stop - 1 - sl.start
+        theta0, P0 = filt.theta(), filt.P.copy()
+        for it in range(iterations):
+            m0 = np.zeros(filt.n)
+            if it:
+                lin = filt.theta()
+                filt.set_theta(lin)
+                filt.P = P0.copy()
+            A = filt.align(recording.accel[mt.align], mt.ref.f_reg[mt.align.start - sl.start:mt.align.stop - sl.start])
+            if it:
+                m0[3:] = theta0 - lin
+                m0[0:3] = A @ m0[3:]
+            mt.ref.attach(filt.L, k_start, filt.S_w)
+            status, block, nis, znorm = filt.run(t, f, w, mt.ref, mt.ends, mt.update, k_start,
+                                                 limits.innovation_rad * g, m0)
+            if status:
+                when = t[mt.ends[min(block, len(mt.ends) - 1)]]
+                what = "non-finite state" if status == 1 else (
+                    f"innovation {znorm[block]:.3g} m/s^2 (attitude error > {limits.innovation_rad} rad, outside "
+                    "the linear zone)")
+                raise SolverDiverged(f"EKF diverged in mounting {mt.number} at t = {when:.2f} s: {what}" + _ADVICE)
+            filt.renormalise()
+            _check_parameters(filt, limits, mt.number)
+        ok = np.isfinite(nis)
+        t_end, nis = t[mt.ends][ok], nis[ok]
+        if final:  # the consistency test applies to the result, not to a linearisation pass
+            _check_nis_windows(nis, t_end, limits, mt.number)
+        out.append({"mounting": int(mt.number), "blocks": int(len(mt.ends)), "nis": nis,
+                    "accel_regressor_rms_m_s2": mt.ref.fit_rms, "shaft_gyro_scale": mt.ref.kappa})
+    return out
+
+
+def solve_ekf(recording, gauge: str = "symmetric", init: Calibration | None = None, lever_arm: bool = False,
+              noise=None, prior: Prior | None = None, limits: Limits | None = None, passes: int = 2,
+              iterations: int = 1, anneal: float = 30.0) -> Calibration:
+    """Calibrate a recording with the generalized Kalman filter; returns a Calibration (method 'ekf') with the
+    filter's covariance over the parameter vector of model.py in ``gauge`` and the consistency figures in
+    ``extra``.
+
+    init: starting point (default: nominal S = I, b = 0), e.g. the FFT solution; it is moved to ``gauge``.
+    noise: (sigma_f m/s^2, sigma_w rad/s) white noise per sample; estimated from the stops when None.
+    prior: 1-sigma of the initial errors (default :class:`Prior`).
+    passes: the filter runs this many times over the recording, each pass starting from the previous one's
+    estimate with the same prior (algorithms.md 4.3, "repeated passes"): the first pass from a nominal start
+    keeps the linearisation errors of its first minutes in its estimate; the second linearises about a
+    point already near the solution. The result (and its covariance) is that of the last pass alone, so no
+    data are counted twice. Raises :class:`SolverDiverged`.
+    """
+    prior = prior or Prior()
+    limits = limits or Limits()
+    if passes < 1:
+        raise ValueError(f"passes must be >= 1, got {passes}")
+    D = gauge_basis(gauge)
+    g = float(recording.site.gravity)
+    if noise is None:
+        sigma_f, sigma_w = estimate_noise(recording)
+        noise_source = "stops"
+    else:
+        sigma_f, sigma_w = (max(float(noise[0]), SIGMA_FLOOR_F), max(float(noise[1]), SIGMA_FLOOR_W))
+        noise_source = "given"
+
+    if init is None:
+        start = (np.eye(3), np.zeros(3), np.eye(3), np.zeros(3), np.zeros(3))
+    else:
+        c = init.in_gauge(gauge) if init.gauge != gauge else init
+        S_f = 0.5 * (c.S_f + c.S_f.T) if gauge == "symmetric" else np.triu(c.S_f)
+        start = (S_f, c.b_f, c.S_w, c.b_w, c.lever_arm_m if c.lever_arm_m is not None else np.zeros(3))
+    mountings = _prepare(recording, lever_arm)
+    # noise of each pass: geometric from the annealed first pass down to the sensor's (see the docstring)
+    first = (max(anneal * sigma_f, ANNEAL_MIN_F), max(anneal * sigma_w, ANNEAL_MIN_W))
+    for k in range(passes):
+        x = k / (passes - 1) if passes > 1 else 1.0
+        sf, sw = first[0] ** (1 - x) * sigma_f ** x, first[1] ** (1 - x) * sigma_w ** x
+        filt = _Filter(*start, gauge, lever_arm, g, sf, sw, prior)
+        try:
+            per_mounting = _filter_pass(recording, mountings, filt, limits, iterations, final=k == passes - 1)
+        except SolverDiverged as exc:
+            raise SolverDiverged(f"pass {k + 1} of {passes}: {exc}") from None
+        start = (filt.S_f.copy(), filt.b_f.copy(), filt.S_w.copy(), filt.b_w.copy(), filt.r.copy())
+
+    nis_cat = np.concatenate([pm["nis"] for pm in per_mounting])
+    n_out = 27 if lever_arm else 24
+    T = np.zeros((n_out, filt.n - 3))  # file parameter vector <- gauge-fixed state
+    T[0:9, 0:6] = D
+    T[9:n_out, 6:filt.n - 3] = np.eye(n_out - 9)
+    cov = T @ filt.P[3:, 3:] @ T.T
+    extra = {
+        "nis_per_dof": float(np.mean(nis_cat) / 3.0),
+        "nis_fraction_above_chi2_99": float(np.mean(nis_cat > CHI2_3DOF_99)),
+        "mountings": [{"mounting": pm["mounting"], "blocks": pm["blocks"],
+                       "nis_per_dof": float(np.mean(pm["nis"]) / 3.0),
+                       "nis_per_dof_last_third": float(np.mean(pm["nis"][2 * len(pm["nis"]) // 3:]) / 3.0),
+                       "accel_regressor_rms_m_s2": pm["accel_regressor_rms_m_s2"],
+                       "shaft_gyro_scale": pm["shaft_gyro_scale"]} for pm in per_mounting],
+        "noise": {"sigma_f_m_s2": sigma_f, "sigma_w_rad_s": sigma_w, "source": noise_source},
+        "start": "nominal" if init is None else f"init ({init.method})",
+        "passes": passes,
+        "block_s": {"moving": BLOCK_MOVING_S, "stop": BLOCK_STOP_S},
+        "lever_arm_estimated": bool(lever_arm),
+    }
+    if getattr(recording.site, "earth_rate", False):
+        extra["earth_rate"] = "neglected by the EKF (its azimuth is not aligned)"
+    return Calibration(S_f=filt.S_f.copy(), b_f=filt.b_f.copy(), S_w=filt.S_w.copy(), b_w=filt.b_w.copy(),
+                       gauge=gauge, method="ekf", lever_arm_m=filt.r.copy() if lever_arm else None,
+                       covariance=cov, residuals=_stop_residuals(recording, filt, g), extra=extra)
+
+
+# ----------------------------------------------------------------------------------------------- checks
+_ADVICE = ("; try --init fft (start from the spectral solution), a wider prior, or check that the recording's "
+           "segments and units (m/s^2, rad/s) are right")
+
+
+def _check_parameters(filt: _Filter, limits: Limits, m) -> None:
+    I3 = np.eye(3)
+    bad = []
+    if np.max(np.abs(filt.S_f - I3)) > limits.matrix:
+        bad.append(f"|S_f - I| = {np.max(np.abs(filt.S_f - I3)):.3g}")
+    if np.max(np.abs(filt.S_w - I3)) > limits.matrix:
+        bad.append(f"|S_w - I| = {np.max(np.abs(filt.S_w - I3)):.3g}")
+    if np.max(np.abs(filt.b_f)) > limits.accel_bias_m_s2:
+        bad.append(f"|b_f| = {np.max(np.abs(filt.b_f)):.3g} m/s^2")
+    if np.max(np.abs(filt.b_w)) > limits.gyro_bias_rad_s:
+        bad.append(f"|b_w| = {np.max(np.abs(filt.b_w)):.3g} rad/s")
+    if bad:
+        raise SolverDiverged(f"EKF diverged by the end of mounting {m}: parameters out of range ("
+                             + ", ".join(bad) + ")" + _ADVICE)
+
+
+def _check_nis_windows(nis: np.ndarray, t_end: np.ndarray, limits: Limits, m) -> None:
+    """Sustained excess of the normalised innovations over a window of ``nis_window_s``."""
+    if len(nis) == 0:
+        return
+    c = np.concatenate([[0.0], np.cumsum(nis)])
+    lo = np.searchsorted(t_end, t_end - limits.nis_window_s, side="left")
+    full = t_end - t_end[0] >= limits.nis_window_s
+    if not np.any(full):
+        return
+    i = np.flatnonzero(full)
+    mean = (c[i + 1] - c[lo[i]]) / (i + 1 - lo[i]) / 3.0
+    worst = int(np.argmax(mean))
+    if mean[worst] > limits.nis_limit:
+        raise SolverDiverged(
+            f"EKF inconsistent in mounting {m}: normalised innovations average {mean[worst]:.3g} per degree of "
+            f"freedom over the {limits.nis_window_s:g} s before t = {t_end[i[worst]]:.2f} s "
+            f"(expected about 1)" + _ADVICE)
+
+
+def _stop_residuals(recording, filt: _Filter, g: float) -> dict:
+    """With the final calibration: RMS of |f| - g and of the calibrated rate over the stop segments."""
+    df, w = [], []
+    for seg in recording.segments:
+        if seg.kind == "stop":
+            sl = recording.segment_samples(seg)
+            f = recording.accel[sl] @ filt.S_f.T + filt.b_f
+            df.append(np.linalg.norm(f, axis=1) - g)
+            w.append(recording.gyro[sl] @ filt.S_w.T + filt.b_w)
+    if not df:
+        return {}
+    return {"accel_rms": float(np.sqrt(np.mean(np.concatenate(df) ** 2))),
+            "gyro_rms": float(np.sqrt(np.mean(np.concatenate(w) ** 2)))}

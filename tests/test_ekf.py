@@ -1,0 +1,162 @@
+"""The generalized Kalman filter (benchctl.calib.ekf) against the simulator's truth."""
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from benchctl.calib import ekf
+from benchctl.calib.ekf import Prior, SolverDiverged, solve_ekf
+from benchctl.calib.fft import solve_fft
+from benchctl.calib.model import Calibration, parameter_errors, truth_calibration
+from benchctl.procedure import load_procedure
+from benchctl.recording import Recording, Segment, Site
+from benchctl.simulate import simulate_procedure
+from sim import physics
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER_T40 = load_procedure(ROOT / "procedures" / "paper-T40.yaml")
+EOL = load_procedure(ROOT / "procedures" / "eol-short.yaml")
+
+
+def max_error(cal, truth):
+    errs = parameter_errors(cal, truth)
+    return max(float(np.max(np.abs(v))) for triad in errs.values() for v in triad.values())
+
+
+def plan_recording(mountings, errors, seed=0, noise=True):
+    """A Recording straight from sim.physics.simulate_plan."""
+    rng = np.random.default_rng(seed)
+    run = physics.simulate_plan(mountings, errors, physics.Site(), 100.0, rng, noise=noise)
+    segs = [Segment(s["mounting"], s["kind"], s["start"], s["end"], s.get("rate")) for s in run.segments]
+    return Recording(path=Path("<memory>"), meta={}, t=run.t, accel=run.accel, gyro=run.gyro, extra={},
+                     segments=segs, sample_rate_hz=100.0, site=Site(gravity=physics.STANDARD_GRAVITY_M_S2)), run
+
+
+def test_block_jacobian_matches_finite_differences():
+    """The block model's H is the derivative of the block innovation (signs and frames of algorithms.md 4.2),
+    checked on a spin block with the state at the truth."""
+    errors = physics.SensorErrors.random(np.random.default_rng(4), "mems", sigma_f=0.0, sigma_w=0.0)
+    plan = [physics.MountingPlan("+y", (physics.StopPlan(3.0), physics.SpinPlan(2.0, 4.0), physics.StopPlan(2.0)))]
+    rec, run = plan_recording(plan, errors, noise=False)
+    sl = rec.mounting_samples(1)
+    ref = ekf._mounting_reference(rec, 1, sl, lever_arm=True)
+    truth = truth_calibration(errors.S_f, errors.b_f, errors.S_w, errors.b_w, gauge="upper-triangular")
+    filt = ekf._Filter(truth.S_f, truth.b_f, truth.S_w, truth.b_w, np.zeros(3), "upper-triangular", True,
+                       9.81, 1e-3, 1e-3, Prior())
+    t, f, w = rec.t[sl], np.ascontiguousarray(rec.accel[sl]), np.ascontiguousarray(rec.gyro[sl])
+    filt.align(f[0:100], ref.f_reg[0:100])
+    ref.attach(filt.L, 99, filt.S_w)
+    k = int(np.searchsorted(t, 7.0))  # inside the spin
+    filt.L = ref.L_ref[k].copy()
+
+    def block(F):
+        H, Phi, L_end = np.zeros((3, F.n)), np.zeros((3, 12)), np.zeros((3, 3))
+        out = ekf._linearise_block(k, k + 10, t, f, w, ref.f_reg, ref.w_reg, ref.L_ref, ref.w_ref, F.S_f, F.b_f,
+                                   F.S_w, F.b_w, F.r, F.L, F.D, True, 9.81, 1e-3, H, Phi, L_end)
+        return np.array(out[:3]), H
+
+    z0, H = block(filt)
+    assert np.max(np.abs(z0)) < 1e-9  # the truth explains the data
+    eps = 1e-7
+    for i in range(filt.n):
+        F = ekf._Filter(filt.S_f, filt.b_f, filt.S_w, filt.b_w, filt.r, "upper-triangular", True, 9.81, 1e-3,
+                        1e-3, Prior())
+        d = np.zeros(filt.n)
+        d[i] = eps  # error = truth - estimate, so the estimate moves by -d (the attitude: L~ = exp(beta) L)
+        F.L = ekf._rotation(d[0:3]) @ filt.L
+        F.set_theta(filt.theta() - d[3:])
+        numeric = (block(F)[0] - z0) / eps
+        assert np.allclose(numeric, H[:, i], rtol=1e-3, atol=1e-4 * np.abs(H).max()), f"state {i}"
+
+
+@pytest.mark.parametrize("gauge", ["symmetric", "upper-triangular"])
+def test_noise_free_recovery_from_nominal_start(gauge):
+    rec, truth = simulate_procedure(PAPER_T40, seed=11, noise=False)
+    cal = solve_ekf(rec, gauge=gauge)
+    assert cal.method == "ekf" and cal.gauge == gauge
+    assert max_error(cal, truth) < 1e-6
+    if gauge == "upper-triangular":
+        assert np.allclose(np.tril(cal.S_f, -1), 0.0)
+    else:
+        assert np.allclose(cal.S_f, cal.S_f.T)
+
+
+def test_noise_free_lever_arm_recovery():
+    rec, truth = simulate_procedure(EOL, seed=3, noise=False, lever_arm_m=0.03)
+    cal = solve_ekf(rec, lever_arm=True)
+    assert max_error(cal, truth) < 1e-5
+    assert np.allclose(cal.lever_arm_m, truth.lever_arm_m, atol=1e-5)  # m, both in the symmetric gauge
+    assert cal.covariance.shape == (27, 27)
+
+
+@pytest.mark.parametrize("seed", [21, 22])
+def test_mems_nominal_start_converges_with_honest_sigma(seed):
+    """MEMS-grade truth, nominal start: the errors are consistent with the reported 1-sigma and the
+    normalised innovations average about 1 per degree of freedom."""
+    rec, truth = simulate_procedure(PAPER_T40, seed=seed)
+    cal = solve_ekf(rec)
+    est = cal.vector()
+    std = np.sqrt(np.diag(cal.covariance))
+    z = (est - truth.vector()) / std  # both in the symmetric gauge: no gauge freedom left
+    assert np.sqrt(np.mean(z**2)) < 2.0
+    assert np.max(np.abs(z)) < 5.0
+    assert 0.8 < cal.extra["nis_per_dof"] < 1.25
+    # and the result is far better than the MEMS spread it started from
+    assert max_error(cal, truth) < 2e-4
+
+
+def test_init_from_fft_solution():
+    rec, truth = simulate_procedure(PAPER_T40, seed=23)
+    start = solve_fft(rec, lever_arm=False)
+    cal = solve_ekf(rec, init=start)
+    assert cal.extra["start"] == "init (fft)"
+    assert max_error(cal, truth) < 2e-4
+
+
+def test_diverging_filter_raises_with_advice():
+    """A 20 % gyro scale error behind a prior that claims 0.01 %: the filter cannot follow the attitude in the
+    first spin and its innovations stay far beyond their covariance; the solver says so instead of returning a
+    result."""
+    errors = physics.SensorErrors(S_w=1.2 * np.eye(3))
+    rec, _ = simulate_procedure(PAPER_T40, seed=24, errors=errors)
+    with pytest.raises(SolverDiverged, match="--init fft"):
+        solve_ekf(rec, prior=Prior(matrix=1e-4, accel_bias_m_s2=1e-3, gyro_bias_rad_s=1e-4))
+
+
+def test_absurd_parameters_are_reported_as_divergence():
+    """Raw accelerometer output in g instead of m/s^2 (S_f ~ 9.81): parameter sanity fails."""
+    rec, _ = simulate_procedure(PAPER_T40, seed=25)
+    rec = replace(rec, accel=rec.accel / 9.81)
+    with pytest.raises(SolverDiverged, match="mounting 1"):
+        solve_ekf(rec)
+
+
+def test_mounting_without_initial_stop_is_refused():
+    errors = physics.SensorErrors.random(np.random.default_rng(5), "mems")
+    plan = [physics.MountingPlan("+x", (physics.SpinPlan(2.0, 10.0), physics.StopPlan(5.0)))]
+    rec, _ = plan_recording(plan, errors)
+    with pytest.raises(ValueError, match="mounting 1 starts with a spin"):
+        solve_ekf(rec)
+
+
+def test_result_file_round_trip(tmp_path):
+    rec, _ = simulate_procedure(PAPER_T40, seed=26)
+    cal = solve_ekf(rec)
+    back = Calibration.read(cal.write(tmp_path / "calibration.yaml"))
+    assert back.method == "ekf"
+    assert np.allclose(back.S_f, cal.S_f) and np.allclose(back.b_w, cal.b_w)
+    assert np.allclose(back.S_w_std, cal.S_w_std)
+    assert back.extra["nis_per_dof"] == pytest.approx(cal.extra["nis_per_dof"])
+
+
+def test_iterated_mountings_agree_with_single_run():
+    """Re-running each mounting about its first result (iterated EKF, prior mean kept) changes the estimate
+    by much less than its 1-sigma once the annealed pass has put the linearisation point near the solution."""
+    rec, truth = simulate_procedure(PAPER_T40, seed=27)
+    one = solve_ekf(rec)
+    two = solve_ekf(rec, iterations=2)
+    std = np.sqrt(np.diag(one.covariance))
+    assert np.max(np.abs(two.vector() - one.vector()) / std) < 0.5
+    assert max_error(two, truth) < 2e-4
