@@ -117,8 +117,15 @@ class ConsoleOperator:
     """A technician at the terminal."""
 
     def __init__(self, input_fn: Callable[[str], str] = input, write: Callable[[str], None] = print):
-        self.input_fn = input_fn
+        self._input = input_fn
         self.write = write
+
+    def input_fn(self, question: str) -> str:
+        try:
+            return self._input(question)
+        except EOFError:
+            raise RunAborted("no answer on standard input (end of input); use --yes or --answers FILE when "
+                             "nobody is at the terminal") from None
 
     def confirm_mounting(self, index, total, mounting) -> bool:
         self.write(f"\nMounting {index + 1}/{total} ({mounting.name}): {mounting.prompt}")
@@ -189,6 +196,7 @@ class ImuRecorder:
     """
 
     OFFSET_WINDOW_S = 120.0
+    RECENT_WINDOW_S = 600.0
 
     def __init__(self, imu, writer: RecordingWriter, sample_rate_hz: float, on_event: Callable[..., None],
                  *, clock=None, time_offset_s: float = 0.0, batch_wall_s: float = 0.05, read_timeout_s: float = 1.0):
@@ -207,8 +215,11 @@ class ImuRecorder:
         self.lost_samples = 0
         self.latest_t: float | None = None
         self.first_t: float | None = None
-        self._recent: collections.deque[float] = collections.deque(maxlen=4096)
-        self._recent_rate: collections.deque[float] = collections.deque(maxlen=4096)  # |gyro|, rad/s
+        # The last RECENT_WINDOW_S of sample times and |gyro| (rad/s): segment boundaries are looked up here, so
+        # the window must outlast any backlog of samples still on their way (an overloaded host).
+        window = max(4096, int(self.RECENT_WINDOW_S * sample_rate_hz))
+        self._recent: collections.deque[float] = collections.deque(maxlen=window)
+        self._recent_rate: collections.deque[float] = collections.deque(maxlen=window)
         # Host clock at arrival minus IMU time, per sample: the smallest is the clock offset plus the least
         # transport latency. The window is long (OFFSET_WINDOW_S of IMU time) so that a backlog (an overloaded
         # host, a fast virtual clock) does not pass for a clock offset, and short enough that a real IMU's
@@ -412,7 +423,7 @@ class Runner:
         # slack added to every motion timeout: 10 s, and at least 2 s of wall time under a fast virtual clock
         self.slack_s = max(10.0, 2.0 * speed)
         self._bench_done_s = 0.0
-        self._plan = procedure.plan()
+        self._lag_warned = False
 
     # ------------------------------------------------------------------ journal
     def event(self, event_name: str, /, level: str = "info", **fields) -> None:
@@ -629,11 +640,28 @@ class Runner:
         state = self.station.table.state()  # raises TableFault when the drive faulted
         if state.fault:
             raise TableFault(f"table reports a fault: {state.fault}")
+        self._check_lag()
         self.reporter.progress({"step": label, "rate_rad_s": state.rate_rad_s, "target_rad_s": target,
                                 "left_s": left_s, "samples": self.recorder.n_samples if self.recorder else 0,
                                 "bench_done_s": self._bench_done_s,
                                 "bench_total_s": self.procedure.bench_time_s(), "t": self.clock.now()})
         return state.rate_rad_s
+
+    LAG_WARNING_S = 10.0
+
+    def _check_lag(self) -> None:
+        """Warn once when IMU samples arrive more than LAG_WARNING_S of IMU clock late: the host cannot keep up
+        (on the simulated station: the virtual clock runs too fast for this machine)."""
+        rec = self.recorder
+        if rec is None or rec.latest_t is None or self._lag_warned:
+            return
+        lag = rec.imu_time_of(self.clock.now()) - rec.latest_t
+        if lag > self.LAG_WARNING_S:
+            self._lag_warned = True
+            speed = getattr(self.clock, "speed", 1.0)
+            hint = f"; try a lower --speed than {speed:g}" if speed > 1 else ""
+            self.event("imu_lag", level="warning", lag_s=lag,
+                       message=f"IMU samples arrive {lag:.1f} s late: this host is not keeping up{hint}")
 
     def _tolerance(self, rate: float) -> float:
         return max(0.01, 2e-3 * abs(rate))
@@ -688,6 +716,7 @@ class Runner:
             # first to arrive: under a fast virtual clock samples arrive seconds of virtual time late.
             t_now = self.recorder.imu_time_of(self.clock.now())
             start = self.recorder.wait_after(t_now, 10.0, self._check_recorder)
+            self.event("segment_start", start=start, attempt=attempt + 1, target_rad_s=target)
             n_gaps = len(self.recorder.gaps)
             end = start + duration
             edge = min(0.5, duration / 4)  # s of IMU clock at each end of the segment for the steadiness check

@@ -62,7 +62,7 @@ class ConsoleReporter:
     """Readable lines for events and, on a terminal, a one-line progress bar redrawn in place:
     ``[#########.........]  45%  mounting 2 step 2/3 | rate +2.000 rad/s | 31 s left | 18342 samples``."""
 
-    QUIET = {"rate_reached", "table_disabled", "imu_streaming", "prompt", "answer"}
+    QUIET = {"rate_reached", "table_disabled", "imu_streaming", "prompt", "answer", "segment_start"}
     BAR_WIDTH = 24
 
     def __init__(self, stream=sys.stdout, bench_total_s: float | None = None):

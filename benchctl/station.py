@@ -78,8 +78,8 @@ class StationConfig:
             out["file"] = str(self.path)
             out["sha256"] = self.sha256
         if self.simulated is not None:
-            out.update(imu="xsens-serial (emulated MTi on a pty)", table="odrive-can (emulated ODrive, virtual CAN)",
-                       simulated=dict(self.simulated))
+            # the real drivers, talking to emulated devices (MTi on a pty, ODrive on a virtual CAN bus)
+            out.update(imu="xsens-serial", table="odrive-can", simulated=dict(self.simulated))
         else:
             out.update(imu=self.imu.name, table=self.table.name,
                        imu_options=dict(self.imu.options), table_options=dict(self.table.options))

@@ -48,11 +48,16 @@ limits:
 
 
 class Hook:
-    """A reporter that records events and, once, runs ``action(station)`` when the table has reached its rate in
-    the spin of mounting ``spin_of`` (1-based)."""
+    """A reporter that records events and runs fault injections. ``Hook(m, action)``: ``action(station)`` once,
+    when the table has reached its rate in the spin of mounting ``m`` (1-based); ``then``: more (when(entry,
+    hook), action(station)) pairs, each run once, in order."""
 
-    def __init__(self, spin_of=None, action=None):
-        self.spin_of, self.action = spin_of, action
+    def __init__(self, spin_of=None, action=None, then=()):
+        self.actions = []
+        if spin_of is not None:
+            self.actions.append((lambda e, h: h.mounting == spin_of and e["event"] == "rate_reached"
+                                 and e.get("rate_rad_s") != 0, action))
+        self.actions.extend(then)
         self.events: list[dict] = []
         self.fired = False
         self.station = None
@@ -62,10 +67,10 @@ class Hook:
         self.events.append(entry)
         if entry["event"] == "mounting_start":
             self.mounting = entry["mounting"]
-        if (self.spin_of is not None and not self.fired and self.mounting == self.spin_of
-                and entry["event"] == "rate_reached" and entry.get("rate_rad_s") != 0):
+        if self.actions and self.actions[0][0](entry, self):
+            _, action = self.actions.pop(0)
             self.fired = True
-            self.action(self.station)
+            action(self.station)
 
     def progress(self, state):
         pass
@@ -184,7 +189,8 @@ def test_paper_T40_end_to_end_agrees_with_sim_truth(tmp_path):
     journal = _journal(run)
     assert journal[0]["event"] == "run_start" and journal[-1]["event"] == "verdict"
     assert sum(e["event"] == "prompt" for e in journal) == 3
-    assert not [e for e in journal if e["level"] != "info"]  # no gaps, no deviations
+    # no gaps, no rate deviations, no retries (a slow host may only be told it lags)
+    assert not [e for e in journal if e["level"] != "info" and e["event"] != "imu_lag"]
 
 
 # ------------------------------------------------------------------------------------------ faults
@@ -312,16 +318,21 @@ def test_resume_refuses_a_different_imu(tmp_path, short_procedure):
 
 
 def test_a_slip_of_the_table_inside_a_segment_records_it_again(tmp_path, short_procedure):
-    """The table slips to 2.3 rad/s for a moment inside the spin (the drive's own feedback shows it): that
-    attempt is discarded, the segment recorded again once the rate is back."""
+    """The table slips to 2.3 rad/s inside the spin's segment (the drive's own feedback shows it) until the
+    runner notices: that attempt is discarded, the segment recorded again once the rate is back."""
     run = tmp_path / "run"
 
-    def slip(st):
-        t = st.clock.now()
-        st.world.shaft.command_rate(t + 1.5, 2.3, 5.0)
-        st.world.shaft.command_rate(t + 2.5, 2.0, 5.0)
+    def in_spin_segment_of(m):
+        return lambda e, h: h.mounting == m and e["event"] == "segment_start" and e["target_rad_s"] != 0
 
-    result, snapshot, hook = _run(short_procedure, run, hook=Hook(2, slip))
+    def slip(st):
+        st.world.shaft.command_rate(st.clock.now() + 1.0, 2.3, 5.0)
+
+    def recover(st):
+        st.world.shaft.command_rate(st.clock.now(), 2.0, 5.0)
+
+    hook = Hook(then=[(in_spin_segment_of(2), slip), (lambda e, h: e["event"] == "rate_deviation", recover)])
+    result, snapshot, hook = _run(short_procedure, run, hook=hook)
     assert result.exit_code == EXIT_PASS, result.message
     journal = _journal(run)
     retries = [e for e in journal if e["event"] == "segment_retry"]
@@ -358,3 +369,31 @@ def test_unsteady_segment(target, start, end, steady):
     assert (problem is None) == steady
     if problem:
         assert problem["message"].startswith("m1 s2: the IMU rate was") and "not steady" in problem["message"]
+
+
+def test_imu_that_stops_answering_times_out_and_the_table_stops(tmp_path, short_procedure):
+    run = tmp_path / "run"
+    t0 = time.monotonic()
+    result, snapshot, _ = _run(short_procedure, run, hook=Hook(2, lambda st: st.imu_emulator.stall(None)))
+    assert result.exit_code == EXIT_ABORTED and "DriverTimeout" in result.message and "no IMU sample" in result.message
+    assert time.monotonic() - t0 < 30.0
+    _assert_aborted_cleanly(run, snapshot, completed=[1])
+
+
+def test_answers_file(tmp_path):
+    from benchctl.runner import RunAborted, load_answers
+
+    good = tmp_path / "answers.yaml"
+    good.write_text("- yes\n- continue\n- abort\n")
+    operator = load_answers(good)
+    assert operator.answers == ["yes", "continue", "abort"]
+    assert operator.confirm_mounting(0, 3, None) is True
+    assert operator.after_interrupt() == "continue"
+    assert operator.confirm_mounting(1, 3, None) is False
+    with pytest.raises(RunAborted, match=r"answers.yaml: no answer left for 'mounting 3/3'"):
+        operator.confirm_mounting(2, 3, None)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("- yes\n- maybe\n")
+    with pytest.raises(RunAborted) as exc:
+        load_answers(bad)
+    assert str(exc.value) == f"{bad}:2: [1]: expected yes, abort or continue, got 'maybe'"
