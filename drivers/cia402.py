@@ -90,14 +90,14 @@ class Cia402Table(TurntableDriver):
     node: the drive's CANopen node id. gear_ratio: motor revolutions per table revolution. units_per_rev: drive
     user units per motor revolution. host_node: node id of the heartbeat this driver produces.
     host_heartbeat_period_s: its period. drive_consumer_timeout_s: written to the drive's 0x1016:1 on enable
-    (None: leave the drive's own setting). Other arguments as :class:`drivers.odrive_can.ODriveCanTable`.
+    (None: leave the drive's own setting). sdo_timeout_s: wait for each SDO answer (one retry). Other arguments as :class:`drivers.odrive_can.ODriveCanTable`.
     """
 
     def __init__(self, interface: str = "virtual", channel: str = "bench", bitrate: int | None = None,
                  node: int = 1, gear_ratio: float = 1.0, bus: can.BusABC | None = None, clock=None,
                  units_per_rev: int = 65536, host_node: int = 127, host_heartbeat_period_s: float = 0.05,
-                 drive_consumer_timeout_s: float | None = 0.3, heartbeat_timeout_s: float = 0.35,
-                 poll_period_s: float = 0.02, connect_timeout_s: float = 1.0, sdo_timeout_s: float = 0.3,
+                 drive_consumer_timeout_s: float | None = 0.5, heartbeat_timeout_s: float = 1.0,
+                 poll_period_s: float = 0.02, connect_timeout_s: float = 2.0, sdo_timeout_s: float = 0.5,
                  rest_rate_rad_s: float = 0.01, max_rate_rad_s: float | None = None,
                  stop_accel_rad_s2: float = 1.0, bus_kwargs: dict | None = None):
         if not 1 <= node <= 127 or not 1 <= host_node <= 127 or node == host_node:
@@ -129,6 +129,7 @@ class Cia402Table(TurntableDriver):
         self._sdo_lock = threading.Lock()
         self._stop_event = threading.Event()
         self._thread: threading.Thread | None = None
+        self._hb_thread: threading.Thread | None = None
         self._heartbeat_t: float | None = None
         self._nmt_state: int | None = None
         self._statusword: int | None = None
@@ -139,6 +140,7 @@ class Cia402Table(TurntableDriver):
         self._accel_rad_s2: float | None = None
         self._target_rad_s = 0.0
         self._enabled_by_us = False
+        self._halt_pending = False
         self._fault: str | None = None
         self._closed = False
 
@@ -180,12 +182,23 @@ class Cia402Table(TurntableDriver):
             self._latch_fault(f"{self.where}: EMCY 0x{emcy.code:04x} {emcy.get_desc()}")
 
     def _latch_fault(self, text: str) -> None:
+        """Record the first fault; the supervisor then commands zero and quick stop (the drive ramps at 0x6085).
+
+        Deferred to the supervisor because this may run in canopen's receive thread (EMCY), where a blocking SDO
+        would wait for an answer that only that very thread could deliver.
+        """
         with self._lock:
             if self._fault is None:
                 self._fault = text
-            was, self._enabled_by_us = self._enabled_by_us, False
-        if was:
-            try:  # best effort: zero target, quick stop (the drive ramps at 0x6085, then disables)
+            if self._enabled_by_us:
+                self._enabled_by_us = False
+                self._halt_pending = True
+
+    def _halt(self) -> None:
+        with self._lock:
+            pending, self._halt_pending = self._halt_pending, False
+        if pending:
+            try:
                 self._sdo_write(TARGET_VELOCITY, 0)
                 self._sdo_write(CONTROLWORD, State402.CW_QUICK_STOP)
             except DriverError:
@@ -210,16 +223,24 @@ class Cia402Table(TurntableDriver):
         elif enabled and state != "OPERATION ENABLED":
             self._latch_fault(f"{self.where}: drive left OPERATION ENABLED without a fault (now {state})")
 
-    def _supervise(self) -> None:
-        next_hb = next_poll = self._clock.now()
+    def _produce_heartbeat(self) -> None:
+        """The host heartbeat the drive consumes; a thread of its own so that a slow SDO never delays it."""
+        next_hb = self._clock.now()
         while not self._stop_event.is_set():
+            try:
+                self._network.send_message(0x700 + self.host_node, [0x05])  # NMT state OPERATIONAL
+            except can.CanError:
+                pass
+            next_hb += self.host_heartbeat_period_s
+            if next_hb <= self._clock.now():
+                next_hb = self._clock.now() + self.host_heartbeat_period_s
+            self._clock.sleep(next_hb - self._clock.now())
+
+    def _supervise(self) -> None:
+        next_poll = self._clock.now()
+        while not self._stop_event.is_set():
+            self._halt()
             now = self._clock.now()
-            if now >= next_hb:
-                try:
-                    self._network.send_message(0x700 + self.host_node, [0x05])  # host heartbeat: OPERATIONAL
-                except can.CanError:
-                    pass
-                next_hb = max(next_hb + self.host_heartbeat_period_s, now)
             if now >= next_poll:
                 try:
                     self._poll()
@@ -230,7 +251,7 @@ class Cia402Table(TurntableDriver):
             if self._heartbeat_stale(now):
                 self._latch_fault(f"{self.where}: no heartbeat for {now - self._heartbeat_t:.3f} s "
                                   f"(limit {self.heartbeat_timeout_s} s)")
-            self._clock.sleep(max(0.0, min(next_hb, next_poll) - self._clock.now()))
+            self._clock.sleep(max(0.0, next_poll - self._clock.now()))
 
     def _heartbeat_stale(self, now: float) -> bool:
         with self._lock:
@@ -280,10 +301,14 @@ class Cia402Table(TurntableDriver):
         self._drive = canopen.BaseNode402(self.node, _od())
         self._network.add_node(self._drive)
         self._drive.sdo.RESPONSE_TIMEOUT = self.sdo_timeout_s
+        self._drive.sdo.MAX_RETRIES = 2  # one lost frame on a busy serial adapter is not yet a dead drive
         self._drive.nmt.add_heartbeat_callback(self._on_heartbeat)
         self._drive.emcy.add_callback(self._on_emcy)
         self._wait_for(lambda: self._heartbeat_t is not None, self.connect_timeout_s, "no heartbeat (0x700 + node)")
         self._poll()
+        self._hb_thread = threading.Thread(target=self._produce_heartbeat, name="cia402-host-heartbeat",
+                                           daemon=True)
+        self._hb_thread.start()
         self._thread = threading.Thread(target=self._supervise, name=f"cia402-{self.node}-supervisor", daemon=True)
         self._thread.start()
 
@@ -307,6 +332,7 @@ class Cia402Table(TurntableDriver):
             self._walk_to(CW_FAULT_RESET, "SWITCH ON DISABLED")
         with self._lock:
             self._fault = None
+            self._halt_pending = False
         for cw, target in ((State402.CW_SHUTDOWN, "READY TO SWITCH ON"), (State402.CW_SWITCH_ON, "SWITCHED ON"),
                            (State402.CW_OPERATION_ENABLED, "OPERATION ENABLED")):
             if statusword_state(self._statusword) != target:
@@ -389,8 +415,9 @@ class Cia402Table(TurntableDriver):
             return
         self._closed = True
         self._stop_event.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
+        for thread in (self._thread, self._hb_thread):
+            if thread is not None:
+                thread.join(timeout=2.0)
         if self._network is not None and self._network.notifier is not None:
             self._network.notifier.stop(timeout=1.0)
         if self._own_bus and self._bus is not None:

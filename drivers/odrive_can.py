@@ -154,7 +154,8 @@ class ODriveCanTable(TurntableDriver):
     interface/channel/bitrate: python-can bus (ignored when ``bus`` is given; then the caller owns the bus).
     node: CAN node id of the axis. gear_ratio: motor turns per table turn. clock: ``now()``/``sleep()`` in s
     (a virtual clock makes every period and timeout below virtual seconds). heartbeat_timeout_s: longest
-    silence accepted from the drive (its heartbeat comes every 0.1 s by default). feed_period_s: re-send
+    silence accepted from the drive (its heartbeat comes every 0.1 s by default; the default 1 s leaves room
+    for a busy host or serial adapter, the drive's own watchdog covers the other direction). feed_period_s: re-send
     period of Set_Input_Vel; must be well below the drive's watchdog timeout. rest_rate_rad_s: |rate| under
     which the table counts as at rest. max_rate_rad_s: refuse faster commands (None: no host limit).
     stop_accel_rad_s2: deceleration of a stop when no acceleration was ever commanded (e.g. taking over a
@@ -165,7 +166,7 @@ class ODriveCanTable(TurntableDriver):
 
     def __init__(self, interface: str = "virtual", channel: str = "bench", bitrate: int | None = None,
                  node: int = 0, gear_ratio: float = 1.0, bus: can.BusABC | None = None, clock=None,
-                 heartbeat_timeout_s: float = 0.35, feed_period_s: float = 0.05, connect_timeout_s: float = 1.0,
+                 heartbeat_timeout_s: float = 1.0, feed_period_s: float = 0.05, connect_timeout_s: float = 2.0,
                  estimate_max_age_s: float = 0.1, rest_rate_rad_s: float = 0.01,
                  max_rate_rad_s: float | None = None, stop_accel_rad_s2: float = 1.0,
                  vel_ramp_rate_endpoint: int | None = None, bus_kwargs: dict | None = None):
@@ -225,7 +226,8 @@ class ODriveCanTable(TurntableDriver):
             raise DriverError(f"{self.where}: not connected")
         with self._send_lock:
             try:
-                self._bus.send(msg, timeout=0.2)
+                # a serial adapter may stall under load; longer than the heartbeat timeout is a fault anyway
+                self._bus.send(msg, timeout=self.heartbeat_timeout_s)
             except can.CanError as exc:
                 raise DriverError(f"{self.where}: sending cmd 0x{cmd:02x} failed: {exc}") from exc
 

@@ -125,6 +125,7 @@ class EmulatedCia402Drive:
         self._consumer: tuple[int, float] | None = None  # (host node, timeout s)
         self._host_seen: float | None = None
         self.host_heartbeats = 0
+        self.host_silence_at_fault_s: float | None = None  # host heartbeat silence when the consumer tripped
         self._thread: threading.Thread | None = None
 
     # ------------------------------------------------------------------ lifecycle
@@ -224,6 +225,7 @@ class EmulatedCia402Drive:
         if self._consumer and self._state in ("OPERATION ENABLED", "QUICK STOP ACTIVE"):
             _, timeout = self._consumer
             if self._host_seen is None or t - self._host_seen > timeout:
+                self.host_silence_at_fault_s = t - self._host_seen if self._host_seen is not None else None
                 self._fault(ERR_HEARTBEAT, t)
 
     def _on_controlword(self, cw: int, t: float) -> None:

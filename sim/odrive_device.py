@@ -65,6 +65,8 @@ class DriveSnapshot:
     rate_rad_s: float
     angle_rad: float
     bus_lost: bool
+    disarm_t: float | None = None  # time of the last disarm by an error (clock s)
+    silence_at_disarm_s: float | None = None  # time since the last Set_Input_* / Set_Axis_State at that disarm
 
     @property
     def idle(self) -> bool:
@@ -120,13 +122,12 @@ class EmulatedODrive:
         self._shaft_t = self.clock.now()  # time of the last shaft command
         self._bus_lost = False
         self._mute = False
+        self._disarm: tuple[float | None, float | None] = (None, None)
         self.frames_received = 0
-        self._notifier: can.Notifier | None = None
         self._thread: threading.Thread | None = None
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "EmulatedODrive":
-        self._notifier = can.Notifier(self.bus, [self._on_frame], timeout=0.05)
         self._thread = threading.Thread(target=self._run, name=f"emulated-odrive-{self.node}", daemon=True)
         self._thread.start()
         return self
@@ -135,8 +136,6 @@ class EmulatedODrive:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
-        if self._notifier is not None:
-            self._notifier.stop(timeout=1.0)
 
     def __enter__(self):
         return self.start()
@@ -166,10 +165,9 @@ class EmulatedODrive:
     def snapshot(self) -> DriveSnapshot:
         with self._lock:
             t = self.clock.now()
-            self._check_watchdog(t)
             theta, rate, _ = self.shaft.state(t)
             return DriveSnapshot(t, self._axis_state, self._axis_error, self._control_mode, self._input_mode,
-                                 self._input_vel, rate, theta, self._bus_lost)
+                                 self._input_vel, rate, theta, self._bus_lost, *self._disarm)
 
     # ------------------------------------------------------------------ motion
     def _table_rad_s(self, rev_s: float) -> float:
@@ -193,6 +191,7 @@ class EmulatedODrive:
     def _error(self, bit: int, t: float) -> None:
         self._axis_error |= bit
         self._disarm_reason = bit
+        self._disarm = (t, t - self._last_feed)
         if self._axis_state == CLOSED_LOOP:
             self._procedure_result = PROCEDURE_DISARMED
         self._axis_state = IDLE
@@ -228,6 +227,7 @@ class EmulatedODrive:
                 pass  # a real drive does not stop for a full TX queue
 
     def _on_frame(self, msg: can.Message) -> None:
+        """Handle one received frame (called by the serving thread, in arrival order)."""
         if msg.is_extended_id or msg.is_error_frame or msg.arbitration_id >> 5 != self.node:
             return
         cmd, data = msg.arbitration_id & 0x1F, bytes(msg.data)
@@ -237,7 +237,6 @@ class EmulatedODrive:
                 return
             self.frames_received += 1
             t = self.clock.now()
-            self._check_watchdog(t)
             if msg.is_remote_frame:
                 replies = self._answer_rtr(cmd, t)
             else:
@@ -290,10 +289,21 @@ class EmulatedODrive:
         self._command_shaft(t)
 
     def _run(self) -> None:
+        """One thread receives and serves: every frame already queued is handled before the watchdog is judged,
+        so a busy host process (ours) cannot pass for a silent driver."""
+        speed = float(getattr(self.clock, "speed", 1.0))  # clock s per wall s, to bound bus.recv's wall timeout
         t0 = self.clock.now()
         next_hb = t0 if self.heartbeat_period_s > 0 else math.inf
         next_enc = t0 if self.encoder_period_s > 0 else math.inf
+        wake = t0
         while not self._stop.is_set():
+            try:
+                msg = self.bus.recv(timeout=min(max(wake - self.clock.now(), 0.0) / speed, 0.05))
+                while msg is not None:
+                    self._on_frame(msg)
+                    msg = self.bus.recv(timeout=0.0)
+            except can.CanError:
+                pass  # the bus went away; the watchdog below does what a drive does then
             t = self.clock.now()
             frames: list[can.Message] = []
             with self._lock:
@@ -314,4 +324,3 @@ class EmulatedODrive:
                 lost = self._bus_lost
             if not lost:
                 self._send(frames)
-            self.clock.sleep(min(max(wake - self.clock.now(), 0.0), 0.1))

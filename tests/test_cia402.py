@@ -116,16 +116,15 @@ def test_achieved_rate_and_acceleration_limit(rig, gear_ratio, rate):
 
 
 def test_silent_host_trips_the_drive_heartbeat_consumer(rig):
-    r = rig(driver_kw=dict(drive_consumer_timeout_s=0.2))
+    r = rig(driver_kw=dict(drive_consumer_timeout_s=0.3))
     r.table.connect()
     r.table.enable()
     r.table.set_rate(1.0, 10.0)
     r.wait(lambda: r.drive.rate_rad_s() > 0.99, 1.0, "spinning")
     r.table.close()  # the host dies: no stop, no more heartbeats
-    t_dead = time.monotonic()
-    r.wait(lambda: r.drive.state == "FAULT", 0.5, "consumer fault")
+    r.wait(lambda: r.drive.state == "FAULT", 0.8, "consumer fault")
     assert r.drive.error_code == ERR_HEARTBEAT
-    assert time.monotonic() - t_dead >= 0.15
+    assert 0.3 <= r.drive.host_silence_at_fault_s <= 0.3 + 0.1  # not before the consumer time, and promptly
     r.wait(lambda: r.drive.rate_rad_s() == 0.0, 0.3, "braked to rest at the quick stop deceleration")
 
 
@@ -151,13 +150,13 @@ def test_drive_fault_raises_table_fault_and_stops(rig):
 
 
 def test_lost_bus_is_a_fault_on_both_sides(rig):
-    r = rig(driver_kw=dict(drive_consumer_timeout_s=0.2, heartbeat_timeout_s=0.25))
+    r = rig(driver_kw=dict(drive_consumer_timeout_s=0.3, heartbeat_timeout_s=0.35))
     r.table.connect()
     r.table.enable()
     r.table.set_rate(1.0, 10.0)
     r.wait(lambda: r.drive.rate_rad_s() > 0.99, 1.0, "spinning")
     r.drive.inject_fault("lost_bus")
-    r.wait(lambda: r.drive.state == "FAULT", 0.5, "drive-side consumer fault")
+    r.wait(lambda: r.drive.state == "FAULT", 0.8, "drive-side consumer fault")
     time.sleep(0.3)
     with pytest.raises(TableFault, match="no heartbeat"):
         r.table.state()

@@ -166,10 +166,9 @@ def test_watchdog_stops_the_drive_when_the_host_goes_silent(rig):
     r.table.set_rate(1.0, 10.0)
     r.wait_drive(lambda s: s.rate_rad_s > 0.99, 1.0, "spinning")
     r.table.close()  # the host dies without a word: no stop, no idle, no more feeds
-    t_dead = time.monotonic()
     snap = r.wait_drive(lambda s: s.idle, 1.0, "watchdog disarm")
     assert snap.axis_error & ERR_WATCHDOG_TIMER_EXPIRED
-    assert 0.3 - 0.06 <= time.monotonic() - t_dead <= 0.3 + 0.15
+    assert 0.3 <= snap.silence_at_disarm_s <= 0.3 + 0.1  # not before its timeout, and promptly after
     r.wait_drive(lambda s: s.rate_rad_s == 0.0, 1.0 / 5.0 + 0.2, "coast to rest")
 
 
@@ -265,10 +264,10 @@ def test_virtual_clock_fifty_times_faster():
     ch = uuid.uuid4().hex
     dev_bus = can.Bus(interface="virtual", channel=ch)
     drive = EmulatedODrive(dev_bus, clock=clock, heartbeat_period_s=0.5, encoder_period_s=0.1,
-                           watchdog_timeout_s=5.0, vel_ramp_rate_rev_s2=1.0).start()
-    # timeouts in virtual s: 5 s is 0.1 s of wall time, room for a busy test machine
-    table = ODriveCanTable(channel=ch, clock=clock, feed_period_s=0.25, heartbeat_timeout_s=5.0,
-                           estimate_max_age_s=0.5, connect_timeout_s=10.0)
+                           watchdog_timeout_s=25.0, vel_ramp_rate_rev_s2=1.0).start()
+    # timeouts in virtual s: 25 s is 0.5 s of wall time, room for a busy test machine
+    table = ODriveCanTable(channel=ch, clock=clock, feed_period_s=0.25, heartbeat_timeout_s=25.0,
+                           estimate_max_age_s=0.5, connect_timeout_s=50.0)
     try:
         table.connect()
         table.enable()

@@ -19,8 +19,8 @@ from sim.slcan_adapter import SlcanAdapter
 
 RATE, ACCEL = 2.0, 10.0  # rad/s, rad/s^2: 0.2 s ramp
 RAMP_S = RATE / ACCEL
-LATENCY_S = 0.3  # heartbeat period 0.1 s + feed period 0.05 s + serial and scheduling slack
-WATCHDOG_S = 0.3
+LATENCY_S = 0.4  # feed period 0.05 s + estimate period 0.02 s + IDLE confirmation + serial and scheduling slack
+WATCHDOG_S = 0.5  # the emulated drive's watchdog timeout, s
 
 
 @pytest.fixture
@@ -94,12 +94,11 @@ def test_signal_brings_the_table_to_rest_and_idle_within_the_ramp_time(station, 
 def test_sigkill_leaves_it_to_the_drive_watchdog(station):
     drive, adapter = station
     proc = spinning(drive, adapter)
-    t_kill = time.monotonic()
     proc.kill()
     proc.wait(timeout=5)
-    snap = wait_for(drive, lambda s: s.idle, WATCHDOG_S + 0.2, "watchdog disarm")
+    snap = wait_for(drive, lambda s: s.idle, WATCHDOG_S + 0.3, "watchdog disarm")
     assert snap.axis_error & ERR_WATCHDOG_TIMER_EXPIRED
-    assert time.monotonic() - t_kill >= WATCHDOG_S * 0.8
+    assert WATCHDOG_S <= snap.silence_at_disarm_s <= WATCHDOG_S + 0.1
     wait_for(drive, lambda s: s.rate_rad_s == 0.0, RATE / 10.0 + 0.2, "coast to rest")
 
 
@@ -153,10 +152,12 @@ def test_cia402_sigkill_trips_the_heartbeat_consumer(cia402_station):
     proc.kill()
     proc.wait(timeout=5)
     t_kill = time.monotonic()
+    consumer_s = 0.5  # Cia402Table's default drive_consumer_timeout_s, written to 0x1016:1 on enable
     while drive.state != "FAULT":
-        assert time.monotonic() - t_kill < 0.3 + 0.2, f"no consumer fault: {drive.state}"
+        assert time.monotonic() - t_kill < consumer_s + 0.3, f"no consumer fault: {drive.state}"
         time.sleep(0.002)
     assert drive.error_code == ERR_HEARTBEAT
+    assert consumer_s <= drive.host_silence_at_fault_s <= consumer_s + 0.1
     while drive.rate_rad_s() != 0.0:
-        assert time.monotonic() - t_kill < 1.0, "not braked to rest"
+        assert time.monotonic() - t_kill < consumer_s + 1.0, "not braked to rest"
         time.sleep(0.002)
