@@ -16,6 +16,7 @@ Exit codes for line scripts: 0 pass (or marginal), 1 fail, 2 aborted or error.
 from __future__ import annotations
 
 import collections
+import contextlib
 import logging
 import math
 import platform
@@ -157,16 +158,40 @@ class Interrupts:
         self.handled = 0
         self.armed = True
         self._previous: dict = {}
+        self._depth = 0
+        self._deferred: BaseException | None = None
+
+    def _raise(self, exc: BaseException) -> None:
+        if self._depth:
+            self._deferred = self._deferred or exc  # raised when the critical section ends
+        else:
+            raise exc
 
     def on_sigint(self, signum=None, frame=None) -> None:
         self.sigint_count += 1
         if self.armed and self.sigint_count - self.handled >= 2:
-            raise KeyboardInterrupt
+            self._raise(KeyboardInterrupt())
 
     def on_sigterm(self, signum=None, frame=None) -> None:
         if self.armed:
             self.armed = False
-            raise Terminated
+            self._raise(Terminated())
+
+    @contextlib.contextmanager
+    def critical(self):
+        """A block a signal must not cut in two (a line being written to the run directory): an abort that
+        arrives inside is raised when the block ends. Only the main thread (where handlers run) counts."""
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+        self._depth += 1
+        try:
+            yield
+        finally:
+            self._depth -= 1
+            if not self._depth and self._deferred is not None:
+                exc, self._deferred = self._deferred, None
+                raise exc
 
     def pending(self) -> bool:
         return self.sigint_count > self.handled
@@ -428,7 +453,7 @@ class Runner:
     # ------------------------------------------------------------------ journal
     def event(self, event_name: str, /, level: str = "info", **fields) -> None:
         """One journal line (and the same to the reporter)."""
-        with self._event_lock:
+        with self.interrupts.critical(), self._event_lock:
             if self.writer is not None and not self.writer.closed:
                 entry = self.writer.journal(event_name, level=level, **fields)
             else:
@@ -534,8 +559,9 @@ class Runner:
         if self.resume is not None and recorded and recorded != info.serial:
             raise RunAborted(f"the connected IMU reports serial {info.serial}, the run was started with "
                              f"{recorded}; connect the same unit to resume")
-        self.writer.update_meta(imu={"serial": serial, "device_serial": info.serial, "model": info.model,
-                                     "firmware": info.firmware})
+        with self.interrupts.critical():
+            self.writer.update_meta(imu={"serial": serial, "device_serial": info.serial, "model": info.model,
+                                         "firmware": info.firmware})
         self.event("imu_identified", serial=info.serial, model=info.model, firmware=info.firmware,
                    dut=serial)
         imu.configure(proc.sample_rate_hz)
@@ -594,11 +620,13 @@ class Runner:
                 self._steps(index, mounting)
                 break
             except _RestartMounting:
-                dropped = self.writer.remove_segments(number)
+                with self.interrupts.critical():
+                    dropped = self.writer.remove_segments(number)
                 self.event("mounting_restart", mounting=number, dropped_segments=len(dropped))
         self._stop_table()
         self._completed.append(index)
-        self.writer.update_meta(progress=self._progress_meta())
+        with self.interrupts.critical():
+            self.writer.update_meta(progress=self._progress_meta())
         self.event("mounting_end", mounting=number, name=mounting.name)
 
     def _steps(self, index: int, mounting: Mounting) -> None:
@@ -619,10 +647,11 @@ class Runner:
             self._wait_virtual(step.settle_s, label + " settling", target)
             start = self._hold(step.duration_s, target, label)
             end = self.recorder.last_at_or_before(start + step.duration_s)
-            self.recorder.flush()  # the segment must lie within the data on disk
             seg = Segment(mounting=number, kind=step.kind, start=start, end=end,
                           rate=step.rate_rad_s if isinstance(step, SpinStep) else None)
-            self.writer.add_segment(seg)
+            with self.interrupts.critical():
+                self.recorder.flush()  # the segment must lie within the data on disk
+                self.writer.add_segment(seg)
             self.event("step_end", mounting=number, step=s_index + 1, kind=step.kind, start=start, end=end,
                        samples=self.recorder.n_samples)
             self._bench_done_s += step.duration_s + step.settle_s

@@ -397,3 +397,16 @@ def test_answers_file(tmp_path):
     with pytest.raises(RunAborted) as exc:
         load_answers(bad)
     assert str(exc.value) == f"{bad}:2: [1]: expected yes, abort or continue, got 'maybe'"
+
+
+def test_an_abort_signal_inside_a_critical_section_waits_for_its_end():
+    interrupts = Interrupts()
+    order = []
+    with pytest.raises(KeyboardInterrupt):
+        with interrupts.critical():
+            interrupts.on_sigint()
+            interrupts.on_sigint()  # the second Ctrl-C: abort, but not in the middle of a write
+            order.append("write finished")
+    assert order == ["write finished"]
+    with pytest.raises(KeyboardInterrupt):
+        interrupts.on_sigint()  # outside: at once
