@@ -669,12 +669,24 @@ class Runner:
         state = self.station.table.state()  # raises TableFault when the drive faulted
         if state.fault:
             raise TableFault(f"table reports a fault: {state.fault}")
+        self._record_table(state)
         self._check_lag()
         self.reporter.progress({"step": label, "rate_rad_s": state.rate_rad_s, "target_rad_s": target,
                                 "left_s": left_s, "samples": self.recorder.n_samples if self.recorder else 0,
                                 "bench_done_s": self._bench_done_s,
                                 "bench_total_s": self.procedure.bench_time_s(), "t": self.clock.now()})
         return state.rate_rad_s
+
+    def _record_table(self, state) -> None:
+        """Append the table feedback to table.csv, its time put on the IMU clock (the recording's time base)."""
+        rec = self.recorder
+        if rec is None or rec.latest_t is None:
+            return
+        t = rec.imu_time_of(state.t)
+        last = self.writer.last_table_t
+        if last is None or t > last:
+            with self.interrupts.critical():
+                self.writer.append_table(t, state.angle_rad, state.rate_rad_s)
 
     LAG_WARNING_S = 10.0
 

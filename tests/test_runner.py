@@ -175,6 +175,12 @@ def test_paper_T40_end_to_end_agrees_with_sim_truth(tmp_path):
     for m in (1, 2, 3):
         dt = np.diff(rec.t[rec.mounting_samples(m)])
         assert dt.max() < 1.5 / 100  # no sample lost within a mounting
+    # table feedback on the IMU clock: at the commanded rate inside the spins, at rest inside the stops
+    assert rec.table is not None and np.all(np.diff(rec.table[:, 0]) > 0)
+    for seg in rec.segments:
+        inside = (rec.table[:, 0] >= seg.start) & (rec.table[:, 0] <= seg.end)
+        assert inside.sum() > 10
+        assert np.allclose(rec.table[inside, 2], seg.rate or 0.0, atol=0.01)
     # traceability: DUT serial, operator, station, procedure sha256, software, in run.yaml and the result
     meta = rec.meta
     assert meta["imu"]["serial"] == meta["imu"]["device_serial"] and meta["operator"] == "test"
