@@ -1,8 +1,9 @@
 """``benchctl check FILE``: validate a procedure (or station) file and print its plan.
 
 For a procedure: every mounting and step with its ramp, settling time and duration, the total bench time, the
-solvers and the acceptance limits; the predicted accuracy when the Cramer-Rao module is installed. Exit code 0
-for a valid file, 2 with a ``file:line: key: what was expected`` message otherwise.
+solvers, the acceptance limits and the predicted accuracy (Cramer-Rao bound). Exit code 0 for a valid file; 2
+with a ``file:line: key: what was expected`` message, or when the bound shows the plan cannot calibrate (a
+parameter not observable, a predicted bias 1-sigma above the ``bias_std`` limit).
 """
 
 from __future__ import annotations
@@ -52,26 +53,29 @@ def describe_procedure(proc) -> str:
         lines.append(f"    {triad}: " + (", ".join(f"{k} {v:g}" for k, v in given.items()) or "none"))
     residual = {k: v for k, v in (("accel_rms", lim.accel_rms), ("gyro_rms", lim.gyro_rms)) if v is not None}
     lines.append("    residual: " + (", ".join(f"{k} {v:g}" for k, v in residual.items()) or "none"))
-    lines.append(_predicted_accuracy(proc))
     return "\n".join(lines)
 
 
-def _predicted_accuracy(proc) -> str:
+def predicted_accuracy(proc) -> tuple[str, list[str]]:
+    """(text, problems): the Cramer-Rao bound of the plan (benchctl.calib.crlb.check_plan) with the paper's
+    noise (1e-3 per sample), and why the plan cannot calibrate, if it cannot."""
     try:
-        from benchctl.calib import crlb
+        from benchctl.calib.crlb import check_plan
     except ImportError:
-        return "  predicted accuracy: not available (the Cramer-Rao module is not installed yet)"
-    predict = getattr(crlb, "predict_procedure", None)
-    if predict is None:
-        return "  predicted accuracy: not available (benchctl.calib.crlb has no predict_procedure)"
+        return "  predicted accuracy: not available (the Cramer-Rao module is not installed)", []
     try:
-        j = predict(proc)
+        result = check_plan(proc)
     except Exception as exc:  # noqa: BLE001 - the plan is still worth printing
-        return f"  predicted accuracy: could not be computed ({type(exc).__name__}: {exc})"
-    lines = ["  predicted accuracy (Cramer-Rao bound, 1 sigma RMS):"]
-    for triad, values in j.items():
-        lines.append(f"    {triad}: " + ", ".join(f"{k} {v:.3g}" for k, v in values.items()))
-    return "\n".join(lines)
+        return f"  predicted accuracy: could not be computed ({type(exc).__name__}: {exc})", []
+    units = {"accelerometer": ("", "rad", "m/s^2"), "gyroscope": ("", "rad", "rad/s")}
+    lines = ["  predicted accuracy (Cramer-Rao bound, RMS 1-sigma, noise 1e-3 per sample):"]
+    for triad, values in result.J.items():
+        u = units.get(triad, ("", "", ""))
+        lines.append(f"    {triad}: " + ", ".join(f"{k} {v:.3g}{' ' + unit if unit else ''}"
+                                             for (k, v), unit in zip(values.items(), u)))
+    for problem in result.problems:
+        lines.append(f"    ! {problem}")
+    return "\n".join(lines), (list(result.problems) if not result.ok else [])
 
 
 def describe_station(cfg) -> str:
@@ -102,7 +106,14 @@ def run(args: argparse.Namespace) -> int:
         if isinstance(head, dict) and str(head.get("format", "")).startswith("benchctl-station/"):
             print(describe_station(load_station(path)))
         else:
-            print(describe_procedure(load_procedure(path)))
+            proc = load_procedure(path)
+            print(describe_procedure(proc))
+            text, problems = predicted_accuracy(proc)
+            print(text)
+            if problems:
+                print(f"benchctl check: {path}: the plan cannot calibrate as required ({len(problems)} "
+                      "problem(s), marked ! above)", file=sys.stderr)
+                return 2
     except (ProcedureError, StationError) as exc:
         print(f"benchctl check: {exc}", file=sys.stderr)
         return 2

@@ -135,3 +135,19 @@ def test_sigkill_mid_run_leaves_a_resumable_recording(tmp_path):
     assert "RESULT: PASS" in resumed.stdout
     meta = yaml.safe_load((run / "run.yaml").read_text())
     assert [s["mounting"] for s in meta["segments"]] == [1, 1, 1, 2, 2, 2, 3, 3, 3]
+
+
+def test_check_refuses_a_plan_that_cannot_calibrate(tmp_path):
+    one = _procedure(tmp_path, """\
+format: benchctl-procedure/1
+name: one
+sample_rate: 100 Hz
+mountings:
+  - {name: x, axis: "+x", prompt: "x", steps: [{stop: {duration: 10 s}}, {spin: {rate: 2 rad/s, duration: 10 s}}]}
+""", "one.yaml")
+    result = _benchctl("check", one)
+    assert result.returncode == 2
+    assert result.stderr.strip().startswith(f"benchctl check: {one}: the plan cannot calibrate as required (")
+    assert "! The accelerometer scale factors and misalignments need spins about at least three" in result.stdout
+    ok = _benchctl("check", ROOT / "procedures" / "paper-T40.yaml")
+    assert "predicted accuracy (Cramer-Rao bound" in ok.stdout and "!" not in ok.stdout.split("predicted")[1]
