@@ -105,6 +105,7 @@ def main(argv=None) -> int:
     print(f"# variant {args.variant}, {args.trials} trials per T, methods {methods}; J = RMS over trials and "
           "entries after the Procrustes gauge removal")
     header = f"{'T s':>5} {'row':<14} " + " ".join(f"{a[:3] + ' ' + j:>9}" for a, j in KEYS)
+    measured: dict[str, dict[int, tuple]] = {m: {} for m in methods + ["CRLB"]}
     for T in Ts:
         tasks = [(T, args.seed0 + i, methods, args.variant) for i in range(args.trials)]
         t0 = time.perf_counter()
@@ -119,6 +120,7 @@ def main(argv=None) -> int:
             times = [r[method][1] for r in results]
             J = j_metrics(good) if good else None
             row = tuple(J[a][j] for a, j in KEYS) if J else (None,) * 6
+            measured[method][T] = row
             print(f"{T:5d} {method + ' MC':<14} {fmt(row)}   median solve {np.median(times):.3f} s"
                   + (f", {len(failed)} failed: {failed[0]}" if failed else ""))
             if bound and J:
@@ -126,10 +128,39 @@ def main(argv=None) -> int:
             if method in PAPER and args.variant == "paper":
                 print(f"{T:5d} {'paper ' + method:<14} {fmt(PAPER[method][T])}")
         if bound:
+            measured["CRLB"][T] = bound
             print(f"{T:5d} {'CRLB':<14} {fmt(bound)}")
         print(f"{T:5d} {'sigma/sqrt(N)':<14} {fmt(simple_reference(T))}")
         print(f"# T={T}: {args.trials} trials in {wall:.1f} s wall on {args.jobs} processes\n")
+    if args.variant == "paper":
+        bench_time_view(measured)
     return 0
+
+
+def bench_time_view(measured: dict) -> None:
+    """Shortest T (s per stop and spin) at which each method reaches the paper's T = 160 FFT accuracy.
+
+    A measured T that already reaches the target is reported as such; beyond the longest measured T the
+    white-noise scaling J ~ T^-1/2 (seen in every row of the Monte Carlo) extrapolates from it. Bench time
+    is about 9 T plus ramps and remounting.
+    """
+    target = PAPER["fft"][160]
+    print("# bench time: shortest T reaching the paper's T=160 FFT accuracy (Table 1); '~' extrapolated as "
+          "J ~ T^-1/2 from the longest measured T")
+    print(f"{'row':<14} " + " ".join(f"{a[:3] + ' ' + j:>9}" for a, j in KEYS))
+    for name, rows in measured.items():
+        if not rows or any(v is None for r in rows.values() for v in r):
+            continue
+        cells = []
+        for i, goal in enumerate(target):
+            reached = [T for T in sorted(rows) if rows[T][i] <= goal]
+            if reached:
+                cells.append(f"{reached[0]:>9d}")
+            else:
+                T_max = max(rows)
+                cells.append(f"{'~' + format(T_max * (rows[T_max][i] / goal) ** 2, '.3g'):>9}")
+        print(f"{name:<14} " + " ".join(cells))
+    print()
 
 
 if __name__ == "__main__":
