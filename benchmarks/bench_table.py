@@ -8,7 +8,6 @@ this process, except the last table (benchctl table spin in a subprocess over sl
 from __future__ import annotations
 
 import argparse
-import math
 import signal
 import subprocess
 import sys
