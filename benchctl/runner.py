@@ -844,6 +844,15 @@ class Runner:
         self.writer.update_meta(result={"verdict": verdict, "method": proc.methods[0],
                                         "checks": [{"name": v.name, "value": v.value, "limit": v.limit,
                                                     "verdict": v.verdict} for v in verdicts]})
+        try:
+            from benchctl.report import write_report
+            from benchctl.solve import trace_record
+
+            report = write_report(self.run_dir / "report.html", cal, verdicts, verdict, recording,
+                                  trace_record(recording))
+            self.event("report", file=str(report))
+        except Exception as exc:  # noqa: BLE001 - the result stands without its HTML page
+            self.event("report_error", level="warning", message=f"report.html not written: {exc}")
         self.event("verdict", verdict=verdict, checks=[list(v) for v in verdicts])
         return RunResult(EXIT_FAIL if verdict == "FAIL" else EXIT_PASS, "complete", verdict, verdicts,
                          self.run_dir, cal)

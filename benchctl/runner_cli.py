@@ -8,6 +8,7 @@ virtual clock), so ``benchctl run procedures/paper-T40.yaml --yes`` works on any
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime as _dt
 import json
 import sys
@@ -29,7 +30,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--answers", metavar="FILE", help="answers to the prompts, a YAML list like [yes, yes, abort]")
     p.add_argument("--realtime", action="store_true", help="simulated station at wall-clock pace")
     p.add_argument("--speed", type=float, default=None, metavar="X",
-                   help="simulated station: virtual clock speed-up (default 50)")
+                   help="simulated station: virtual clock speed-up (default 50; lower it on a slow machine)")
     p.add_argument("--seed", type=int, default=None, help="simulated station: seed of the simulated IMU")
     p.add_argument("--no-solve", action="store_true", help="record only; solve later with benchctl solve")
     p.add_argument("--json", action="store_true", help="one JSON object per event on stdout, for automation")
@@ -62,7 +63,7 @@ class ConsoleReporter:
     """Readable lines for events and, on a terminal, a one-line progress bar redrawn in place:
     ``[#########.........]  45%  mounting 2 step 2/3 | rate +2.000 rad/s | 31 s left | 18342 samples``."""
 
-    QUIET = {"rate_reached", "table_disabled", "imu_streaming", "prompt", "answer", "segment_start"}
+    QUIET = {"rate_reached", "table_disabled", "imu_streaming", "prompt", "answer", "segment_start", "verdict"}
     BAR_WIDTH = 24
 
     def __init__(self, stream=sys.stdout, bench_total_s: float | None = None):
@@ -185,15 +186,23 @@ def run(args: argparse.Namespace) -> int:
             station_meta = meta.get("station") or {}
             if station_meta.get("file"):
                 config = load_station(station_meta["file"])
+                if config.sha256 != station_meta.get("sha256"):
+                    print(f"benchctl run: note: {station_meta['file']} changed since the run started; resuming "
+                          "with the file as it is now", file=err)
             else:
                 config = simulated_station_config(**(station_meta.get("simulated") or {}))
         else:
             procedure = load_procedure(args.procedure)
             run_dir = Path(args.out) if args.out else _default_run_dir(procedure.name)
+            overrides = {k: v for k, v in (("speed", args.speed), ("seed", args.seed)) if v is not None}
             if args.station:
                 config = load_station(args.station)
+                if overrides:
+                    if config.simulated is None:
+                        raise ValueError(f"--speed and --seed are for a simulated station; {args.station} names "
+                                         "real drivers")
+                    config = dataclasses.replace(config, simulated={**config.simulated, **overrides})
             else:
-                overrides = {k: v for k, v in (("speed", args.speed), ("seed", args.seed)) if v is not None}
                 config = simulated_station_config(**overrides)
         if args.answers:
             operator = load_answers(args.answers)

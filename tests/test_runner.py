@@ -192,6 +192,8 @@ def test_paper_T40_end_to_end_agrees_with_sim_truth(tmp_path):
 
     truth = Calibration.read(run / "sim-truth.yaml")
     _assert_agrees_with_truth(result.calibration, truth)
+    report = (run / "report.html").read_text()
+    assert "PASS" in report and meta["imu"]["serial"] in report and procedure.sha256 in report
     journal = _journal(run)
     assert journal[0]["event"] == "run_start" and journal[-1]["event"] == "verdict"
     assert sum(e["event"] == "prompt" for e in journal) == 3
