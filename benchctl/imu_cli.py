@@ -79,7 +79,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     rec.add_argument("--rate", type=_positive_float, default=100.0, help="output rate, Hz (default 100)")
     rec.add_argument("--samples", type=_positive_int, help="number of samples to record")
     rec.add_argument("--out", help="CSV file to write")
-    p.add_argument("--timeout", type=_positive_float, default=2.0, help="bound of every wait for the device, s")
+    p.add_argument("--timeout", type=_positive_float, default=2.0,
+                   help="bound of every wait for the device, s (also of wall time with a fast --sim-speed)")
     p.add_argument("--sim-speed", type=_positive_float, default=1.0,
                    help="with 'sim': virtual clock speed (1 = real time)")
     p.add_argument("--sim-seed", type=int, default=1, help="with 'sim': seed of the simulated sensor errors")
@@ -102,7 +103,7 @@ def _open_driver(args):
                 stack.callback(emu.close)
                 port = emu.start()
             imu = cls(port=port, baudrate=args.baudrate, clock=clock, timeout_s=args.timeout,
-                      precision=args.precision)
+                      precision=args.precision, min_wall_timeout_s=args.timeout)
             where = f"{args.port}" + (f" ({port})" if args.port == "sim" else "") + f" at {args.baudrate} baud"
         else:
             if not args.channel:
@@ -113,7 +114,7 @@ def _open_driver(args):
                 stack.enter_context(_sim_can(args, clock, channel))
             imu = cls(interface=interface, channel=channel, bitrate=args.bitrate, clock=clock,
                       timeout_s=args.timeout, serial=args.serial or ("SIM-0001" if args.channel == "sim" else ""),
-                      bus_kwargs=dict(args.bus_opt))
+                      bus_kwargs=dict(args.bus_opt), min_wall_timeout_s=args.timeout)
             where = f"CAN {interface}:{channel}"
         stack.callback(imu.close)
         imu.open()

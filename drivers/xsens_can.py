@@ -2,10 +2,13 @@
 
 protocols.md section 2: the CAN ID is the data identifier, values are big-endian int16 with power-of-two
 scales. A sample is a *group* of frames: SampleTime (10 kHz ticks), GroupCounter, StatusWord, RateOfTurn,
-Acceleration, Temperature (HR variants accepted). Groups are told apart by arrival: a frame of a kind already in
-the current group starts the next group (this works for any fixed order the device sends in), and a group is
-complete as soon as it holds every kind the previous complete group held. A group without SampleTime,
-Acceleration or RateOfTurn is not a sample; the GroupCounter gap it leaves is counted in ``stats``.
+Acceleration, Temperature (HR variants accepted). Data frames carry no time of their own, so a group is told
+apart by arrival: it opens with SampleTime and/or GroupCounter (IDs 0x005/0x006, the lowest, so first on the bus
+when the device queues a sample's frames together), takes the data frames that follow, and is complete as soon
+as it holds every kind the previous complete group held (or when the next group opens). Data frames before any
+SampleTime/GroupCounter (joining mid-group, a lost SampleTime frame) are dropped, never given a neighbour's time.
+A group without SampleTime, Acceleration or RateOfTurn is not a sample; the GroupCounter gap it leaves is counted
+in ``stats``.
 
 The MTi's CAN output (rate, IDs) is configured over Xbus or MT Manager, not over CAN; ``configure(rate)``
 therefore states the expected rate, and ``start`` checks the stream against it.
@@ -40,6 +43,7 @@ _MESSAGES = {
     TEMPERATURE: ("temp", ("Temperature",)),
 }
 _REQUIRED = {"time", "accel", "gyro"}
+_ANCHORS = {"time", "counter"}
 # StatusWord signals -> (first bit in the u32, width) (protocols.md 1.7)
 STATUS_BITS = {
     "SelfTestOk": (0, 1), "OrientationValid": (1, 1), "GpsValid": (2, 1), "NoRotation": (3, 2),
@@ -122,7 +126,8 @@ class XsensCanImu(ImuDriver):
         self._frames: queue.Queue = queue.Queue()
         self.stats = StreamStats()
         self.rate_hz: float | None = None
-        self.incomplete_groups = 0
+        self.incomplete_groups = 0  # groups without SampleTime, Acceleration or RateOfTurn (not samples)
+        self.unanchored_frames = 0  # data frames with no SampleTime/GroupCounter before them (dropped)
         self._streaming = False
         self._reset_stream()
 
@@ -176,7 +181,7 @@ class XsensCanImu(ImuDriver):
         self._reset_stream()
         self._streaming = True
         if self.rate_hz:
-            first, second = self.read(), self.read()
+            first, second = self._next(), self._next()
             self._queue.extendleft((second, first))
             period = round(1e4 / self.rate_hz)
             got = round((second.t - first.t) * 1e4 / max(1, ((second.counter or 0) - (first.counter or 0)) & 0xFFFF))
@@ -206,6 +211,9 @@ class XsensCanImu(ImuDriver):
         self.stats = StreamStats()
 
     def read(self, timeout_s: float | None = None) -> ImuSample:
+        return self._deliver(self._next(timeout_s))
+
+    def _next(self, timeout_s: float | None = None) -> ImuSample:
         if self._queue:
             return self._queue.popleft()
         if self._bus is None or not self._streaming:
@@ -226,6 +234,13 @@ class XsensCanImu(ImuDriver):
             self._on_frame(msg)
         return self._queue.popleft()
 
+    def _deliver(self, sample: ImuSample) -> ImuSample:
+        """Count a sample as the caller gets it (gaps are counted as groups complete)."""
+        self.stats.samples += 1
+        if sample.status is not None and sample.status & xbus.STATUS_CLIPPING_MASK:
+            self.stats.clipped_samples += 1
+        return sample
+
     def _on_frame(self, msg: can.Message) -> None:
         if msg.is_error_frame or msg.is_remote_frame:
             return
@@ -238,8 +253,19 @@ class XsensCanImu(ImuDriver):
         except Exception:  # noqa: BLE001 - cantools raises several types for a short/odd frame
             self.stats.discarded_bytes += len(msg.data)
             return
-        if kind in self._group:
-            self._finish()
+        group = self._group
+        if kind in _ANCHORS:
+            # SampleTime / GroupCounter open a group: lowest IDs, so first on the bus when a sample's frames are
+            # queued together (protocols.md 2: lower ID wins arbitration)
+            if kind in group or not group.keys() <= _ANCHORS:
+                self._finish()
+        elif not group:
+            self.unanchored_frames += 1  # joined mid-group, or this group's SampleTime was lost
+            return
+        elif kind in group:
+            self._finish()  # the next group's SampleTime and GroupCounter were lost: this frame has no time
+            self.unanchored_frames += 1
+            return
         if names is None:
             value = status_word(values)
         elif len(names) == 1:
@@ -273,9 +299,6 @@ class XsensCanImu(ImuDriver):
                     stats.lost_samples += (step - 1) if step else 0
             self._last_counter = counter
         status = group.get("status")
-        if status is not None and status & xbus.STATUS_CLIPPING_MASK:
-            stats.clipped_samples += 1
-        stats.samples += 1
         temp = group.get("temp")
         self._queue.append(ImuSample(self._ticks / xbus.SAMPLE_TIME_FINE_HZ, group["accel"], group["gyro"],
                                      None if temp is None else float(temp), counter, status))

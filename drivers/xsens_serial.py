@@ -26,6 +26,9 @@ PRECISIONS = {"f32": xbus.Precision.F32, "fp1220": xbus.Precision.FP1220, "fp163
               "f64": xbus.Precision.F64}
 MAX_RATE_HZ = 2000  # MTi-600 series IMU data (SampleTimeFine resolution is 10 kHz)
 UART_BITS_PER_BYTE = 10  # 8N1
+# A reply may queue behind streamed data still in the buffers; while frames keep coming the wait for it is
+# restarted, up to this many times the timeout in all.
+BACKLOG_WAIT_LIMIT = 20.0
 
 
 class PortBusy(DriverError):
@@ -42,11 +45,21 @@ class _MonotonicClock:
 
 
 class _Deadline:
-    """Expires when ``timeout_s`` passed on ``clock`` *and* at least ``min_wall_s`` of wall time."""
+    """Expires when ``timeout_s`` passed on ``clock`` *and* at least ``min_wall_s`` of wall time.
 
-    def __init__(self, clock, timeout_s: float, min_wall_s: float):
-        self._clock, self._end = clock, clock.now() + timeout_s
+    ``restart()`` starts the wait again (the device is visibly alive), but never past ``restarts_limit`` times
+    the first wait, so that a device that streams and never answers still fails in bounded time."""
+
+    def __init__(self, clock, timeout_s: float, min_wall_s: float, restarts_limit: float = 1.0):
+        self._clock, self._timeout_s, self._min_wall_s = clock, timeout_s, min_wall_s
+        self._end = clock.now() + timeout_s
         self._wall_end = time.monotonic() + min_wall_s
+        self._hard_end = clock.now() + restarts_limit * timeout_s
+        self._hard_wall_end = time.monotonic() + restarts_limit * min_wall_s
+
+    def restart(self) -> None:
+        self._end = min(self._clock.now() + self._timeout_s, self._hard_end)
+        self._wall_end = min(time.monotonic() + self._min_wall_s, self._hard_wall_end)
 
     def expired(self) -> bool:
         return self._clock.now() >= self._end and time.monotonic() >= self._wall_end
@@ -57,9 +70,9 @@ class XsensSerialImu(ImuDriver):
 
     ``timeout_s``: bound of every wait for the device (s on ``clock``); ``precision``: number format asked for
     accelerations, rates and temperature (``f32``, ``fp1220``, ``fp1632``, ``f64``); ``config_attempts``:
-    GoToConfig is sent this many times before giving up (each waits ``timeout_s``); ``idle_flush_wall_s``: after
-    this much wall time without a byte, a pending partial frame is given up (so garbage claiming a long frame
-    cannot hold back a reply on a quiet line).
+    GoToConfig is sent this many times before giving up (each waits ``timeout_s``); ``idle_flush_wall_s``: while
+    waiting for a reply, after this much wall time without a byte a pending partial frame is given up (so
+    garbage claiming a long frame cannot hold back a reply on a quiet line).
     """
 
     def __init__(self, port: str, baudrate: int = 115200, clock=None, timeout_s: float = 1.0, *,
@@ -83,6 +96,7 @@ class XsensSerialImu(ImuDriver):
         self._info: DeviceInfo | None = None
         self._last_stf: int | None = None
         self._ticks = 0
+        self._after_reply: list[xbus.Message] = []
         self._reset_stream()
 
     # ------------------------------------------------------------------ port
@@ -135,7 +149,7 @@ class XsensSerialImu(ImuDriver):
         except (serial.SerialException, OSError) as exc:
             raise Disconnected(f"{self.port}: write failed ({exc}); the IMU or its adapter went away") from None
 
-    def _read_messages(self) -> list[xbus.Message]:
+    def _read_messages(self, idle_flush: bool = False) -> list[xbus.Message]:
         ser = self._require_open()
         try:
             chunk = ser.read(ser.in_waiting or 1)
@@ -143,8 +157,9 @@ class XsensSerialImu(ImuDriver):
             raise Disconnected(f"{self.port}: read failed ({exc}); the IMU or its adapter went away") from None
         now = time.monotonic()
         if not chunk:
-            # an idle line: a pending candidate is not a frame in transit (it would keep arriving)
-            if self._parser.pending and now - self._last_rx_wall >= self.idle_flush_wall_s:
+            # waiting for a reply on an idle line: a pending candidate is not a frame in transit (it would keep
+            # arriving). Not while streaming: there the next bytes complete it, and a busy host can be late.
+            if idle_flush and self._parser.pending and now - self._last_rx_wall >= self.idle_flush_wall_s:
                 return self._parser.flush()
             return []
         self._last_rx_wall = now
@@ -152,7 +167,8 @@ class XsensSerialImu(ImuDriver):
         return self._parser.feed(chunk)
 
     def _deadline(self, timeout_s: float | None = None) -> _Deadline:
-        return _Deadline(self.clock, self.timeout_s if timeout_s is None else timeout_s, self.min_wall_timeout_s)
+        return _Deadline(self.clock, self.timeout_s if timeout_s is None else timeout_s, self.min_wall_timeout_s,
+                         BACKLOG_WAIT_LIMIT)
 
     def _wire_summary(self) -> str:
         p = self._parser
@@ -162,16 +178,22 @@ class XsensSerialImu(ImuDriver):
     def _silence_hint(self) -> str:
         if self._bytes_in == 0:
             return "no bytes at all: no device on this port, powered off, a wrong port or a wrong baud rate"
-        if self._parser.frames == 0:
-            return f"bytes but no valid Xbus frame: wrong baud rate (this port is at {self.baudrate})?"
+        if self._parser.discarded_bytes > 0.5 * self._bytes_in:  # a frame or two may pass by chance in garbage
+            return (f"mostly bytes that are no Xbus frames ({self._parser.frames} valid frames): wrong baud rate "
+                    f"(this port is at {self.baudrate})?")
         return "the device stopped answering"
 
     # ------------------------------------------------------------------ request / reply
     def _await(self, expect_mid: int, what: str, deadline: _Deadline) -> xbus.Message | None:
-        """The first message with ``expect_mid``; MTData2 and other messages in between are skipped."""
+        """The first message with ``expect_mid``; MTData2 and other messages in between are skipped. Streamed
+        data still arriving (a backlog ahead of the reply) restarts the wait, within the deadline's limit."""
         while not deadline.expired():
-            for msg in self._read_messages():
+            msgs = self._read_messages(idle_flush=True)
+            if msgs:
+                deadline.restart()
+            for k, msg in enumerate(msgs):
                 if msg.mid == expect_mid:
+                    self._after_reply = msgs[k + 1 :]  # arrived with the reply: the stream, after GoToMeasurement
                     return msg
                 if msg.mid == Mid.ERROR:
                     code = msg.data[0] if msg.data else -1
@@ -192,6 +214,7 @@ class XsensSerialImu(ImuDriver):
             self._write(xbus.go_to_config())
             if self._await(Mid.GOTO_CONFIG_ACK, "GoToConfig", self._deadline()) is not None:
                 self._queue.clear()
+                self._after_reply = []
                 return
         raise DriverTimeout(f"{self.port}: no GoToConfig acknowledgement after {self.config_attempts} attempts of "
                             f"{self.timeout_s} s ({self._wire_summary()}): {self._silence_hint()}")
@@ -242,8 +265,11 @@ class XsensSerialImu(ImuDriver):
         self.rate_hz = float(rate)
 
     def start(self) -> None:
-        self._request(xbus.go_to_measurement(), Mid.GOTO_MEASUREMENT_ACK, "GoToMeasurement")
         self._reset_stream()
+        self._request(xbus.go_to_measurement(), Mid.GOTO_MEASUREMENT_ACK, "GoToMeasurement")
+        after, self._after_reply = self._after_reply, []
+        for msg in after:  # the first samples may come in the same read as the acknowledgement
+            self._on_message(msg)
 
     def stop(self) -> None:
         if self._ser is not None:
@@ -252,7 +278,7 @@ class XsensSerialImu(ImuDriver):
     def read(self, timeout_s: float | None = None) -> ImuSample:
         queue = self._queue
         if queue:
-            return queue.popleft()
+            return self._deliver(queue.popleft())
         deadline = self._deadline(timeout_s)
         while True:
             msgs = self._read_messages()
@@ -262,13 +288,20 @@ class XsensSerialImu(ImuDriver):
                 self.stats.checksum_errors = self._parser.checksum_errors - self._base_checksum_errors
                 self.stats.discarded_bytes = self._parser.discarded_bytes - self._base_discarded
                 if queue:
-                    return queue.popleft()
+                    return self._deliver(queue.popleft())
             elif deadline.expired():
                 rate = f"{self.rate_hz:g} Hz" if self.rate_hz else "the configured rate"
                 raise DriverTimeout(f"{self.port}: no IMU sample within {timeout_s or self.timeout_s} s (expected "
                                     f"MTData2 at {rate}; {self._wire_summary()}): {self._silence_hint()}")
 
     # ------------------------------------------------------------------ stream
+    def _deliver(self, sample: ImuSample) -> ImuSample:
+        """Count a sample as the caller gets it (gaps are counted as frames arrive)."""
+        self.stats.samples += 1
+        if sample.status is not None and sample.status & xbus.STATUS_CLIPPING_MASK:
+            self.stats.clipped_samples += 1
+        return sample
+
     def _reset_stream(self) -> None:
         self._queue: collections.deque[ImuSample] = collections.deque()
         self._last_counter: int | None = None
@@ -314,9 +347,6 @@ class XsensSerialImu(ImuDriver):
                     stats.lost_samples += (step - 1) if step else 0
             self._last_counter = counter
         status = d.get(Xdi.STATUS_WORD)
-        if status is not None and status & xbus.STATUS_CLIPPING_MASK:
-            stats.clipped_samples += 1
-        stats.samples += 1
         temp = d.get(Xdi.TEMPERATURE)
         return ImuSample(self._ticks / xbus.SAMPLE_TIME_FINE_HZ, accel, gyro, temp[0] if temp else None, counter,
                          status)

@@ -18,6 +18,10 @@ Faults on request: corrupted frames and dropped frames (by sample index of the m
 PacketCounter values recorded for the tests), garbage bytes, a stall, a disconnect (the pty goes away; a
 reconnect makes a new one behind the same ``link_path``), clipping (sensor ranges), and a baud-rate mismatch
 (the host's termios speed is compared with the device's baud rate; a mismatch garbles both directions).
+
+Backpressure: new samples are encoded only while less than ``backpressure_bytes`` wait to be written. A host
+that falls behind a fast virtual clock therefore gets every sample later, never a gap (a real line is paced
+by its baud rate instead; the emulated one runs as fast as the pty and the host allow).
 """
 
 from __future__ import annotations
@@ -224,7 +228,7 @@ class XsensSerialEmulator:
                  firmware: tuple[int, int, int] = (1, 12, 0), baudrate: int = 115200, power_on: str = "measurement",
                  output: list[tuple[int, int]] | None = None, sample_time_offset_ticks: int = 0,
                  max_rate_hz: int = 2000, link_path: str | None = None, poll_wall_s: float = 0.002,
-                 max_outbox_bytes: int = 8 << 20, **ranges):
+                 backpressure_bytes: int = 1 << 16, max_outbox_bytes: int = 8 << 20, **ranges):
         if power_on not in ("measurement", "config"):
             raise ValueError(f"power_on must be 'measurement' or 'config', got {power_on!r}")
         if baudrate not in _RATE_TO_CODE:
@@ -243,6 +247,7 @@ class XsensSerialEmulator:
         self.link_path = link_path
         self._own_dir: str | None = None  # a directory made for the link, removed on close
         self.poll_wall_s = poll_wall_s
+        self.backpressure_bytes = backpressure_bytes
         self.max_outbox_bytes = max_outbox_bytes
         # what the tests look at
         self.corrupted_counters: list[int] = []
@@ -329,12 +334,14 @@ class XsensSerialEmulator:
 
     # ------------------------------------------------------------------ faults
     def corrupt_samples(self, indices: Iterable[int]) -> None:
-        """Flip a payload byte of the frames of these sample indices (of the current measurement period)."""
+        """Flip a payload byte of the frames of these sample indices (counted from 0 at GoToMeasurement; asked
+        in Config, they apply to the next measurement period). Each request is used once."""
         with self._lock:
             self._corrupt.update(int(i) for i in indices)
 
     def drop_samples(self, indices: Iterable[int]) -> None:
-        """Do not send these samples (the PacketCounter still advances, as after a lost frame)."""
+        """Do not send these samples (indices as for ``corrupt_samples``); the PacketCounter still advances, as
+        after a lost frame."""
         with self._lock:
             self._drop.update(int(i) for i in indices)
 
@@ -385,9 +392,6 @@ class XsensSerialEmulator:
         self._rate_hz = rate
         self._tick0 = int(np.ceil(self.clock.now() * TICKS_PER_S - 1e-6))
         self._k_next = 0
-        with self._lock:
-            self._corrupt.clear()
-            self._drop.clear()
         self.state = "measurement"
 
     def _due_frames(self, max_frames: int = 4000) -> bytes:
@@ -403,9 +407,11 @@ class XsensSerialEmulator:
         self._counter = (self._counter + k_end - k0) & 0xFFFF
         stf = (ticks + self.sample_time_offset_ticks) & 0xFFFFFFFF
         rec = self._encoder.encode(counter, stf, accel, gyro, temp, status)
-        with self._lock:
+        with self._lock:  # a fault request is used once
             drop = {k for k in self._drop if k0 <= k < k_end}
             corrupt = {k for k in self._corrupt if k0 <= k < k_end}
+            self._drop -= drop
+            self._corrupt -= corrupt
             stalled = self._stall_until is not None and self.clock.now() < self._stall_until
         if stalled:
             drop = set(range(k0, k_end))
@@ -560,11 +566,11 @@ class XsensSerialEmulator:
                 if self._garbage:
                     out += self._garbage
                     self._garbage.clear()
-            if self.state == "measurement":
+            if self.state == "measurement" and len(self._outbox) < self.backpressure_bytes:
                 out += self._due_frames()
             for mid, data in self._parse_commands():
                 out += self._handle(mid, data)
-        elif self.state == "measurement" and self._heard_host:
+        elif self.state == "measurement" and self._heard_host and len(self._outbox) < self.backpressure_bytes:
             self._due_frames()  # samples of a stall are taken and lost
         elif self.state == "measurement":
             # nobody listening yet: samples go nowhere, keep only the most recent few as the host will see them
@@ -684,7 +690,8 @@ class XsensCanEmulator:
 
         while not self._stop.is_set():
             now_ticks = int(np.floor(self.clock.now() * TICKS_PER_S + 1e-6))
-            k_end = min(_grid_count(now_ticks - self._tick0, self.rate_hz), self._k_next + 2000)
+            # bursts of at most 200 samples, so that the receivers' threads run in between
+            k_end = min(_grid_count(now_ticks - self._tick0, self.rate_hz), self._k_next + 200)
             if k_end > self._k_next:
                 for msg in self._frames(can, self._k_next, k_end):
                     try:
@@ -692,6 +699,7 @@ class XsensCanEmulator:
                     except can.CanError:
                         pass  # a bus error loses the frame, as on a real bus
                 self._k_next = k_end
+                time.sleep(0)
             else:
                 time.sleep(self.poll_wall_s)
 

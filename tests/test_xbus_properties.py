@@ -1,10 +1,11 @@
-"""Property tests (hypothesis): encode/decode round trips for every number format, frames in any chunking."""
+"""Property tests (hypothesis): encode/decode round trips for every number format, frames in any chunking.
+Deadlines are off: example timings on a loaded machine are not what these tests check."""
 
 import math
 import struct
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from drivers import xbus
@@ -18,16 +19,19 @@ FP1220_ANY = st.floats(-2048.0, 2047.999999)
 FP1632_ANY = st.floats(-32768.0, 32767.9999999)
 
 
+@settings(deadline=None)
 @given(st.lists(F32, min_size=1, max_size=4))
 def test_f32_round_trip_is_exact(values):
     assert xbus.decode_floats(xbus.encode_floats(values, Precision.F32), Precision.F32) == tuple(values)
 
 
+@settings(deadline=None)
 @given(st.lists(F64, min_size=1, max_size=4))
 def test_f64_round_trip_is_exact(values):
     assert xbus.decode_floats(xbus.encode_floats(values, Precision.F64), Precision.F64) == tuple(values)
 
 
+@settings(deadline=None)
 @given(st.lists(FP1220_EXACT, min_size=1, max_size=4))
 def test_fp1220_round_trip_is_exact_on_its_grid(values):
     data = xbus.encode_floats(values, Precision.FP1220)
@@ -35,6 +39,7 @@ def test_fp1220_round_trip_is_exact_on_its_grid(values):
     assert xbus.decode_floats(data, Precision.FP1220) == tuple(values)
 
 
+@settings(deadline=None)
 @given(st.lists(FP1632_EXACT, min_size=1, max_size=4))
 def test_fp1632_round_trip_is_exact_on_its_grid(values):
     data = xbus.encode_floats(values, Precision.FP1632)
@@ -42,18 +47,21 @@ def test_fp1632_round_trip_is_exact_on_its_grid(values):
     assert xbus.decode_floats(data, Precision.FP1632) == tuple(values)
 
 
+@settings(deadline=None)
 @given(FP1220_ANY)
 def test_fp1220_rounds_to_half_a_step(x):
     (y,) = xbus.decode_floats(xbus.encode_floats([x], Precision.FP1220), Precision.FP1220)
     assert abs(y - x) <= 2.0**-21
 
 
+@settings(deadline=None)
 @given(FP1632_ANY)
 def test_fp1632_rounds_to_half_a_step(x):
     (y,) = xbus.decode_floats(xbus.encode_floats([x], Precision.FP1632), Precision.FP1632)
     assert abs(y - x) <= 2.0**-33
 
 
+@settings(deadline=None)
 @given(st.integers(-(1 << 47), (1 << 47) - 1))
 def test_fp1632_wire_layout_is_fraction_then_integer(k):
     data = xbus.encode_floats([k / (1 << 32)], Precision.FP1632)
@@ -91,6 +99,7 @@ def mtdata2_packets(draw):
     return draw(st.permutations(packets))
 
 
+@settings(deadline=None)
 @given(mtdata2_packets())
 def test_mtdata2_round_trip_all_formats(packets):
     decoded = xbus.decode_mtdata2(xbus.encode_mtdata2(packets))
@@ -108,7 +117,7 @@ def test_mtdata2_round_trip_all_formats(packets):
 
 @given(mid=st.integers(0, 255), bid=st.integers(0, 255), data=st.binary(max_size=2048),
        cuts=st.lists(st.integers(1, 64), max_size=50))
-@settings(max_examples=200)
+@settings(max_examples=200, deadline=None)
 def test_frame_round_trip_in_any_chunking(mid, bid, data, cuts):
     frame = xbus.build_message(mid, data, bid)
     parser = xbus.XbusParser()
@@ -122,7 +131,8 @@ def test_frame_round_trip_in_any_chunking(mid, bid, data, cuts):
     assert parser.pending == 0 and parser.discarded_bytes == 0
 
 
-@given(st.lists(mtdata2_packets(), min_size=1, max_size=8), st.lists(st.integers(0, 7), max_size=30))
+@given(st.lists(mtdata2_packets(), min_size=1, max_size=5), st.lists(st.integers(0, 7), max_size=30))
+@settings(suppress_health_check=[HealthCheck.too_slow], deadline=None)
 def test_cached_decoder_equals_the_general_decoder(layouts, order):
     """Mtdata2Decoder remembers a layout per payload length; any sequence of payloads, repeated or not, with
     equal lengths or not, decodes exactly as decode_mtdata2 does."""

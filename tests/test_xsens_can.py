@@ -8,7 +8,7 @@ import time
 import can
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from benchctl.clock import VirtualClock
@@ -56,6 +56,7 @@ def test_dbc_ids_and_scales_follow_the_table():
     assert DB.encode_message("Acceleration", {"accX": 127.99, "accY": -128, "accZ": 0}, strict=True)
 
 
+@settings(deadline=None)
 @given(st.integers(0, 2**32 - 1))
 def test_status_word_bits_round_trip_through_the_dbc(word):
     known = sum(((1 << w) - 1) << b for b, w in STATUS_BITS.values())
@@ -79,7 +80,8 @@ def bench(clock):
     channel = f"xsens-can-{next(_channels)}"
     dev_bus = can.Bus(interface="virtual", channel=channel)
     emu = XsensCanEmulator(smooth_source, clock, dev_bus, rate_hz=100)
-    imu = XsensCanImu("virtual", channel, clock=clock, serial="SIM-0001")
+    # generous waits: on a loaded machine the emulator's and the Notifier's threads can be off the CPU for long
+    imu = XsensCanImu("virtual", channel, clock=clock, serial="SIM-0001", timeout_s=5.0, min_wall_timeout_s=3.0)
     imu.open()
     yield emu, imu
     imu.close()
@@ -148,6 +150,7 @@ def test_stall_times_out_within_the_bound(bench):
     imu.start()
     [imu.read() for _ in range(10)]
     emu.stall()
+    imu.min_wall_timeout_s = 0.25  # the bound under test: 1 s of clock time, at least 0.25 s of wall time
     t0 = time.monotonic()
     with pytest.raises(DriverTimeout, match="no complete IMU sample"):
         while True:
@@ -155,19 +158,27 @@ def test_stall_times_out_within_the_bound(bench):
     assert time.monotonic() - t0 < 2.0
 
 
-def test_sample_time_wraps_without_a_jump(clock):
-    channel = f"xsens-can-{next(_channels)}"
-    dev_bus = can.Bus(interface="virtual", channel=channel)
-    emu = XsensCanEmulator(smooth_source, clock, dev_bus, rate_hz=1000, sample_time_offset_ticks=2**32 - 20_000)
-    with XsensCanImu("virtual", channel, clock=clock) as imu:
-        emu.start()
-        imu.configure(1000)
-        imu.start()
-        samples = [imu.read() for _ in range(2500)]
-    emu.close()
-    dev_bus.shutdown()
+def test_sample_time_wraps_without_a_jump(bench, clock):
+    emu, imu = bench
+    imu.start()  # listening before the device streams: every group is seen
+    emu.sample_time_offset_ticks = 2**32 - round(clock.now() * 1e4) - 30_000  # wraps 3 s of clock time from now
+    emu.start()
+    samples = [imu.read() for _ in range(600)]
     ticks = np.array([round(s.t * 1e4) for s in samples])
-    assert np.all(np.diff(ticks) == 10) and ticks[-1] > 2**32
+    assert np.all(np.diff(ticks) == 100) and ticks[0] < 2**32 < ticks[-1]
+
+
+def test_joining_mid_group_never_mixes_samples(bench):
+    """Frames already queued when the driver starts may begin in the middle of a group; those are dropped,
+    not combined with the next group's SampleTime."""
+    emu, imu = bench
+    emu.start()
+    time.sleep(0.05)
+    imu.start()  # drains what was queued, possibly mid-group
+    samples = [imu.read() for _ in range(300)]
+    t = np.array([s.t for s in samples])
+    np.testing.assert_allclose([s.accel for s in samples], smooth_source(t)[0], atol=2.0**-9)
+    np.testing.assert_allclose([s.gyro for s in samples], smooth_source(t)[1], atol=2.0**-10)
 
 
 # ----------------------------------------------------------------------------------------------- slcan on a pty
@@ -181,16 +192,22 @@ def test_slcan_over_a_pty():
     adapter = SlcanAdapter(adapter_bus).start()
     emu = XsensCanEmulator(smooth_source, clock, dev_bus, rate_hz=100)
     try:
-        with XsensCanImu("slcan", adapter.port, bitrate=1_000_000, clock=clock,
-                         bus_kwargs={"sleep_after_open": 0}) as imu:
+        with XsensCanImu("slcan", adapter.port, bitrate=1_000_000, clock=clock, timeout_s=5.0,
+                         min_wall_timeout_s=3.0, bus_kwargs={"sleep_after_open": 0}) as imu:
             emu.start()
             imu.configure(100)
             imu.start()
             samples = [imu.read() for _ in range(300)]
         assert adapter.bitrate == 1_000_000
-        assert np.all(np.diff([round(s.t * 1e4) for s in samples]) == 100)
-        assert imu.stats.lost_samples == 0
-        t = np.array([s.t for s in samples])
+        ticks = np.array([round(s.t * 1e4) for s in samples])
+        steps = np.diff(ticks)
+        assert np.all(steps % 100 == 0) and np.all(steps > 0)
+        # an adapter whose host falls behind drops frames (so may a loaded test machine); each lost sample is
+        # counted, and no sample is made of two groups
+        assert imu.stats.lost_samples == np.sum(steps // 100 - 1)
+        if adapter.dropped_to_host == 0:
+            assert imu.stats.lost_samples == 0
+        t = ticks / 1e4
         np.testing.assert_allclose([s.accel for s in samples], smooth_source(t)[0], atol=2.0**-9)
     finally:
         emu.close()

@@ -89,6 +89,14 @@ def read_messages(port, seconds):
     return got
 
 
+def read_until(port, done, timeout_s=5.0):
+    parser, got = xbus.XbusParser(), []
+    end = time.monotonic() + timeout_s
+    while not done(got) and time.monotonic() < end:
+        got += parser.feed(port.read(4096))
+    return got
+
+
 def test_reset_sends_wakeup_and_a_timely_wakeup_ack_keeps_config():
     """A device that measures at power-up stays in Config only when WakeUpAck comes within 0.5 s."""
     emu = XsensSerialEmulator(still_source, VirtualClock(speed=1), power_on="measurement")
@@ -96,9 +104,9 @@ def test_reset_sends_wakeup_and_a_timely_wakeup_ack_keeps_config():
     try:
         with serial.Serial(emu.path, 115200, timeout=0.01) as port:
             port.write(xbus.go_to_config())
-            read_messages(port, 0.05)
+            read_until(port, lambda got: any(m.mid == Mid.GOTO_CONFIG_ACK for m in got))
             port.write(xbus.reset())
-            got = read_messages(port, 0.05)
+            got = read_until(port, lambda got: len(got) >= 2)
             assert [m.mid for m in got][:2] == [Mid.RESET_ACK, Mid.WAKEUP]
             port.write(xbus.wakeup_ack())
             assert not any(m.mid == Mid.MT_DATA2 for m in read_messages(port, 0.7)) and emu.state == "config"
@@ -113,14 +121,14 @@ def test_reset_without_wakeup_ack_starts_measuring_at_the_new_baud_rate():
     try:
         with serial.Serial(emu.path, 115200, timeout=0.05) as port:
             port.write(xbus.go_to_config())
-            read_messages(port, 0.05)
+            read_until(port, lambda got: any(m.mid == Mid.GOTO_CONFIG_ACK for m in got))
             port.write(xbus.set_baudrate(460800) + xbus.reset())
-            got = read_messages(port, 0.05)
+            got = read_until(port, lambda got: any(m.mid == Mid.RESET_ACK for m in got))
             assert Mid.SET_BAUDRATE_ACK in [m.mid for m in got] and emu.baudrate == 460800
             # the host still at 115200 now sees no valid frame, only garbled bytes
             assert not read_messages(port, 0.1)
             port.baudrate = 460800
-            got = read_messages(port, 0.1)
+            got = read_until(port, lambda got: sum(m.mid == Mid.MT_DATA2 for m in got) > 10)
             assert sum(m.mid == Mid.MT_DATA2 for m in got) > 10  # no WakeUpAck: measurement
     finally:
         emu.close()
@@ -130,7 +138,8 @@ def test_mtdata2_content_delta_v_and_delta_q_are_consistent(config_device):
     emu, port = config_device
     exchange(port, GOLDEN_OUTPUT_CONFIG, len(GOLDEN_OUTPUT_CONFIG))
     port.write(xbus.go_to_measurement())
-    frames = [m for m in read_messages(port, 0.1) if m.mid == Mid.MT_DATA2]
+    frames = read_until(port, lambda got: sum(m.mid == Mid.MT_DATA2 for m in got) > 10)
+    frames = [m for m in frames if m.mid == Mid.MT_DATA2]
     assert len(frames) > 10
     decoded = [xbus.decode_mtdata2(m.data) for m in frames]
     dt = 0.01  # 100 Hz

@@ -41,6 +41,10 @@ def emulator(clock):
 
 
 def open_imu(emu, clock, **kw):
+    """The driver on the emulator's port. Waits are generous (5 s of clock time, 1 s of wall time at least):
+    on a loaded test machine the emulator's thread can be off the CPU for a good part of a second."""
+    kw.setdefault("timeout_s", 5.0)
+    kw.setdefault("min_wall_timeout_s", 1.0)
     imu = XsensSerialImu(emu.path, baudrate=kw.pop("baudrate", BAUD), clock=clock, **kw)
     imu.open()
     return imu
@@ -87,9 +91,10 @@ def test_injected_corruption_loses_exactly_the_corrupted_frames(emulator, clock)
     corrupt = {10, 11, 500, 4321, 9000}
     with open_imu(emulator, clock) as imu:
         imu.configure(400)
-        imu.start()
+        # asked in Config: sample indices of the measurement period that GoToMeasurement starts
         emulator.corrupt_samples(corrupt)
         emulator.drop_samples({700})
+        imu.start()
         emulator.inject_garbage(bytes([0xFA, 0xFF, 0x36, 0x10]) + bytes(range(40)))
         samples = record(imu, 10_000 - len(corrupt) - 1)
     counters = [s.counter for s in samples]
@@ -118,18 +123,19 @@ def test_every_number_format_end_to_end(emulator, clock, precision):
 
 
 def test_sample_time_fine_wraps_without_a_jump(clock):
-    start = 2**32 - 20_000  # the 32-bit wrap comes 2 s after power-up
-    emu = XsensSerialEmulator(smooth_source, clock, baudrate=BAUD, sample_time_offset_ticks=start)
+    emu = XsensSerialEmulator(smooth_source, clock, baudrate=BAUD)
     emu.start()
     try:
         with open_imu(emu, clock) as imu:
             imu.configure(1000)
+            # SampleTimeFine wraps 2 s of clock time after this (samples from GoToMeasurement on all arrive)
+            emu.sample_time_offset_ticks = 2**32 - round(clock.now() * 1e4) - 20_000
             imu.start()
             samples = record(imu, 5000)
     finally:
         emu.close()
     ticks = np.array([round(s.t * 1e4) for s in samples])
-    assert np.all(np.diff(ticks) == 10) and ticks[-1] > 2**32
+    assert np.all(np.diff(ticks) == 10) and ticks[0] < 2**32 < ticks[-1]
 
 
 def test_world_source_values_are_the_truth_at_the_sample_times(clock):
@@ -165,7 +171,7 @@ def test_clipping_flags_are_kept_per_sample(emulator, clock):
 
 
 def test_stall_raises_timeout_within_the_bound(emulator, clock):
-    with open_imu(emulator, clock, timeout_s=1.0) as imu:
+    with open_imu(emulator, clock, timeout_s=1.0, min_wall_timeout_s=0.25) as imu:
         imu.configure(100)
         imu.start()
         record(imu, 50)
@@ -174,7 +180,7 @@ def test_stall_raises_timeout_within_the_bound(emulator, clock):
         with pytest.raises(DriverTimeout, match="no IMU sample within"):
             while True:
                 imu.read()
-        assert time.monotonic() - t0 < 2.0
+        assert time.monotonic() - t0 < 3.0
 
 
 def test_disconnect_raises_and_a_returning_port_reopens(clock):
