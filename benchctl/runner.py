@@ -466,7 +466,9 @@ class Runner:
         return {
             "created": utc_now_iso(),
             "status": "running",
-            "procedure": {"name": proc.name, "sha256": proc.sha256, "file": str(proc.path) if proc.path else None},
+            # absolute file: a resume may be started from another directory
+            "procedure": {"name": proc.name, "sha256": proc.sha256,
+                          "file": str(Path(proc.path).resolve()) if proc.path else None},
             "station": self.station.config.describe(),
             "operator": self.operator_name,
             "software": {"benchctl": __version__, "python": platform.python_version(), "numpy": np.__version__},
@@ -495,7 +497,6 @@ class Runner:
             self.event("run_resume" if self.resume else "run_start", procedure=self.procedure.name,
                        station=self.station.config.id, run=str(self.run_dir),
                        completed_mountings=self._completed)
-            self._write_truth()
             self._execute()
             status = "complete"
         except KeyboardInterrupt:
@@ -542,11 +543,12 @@ class Runner:
         return {"completed_mountings": [i + 1 for i in sorted(self._completed)],
                 "total_mountings": len(self.procedure.mountings)}
 
-    def _write_truth(self) -> None:
+    def _write_truth(self, serial: str) -> None:
+        """RUN/sim-truth.yaml (calibration format, symmetric gauge) on the simulated station."""
         truth = self.station.truth()
         if truth is not None and not (self.run_dir / "sim-truth.yaml").exists():
             truth.source["run"] = str(self.run_dir)
-            truth.imu = {"serial": self.dut} if self.dut else {}
+            truth.imu = {"serial": serial}
             truth.write(self.run_dir / "sim-truth.yaml")
 
     def _execute(self) -> None:
@@ -564,6 +566,7 @@ class Runner:
                                          "firmware": info.firmware})
         self.event("imu_identified", serial=info.serial, model=info.model, firmware=info.firmware,
                    dut=serial)
+        self._write_truth(serial)
         imu.configure(proc.sample_rate_hz)
         table.connect()
         with table_safe_state(table, log_fn=lambda text: self.event("safe_stop", level="warning", message=text)):

@@ -75,7 +75,7 @@ class StationConfig:
         """The ``station`` entry of run.yaml."""
         out: dict[str, Any] = {"id": self.id}
         if self.path is not None:
-            out["file"] = str(self.path)
+            out["file"] = str(Path(self.path).resolve())  # absolute: a resume may start elsewhere
             out["sha256"] = self.sha256
         if self.simulated is not None:
             # the real drivers, talking to emulated devices (MTi on a pty, ODrive on a virtual CAN bus)
