@@ -160,3 +160,22 @@ def test_monte_carlo_rms_agrees_with_the_bound():
     for triad in ("accelerometer", "gyroscope"):
         for j in ("J1", "J2", "J3"):
             assert measured[triad][j] == pytest.approx(bound[triad][j], rel=0.10), (triad, j)
+
+
+def test_reversed_spins_several_rates_and_a_stop_only_mounting():
+    """Plans beyond the paper's: two rates and both directions in one mounting, a flipped mounting, a
+    mounting with stops only (free gravity direction), shaft tilt; noise-free, so recovery must be exact."""
+    from sim import physics
+
+    rng = np.random.default_rng(3)
+    errors = physics.SensorErrors.random(rng)
+    plan = [physics.MountingPlan("+x", (physics.StopPlan(5), physics.SpinPlan(2.0, 8), physics.SpinPlan(-3.0, 8))),
+            physics.MountingPlan("-y", (physics.SpinPlan(-2.0, 8), physics.StopPlan(5))),
+            physics.MountingPlan("+z", (physics.SpinPlan(2.5, 8),)),
+            physics.MountingPlan("-x", (physics.StopPlan(5), physics.StopPlan(5)))]
+    run = physics.simulate_plan(plan, errors, physics.Site(tilt_rad=0.01), 100.0, rng, noise=False)
+    truth = Calibration(S_f=errors.S_f, b_f=errors.b_f, S_w=errors.S_w, b_w=errors.b_w).in_gauge("symmetric")
+    cal = solve_mle(run, NOMINAL, lever_arm=False, harmonics=0)
+    assert max_error(cal, truth) < 1e-9
+    assert cal.extra["tilt_rad"] == pytest.approx(0.01, abs=1e-10)
+    assert np.allclose(cal.extra["spin_rates_rad_s"], [2.0, -3.0, -2.0, 2.5], atol=1e-9)

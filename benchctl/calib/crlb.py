@@ -385,3 +385,9 @@ def check_plan(procedure, sigma_f: float = 1e-3, sigma_w: float = 1e-3) -> CrlbR
                                    f"bias_std {limit:.3g} {unit}: lengthen the stops and spins.")
             result.limit_failures.append(f"{triad}.bias_std")
     return result
+
+
+def predict_procedure(procedure, sigma_f: float = 1e-3, sigma_w: float = 1e-3) -> dict:
+    """Predicted accuracy of a procedure for ``benchctl check``: the J dict of :func:`check_plan` (inf for
+    unobservable quantities)."""
+    return check_plan(procedure, sigma_f=sigma_f, sigma_w=sigma_w).J

@@ -9,9 +9,11 @@ J^T J segment by segment (a stop contributes through its mean and scatter alone)
 residuals is used in the tests as an independent check of the optimum.
 
 Model selection (stated criterion, reported in ``extra``): the Bayesian information criterion
-BIC = sum over channels of N ln(RSS_c / N) + (number of parameters) ln(6 N). The lever arm is tried only when the
-plan makes it identifiable (the Fisher information with it stays full rank) and the number of rate harmonics
-per spin grows from 0 while BIC falls.
+BIC = sum over channels of N ln(RSS_c / N) + (number of parameters) ln(6 N), by greedy forward selection from
+the base model (uniform rate, no lever arm): each round tries the lever arm (only when the plan makes it
+identifiable: the Fisher information with it stays full rank) and one more rate harmonic per spin, keeps the
+extension with the lowest BIC and stops when none lowers it. An extension whose score test (the Gauss-Newton
+chi-square drop predicted at the current optimum) is below half its BIC penalty is rejected without a fit.
 
 Noise levels are estimated from the data: third differences for the first pass, then the residual RMS of each
 of the six channels, with which the chosen model is refitted and its Fisher information evaluated.
@@ -79,6 +81,21 @@ def levenberg_marquardt(model: BatchModel, st: State, sigma: np.ndarray, max_ite
     return FitResult(st, cost, rss, A, it, converged)
 
 
+def reweighted(model: BatchModel, fit: FitResult, sigma: np.ndarray, max_passes: int = 10):
+    """(fit, sigma) with the noise levels re-estimated from the residual RMS of each channel and the model
+    refitted with them, until they change by less than 2 % (the optimum then moves by far less than its
+    1-sigma); the returned fit's Fisher information is evaluated at the final noise levels."""
+    n = sum(s.n for s in model.segments)
+    for _ in range(max_passes):
+        sigma_hat = np.maximum(np.sqrt(fit.rss / n), SIGMA_FLOOR)
+        if np.max(np.abs(sigma_hat / sigma - 1.0)) <= 0.02:
+            A, _, cost, rss = model.normal_equations(fit.state, sigma_hat)
+            return FitResult(fit.state, cost, rss, A, fit.iterations, fit.converged), sigma_hat
+        sigma = sigma_hat
+        fit = levenberg_marquardt(model, fit.state, sigma)
+    return fit, sigma
+
+
 def bic(model: BatchModel, fit: FitResult) -> float:
     """Bayesian information criterion with per-channel noise profiled out (module docstring)."""
     n = sum(s.n for s in model.segments)
@@ -116,9 +133,14 @@ def solve_mle(recording, init: Calibration, gauge: str = "symmetric", lever_arm=
     model = BatchModel(segments, site, gauge, lever_arm=lever0, harmonics=H0 if has_spin else 0)
     st = initial_state(model, start.S_f, start.b_f, start.S_w, start.b_w,
                        start.lever_arm_m if lever0 else None)
-    sigma = np.maximum(noise_from_differences(segments), SIGMA_FLOOR)
-    fit = levenberg_marquardt(model, st, sigma)
     n = sum(s.n for s in segments)
+    # first weights: the larger of the white-noise estimate and the misfit of the start, so that a poor start
+    # (nominal values) is fitted with loose weights first; then reweight until the noise levels settle
+    rss0 = model.normal_equations(st, np.ones(6), jac=False)[3]
+    sigma = np.maximum(np.maximum(noise_from_differences(segments), np.sqrt(rss0 / n)), SIGMA_FLOOR)
+    # (candidate models get a pass or two: their weights only need to be near right for the comparison; the
+    # chosen model is reweighted to convergence at the end)
+    fit, sigma = reweighted(model, levenberg_marquardt(model, st, sigma), sigma, max_passes=2)
     penalty = np.log(6 * n)  # BIC cost of one parameter
     candidates = []
 
@@ -129,7 +151,9 @@ def solve_mle(recording, init: Calibration, gauge: str = "symmetric", lever_arm=
         st_m = m.adapt_state(base[2].state)
         A, g, _, _ = m.normal_equations(st_m, sigma)
         entry = {"lever_arm": m.lever_arm, "harmonics": m.harmonics}
-        if not full_rank(A):
+        # identifiability is structural: judge it with equal weights in SI units, not with noise levels that
+        # may differ by orders of magnitude between the triads (noise-free data)
+        if not full_rank(m.normal_equations(st_m, np.ones(6))[0]):
             candidates.append({**entry, "bic": None, "note": "not identifiable from this plan"})
             return None
         D = np.sqrt(np.diag(A))
@@ -140,41 +164,30 @@ def solve_mle(recording, init: Calibration, gauge: str = "symmetric", lever_arm=
             candidates.append({**entry, "bic": None, "note": f"score test: predicted chi-square drop {drop:.3g} "
                                f"< half the penalty {0.5 * extra_params * penalty:.3g}"})
             return None
-        f = levenberg_marquardt(m, st_m, sigma)
+        f, _ = reweighted(m, levenberg_marquardt(m, st_m, sigma), sigma, max_passes=1)
         b = bic(m, f)
         candidates.append({**entry, "bic": b})
         return (b, m, f)
 
-    base = (bic(model, fit), model, fit)
-    candidates.append({"lever_arm": model.lever_arm, "harmonics": model.harmonics, "bic": base[0]})
-    starts = [base]
-    if lever_arm == "auto" and has_spin:
-        with_lever = attempt(model.with_options(lever_arm=True), base)
-        if with_lever is not None:
-            starts.append(with_lever)
-    best = min(starts, key=lambda c: c[0])
-    if harmonics == "auto" and has_spin:
-        for start_point in starts:
-            # grow the rate harmonics while the criterion falls
-            current = start_point
-            for H in range(1, max_harmonics + 1):
-                nxt = attempt(current[1].with_options(harmonics=H), current)
-                if nxt is None or nxt[0] >= current[0]:
-                    break
-                current = nxt
-            if current[0] < best[0]:
-                best = current
+    # greedy forward selection: from the current model try each single extension (the lever arm; one more
+    # rate harmonic), keep the one with the lowest BIC, stop when none lowers it
+    best = (bic(model, fit), model, fit)
+    candidates.append({"lever_arm": model.lever_arm, "harmonics": model.harmonics, "bic": best[0]})
+    while True:
+        m = best[1]
+        extensions = []
+        if lever_arm == "auto" and has_spin and not m.lever_arm:
+            extensions.append(m.with_options(lever_arm=True))
+        if harmonics == "auto" and has_spin and m.harmonics < max_harmonics:
+            extensions.append(m.with_options(harmonics=m.harmonics + 1))
+        tried = [c for c in (attempt(e, best) for e in extensions) if c is not None]
+        better = [c for c in tried if c[0] < best[0]]
+        if not better:
+            break
+        best = min(better, key=lambda c: c[0])
     _, best_model, best_fit = best
 
-    # final noise levels from the chosen model's residuals; refit with them unless they barely moved (the
-    # optimum then moves by far less than its 1-sigma), and take the Fisher information at them
-    sigma_hat = np.maximum(np.sqrt(best_fit.rss / n), SIGMA_FLOOR)
-    if np.max(np.abs(sigma_hat / sigma - 1.0)) > 0.02:
-        final = levenberg_marquardt(best_model, best_fit.state, sigma_hat)
-    else:
-        A, _, cost, rss = best_model.normal_equations(best_fit.state, sigma_hat)
-        final = FitResult(best_fit.state, cost, rss, A, best_fit.iterations, best_fit.converged)
-    sigma = sigma_hat
+    final, sigma = reweighted(best_model, best_fit, sigma)
     return _calibration(best_model, final, sigma, gauge, recording, candidates, time.perf_counter() - t_start)
 
 
