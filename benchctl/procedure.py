@@ -20,7 +20,9 @@ Schema (``format: benchctl-procedure/1``)::
         steps:                           # required, at least one; each is {stop: {...}} or {spin: {...}}
           - stop: {duration: 40 s, settle: 2 s}
           - spin: {rate: 2 rad/s, duration: 40 s, accel: 1 rad/s^2, settle: 2 s}
-    solve: {methods: [fft], gauge: symmetric}     # optional; these are the defaults
+    solve: {methods: [fft], gauge: symmetric}     # optional; these are the defaults. The first method gives
+                                                  # RUN/calibration.yaml and the verdict; the others
+                                                  # RUN/calibration-<method>.yaml beside it
     limits:                              # optional; a missing limit is not checked
       marginal: 0.8                      # MARGINAL above marginal * limit, FAIL above the limit
       accelerometer: {scale_error: 0.05, misalignment: 0.05, bias: 0.5 m/s^2, bias_std: 1e-3 m/s^2}
