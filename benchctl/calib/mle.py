@@ -144,33 +144,38 @@ def solve_mle(recording, init: Calibration, gauge: str = "symmetric", lever_arm=
     penalty = np.log(6 * n)  # BIC cost of one parameter
     candidates = []
 
-    def attempt(m: BatchModel, base: tuple):
-        """(bic, model, fit) of an extension of ``base``, or None when it is not identifiable or a score test
-        shows it cannot lower the BIC: the Gauss-Newton step from the base optimum predicts the chi-square
-        drop; fitting is skipped when that drop is below half the penalty of the added parameters."""
+    def screen(m: BatchModel, base: tuple):
+        """Score test of an extension ``m`` of the model of ``base``: (predicted BIC change, start state), or
+        None when it is not identifiable or cannot lower the BIC. The Gauss-Newton step from the base optimum
+        predicts the chi-square drop; an extension whose drop is below half the penalty of its added
+        parameters is rejected without a fit."""
         st_m = m.adapt_state(base[2].state)
-        A, g, _, _ = m.normal_equations(st_m, sigma)
         entry = {"lever_arm": m.lever_arm, "harmonics": m.harmonics}
         # identifiability is structural: judge it with equal weights in SI units, not with noise levels that
         # may differ by orders of magnitude between the triads (noise-free data)
         if not full_rank(m.normal_equations(st_m, np.ones(6))[0]):
             candidates.append({**entry, "bic": None, "note": "not identifiable from this plan"})
             return None
+        A, g, _, _ = m.normal_equations(st_m, sigma)
         D = np.sqrt(np.diag(A))
         z = np.linalg.solve(A / np.outer(D, D) + 1e-12 * np.eye(len(D)), g / D)
         drop = float((g / D) @ z)
-        extra_params = m.n_params - base[1].n_params
-        if drop < 0.5 * extra_params * penalty:
+        cost = (m.n_params - base[1].n_params) * penalty
+        if drop < 0.5 * cost:
             candidates.append({**entry, "bic": None, "note": f"score test: predicted chi-square drop {drop:.3g} "
-                               f"< half the penalty {0.5 * extra_params * penalty:.3g}"})
+                               f"< half the penalty {0.5 * cost:.3g}"})
             return None
+        return cost - drop, st_m
+
+    def fit_extension(m: BatchModel, st_m: State):
         f, _ = reweighted(m, levenberg_marquardt(m, st_m, sigma), sigma, max_passes=1)
         b = bic(m, f)
-        candidates.append({**entry, "bic": b})
+        candidates.append({"lever_arm": m.lever_arm, "harmonics": m.harmonics, "bic": b})
         return (b, m, f)
 
-    # greedy forward selection: from the current model try each single extension (the lever arm; one more
-    # rate harmonic), keep the one with the lowest BIC, stop when none lowers it
+    # greedy forward selection by score: from the current model screen each single extension (the lever arm;
+    # one more rate harmonic), fit them in the order of their predicted gain until one lowers the BIC, and
+    # repeat from it; stop when none does
     best = (bic(model, fit), model, fit)
     candidates.append({"lever_arm": model.lever_arm, "harmonics": model.harmonics, "bic": best[0]})
     while True:
@@ -180,11 +185,16 @@ def solve_mle(recording, init: Calibration, gauge: str = "symmetric", lever_arm=
             extensions.append(m.with_options(lever_arm=True))
         if harmonics == "auto" and has_spin and m.harmonics < max_harmonics:
             extensions.append(m.with_options(harmonics=m.harmonics + 1))
-        tried = [c for c in (attempt(e, best) for e in extensions) if c is not None]
-        better = [c for c in tried if c[0] < best[0]]
-        if not better:
+        passing = [(sc[0], e, sc[1]) for e in extensions if (sc := screen(e, best)) is not None]
+        improved = None
+        for _, e, st_e in sorted(passing, key=lambda c: c[0]):
+            trial = fit_extension(e, st_e)
+            if trial[0] < best[0]:
+                improved = trial
+                break
+        if improved is None:
             break
-        best = min(better, key=lambda c: c[0])
+        best = improved
     _, best_model, best_fit = best
 
     final, sigma = reweighted(best_model, best_fit, sigma)
