@@ -220,7 +220,6 @@ class ImuRecorder:
     kept in ``error`` for the runner.
     """
 
-    OFFSET_WINDOW_S = 120.0
     RECENT_WINDOW_S = 600.0
 
     def __init__(self, imu, writer: RecordingWriter, sample_rate_hz: float, on_event: Callable[..., None],
@@ -245,12 +244,12 @@ class ImuRecorder:
         window = max(4096, int(self.RECENT_WINDOW_S * sample_rate_hz))
         self._recent: collections.deque[float] = collections.deque(maxlen=window)
         self._recent_rate: collections.deque[float] = collections.deque(maxlen=window)
-        # Host clock at arrival minus IMU time, per sample: the smallest is the clock offset plus the least
-        # transport latency. The window is long (OFFSET_WINDOW_S of IMU time) so that a backlog (an overloaded
-        # host, a fast virtual clock) does not pass for a clock offset, and short enough that a real IMU's
-        # clock drift against the host (~1e-4) stays far below the settling times.
-        self._arrival_offsets: collections.deque[float] = collections.deque(
-            maxlen=max(1000, int(self.OFFSET_WINDOW_S * sample_rate_hz)))
+        # The least (host clock at arrival - IMU time) over the session: the clock offset plus the least transport
+        # latency. Over the whole session, not a window: a backlog (an overloaded host, a fast virtual clock) can
+        # last minutes and must not pass for an offset. A real IMU's clock drift against the host (~1e-4) then
+        # errs only towards later segment starts (an IMU clock slower than the host's), by far less than the
+        # settling times; an IMU clock faster than the host's lowers the minimum as it goes.
+        self._min_arrival_offset: float | None = None
         self._buffer: list = []
         self._lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
@@ -291,7 +290,9 @@ class ImuRecorder:
         arrival = self.clock.now() if self.clock is not None else None
         with self._cond:
             if arrival is not None:
-                self._arrival_offsets.append(arrival - t)
+                offset = arrival - t
+                if self._min_arrival_offset is None or offset < self._min_arrival_offset:
+                    self._min_arrival_offset = offset
             prev = self.latest_t
             if prev is not None and t <= prev:
                 self.on_event("imu_time_not_increasing", level="warning", t=t, previous_t=prev,
@@ -338,12 +339,13 @@ class ImuRecorder:
             self.writer.append_imu(t, accel, gyro, **extra)
 
     def imu_time_of(self, host_t: float) -> float:
-        """The IMU clock reading at host clock time ``host_t`` (never later than the truth by more than the least
-        transport latency seen; see ``_arrival_offsets``)."""
+        """The IMU clock reading at host clock time ``host_t``: earlier than the truth by at most the least
+        transport latency seen, or later by the drift since then of an IMU clock slower than the host's (see
+        ``_min_arrival_offset``)."""
         with self._lock:
-            if not self._arrival_offsets:
+            if self._min_arrival_offset is None:
                 raise RunAborted("no IMU sample yet to relate the IMU clock to the host clock")
-            return host_t - min(self._arrival_offsets)
+            return host_t - self._min_arrival_offset
 
     def wait_after(self, t_mark: float | None, timeout_wall_s: float, check: Callable[[], None]) -> float:
         """The time of the first sample after ``t_mark`` (any sample if None), waiting for it if need be."""
