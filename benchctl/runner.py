@@ -865,13 +865,14 @@ class Runner:
 
 def unsteady_segment(target: float, rate_at_start: float | None, rate_at_end: float | None,
                      label: str) -> dict | None:
-    """None if the IMU saw steady motion over a segment: |gyro| (rad/s) the same at both ends (within 1 % of the
-    commanded rate + 0.02 rad/s) and, in a spin, within 20 % of the commanded rate (scale errors are far smaller).
-    Otherwise what was wrong. This catches a segment that caught the end of a ramp, whatever the reason."""
+    """None if the IMU saw steady motion over a segment: |gyro| (rad/s) the same at both ends (within 3 % of the
+    commanded rate + 0.02 rad/s: room for a table's rate non-uniformity of 1 %) and, in a spin, within 20 % of the
+    commanded rate (scale errors are far smaller). Otherwise what was wrong. This catches a segment that caught a
+    ramp, whatever the reason."""
     if rate_at_start is None or rate_at_end is None:
         return None  # too few samples kept to judge (very long segments); the table rate was watched
     spread = abs(rate_at_end - rate_at_start)
-    if spread > 0.01 * abs(target) + 0.02 or (target and abs(rate_at_end - abs(target)) > 0.2 * abs(target)):
+    if spread > 0.03 * abs(target) + 0.02 or (target and abs(rate_at_end - abs(target)) > 0.2 * abs(target)):
         return dict(rate_at_start=rate_at_start, rate_at_end=rate_at_end,
                     message=f"{label}: the IMU rate was {rate_at_start:.4f} rad/s at the start and "
                             f"{rate_at_end:.4f} rad/s at the end (commanded {target} rad/s): not steady; "
