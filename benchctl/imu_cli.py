@@ -170,6 +170,20 @@ def _info(imu, where: str) -> None:
         print(f"  firmware: {info.firmware}")
 
 
+def _can_stream_info(imu, timeout_s: float) -> None:
+    """Over CAN the identity is not on the wire, but the stream is: its rate and status."""
+    imu.start()
+    try:
+        first, second = imu.read(timeout_s), imu.read(timeout_s)
+    except DriverError as exc:
+        print(f"  stream:   none ({exc})")
+        return
+    finally:
+        imu.stop()
+    steps = max(1, ((second.counter or 0) - (first.counter or 0)) & 0xFFFF)
+    print(f"  stream:   {steps / (second.t - first.t):.2f} Hz, status 0x{second.status or 0:08X}")
+
+
 def _record(args, imu, where: str) -> int:
     if args.samples is None or not args.out:
         raise SystemExit("benchctl imu record: --samples N and --out FILE.csv are required")
@@ -212,6 +226,8 @@ def run(args) -> int:
         with _open_driver(args) as (imu, where):
             if args.action == "info":
                 _info(imu, where)
+                if args.driver == "xsens-can":
+                    _can_stream_info(imu, args.timeout)
                 return EXIT_OK
             return _record(args, imu, where)
     except DriverError as exc:

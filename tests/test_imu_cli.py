@@ -58,3 +58,9 @@ def test_too_high_a_rate_for_the_baud_rate_is_refused_before_streaming(tmp_path,
                str(tmp_path / "x.csv"), "--sim-speed", "50"])
     assert rc == 1
     assert "needs 244000 baud" in capsys.readouterr().err
+
+
+def test_info_over_can_reports_the_stream_rate(capsys):
+    assert main(["imu", "info", "--driver", "xsens-can", "--channel", "sim", "--rate", "200", "--sim-speed", "10"]) == 0
+    out = capsys.readouterr().out
+    assert "SIM-0001" in out and "stream:   200.00 Hz" in out
