@@ -814,7 +814,10 @@ def solve_ekf(recording, gauge: str = "symmetric", init: Calibration | None = No
     first = (max(anneal * sigma_f, ANNEAL_MIN_F), max(anneal * sigma_w, ANNEAL_MIN_W))
     for k in range(passes):
         x = k / (passes - 1) if passes > 1 else 1.0
-        sf, sw = first[0] ** (1 - x) * sigma_f ** x, first[1] ** (1 - x) * sigma_w ** x
+        # the noise is estimated on raw samples; the filter's is that of the calibrated ones (S n)
+        gain_f, gain_w = (float(np.sqrt(np.mean(np.linalg.svd(S, compute_uv=False) ** 2))) for S in start[0:4:2])
+        sf = first[0] ** (1 - x) * (sigma_f * gain_f) ** x
+        sw = first[1] ** (1 - x) * (sigma_w * gain_w) ** x
         filt = _Filter(*start, gauge, lever_arm, g, sf, sw, prior)
         try:
             per_mounting = _filter_pass(recording, mountings, filt, limits, iterations, final=k == passes - 1)
