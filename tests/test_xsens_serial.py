@@ -284,3 +284,37 @@ def test_restart_after_stop_continues_the_time_line(emulator, clock):
         second = record(imu, 100)
     assert second[0].t > first[-1].t
     assert imu.stats.lost_samples == 0 and np.all(np.diff([s.t for s in second]) > 0)
+
+
+def test_device_that_streams_but_never_answers_fails_in_bounded_time():
+    """The wait for GoToConfig's ack restarts while MTData2 keeps coming (a backlog ahead of the reply), but only
+    up to a limit: a device that streams and ignores the host is still an error, not a hang."""
+    import threading
+
+    master, slave = pty.openpty()
+    tty.setraw(slave)
+    stop = threading.Event()
+    frame = xbus.build_message(xbus.Mid.MT_DATA2, xbus.encode_mtdata2([(xbus.Xdi.PACKET_COUNTER, 1)]))
+
+    def stream():
+        while not stop.is_set():
+            try:
+                os.write(master, frame * 4)
+            except OSError:
+                pass
+            time.sleep(0.002)
+
+    feeder = threading.Thread(target=stream, daemon=True)
+    feeder.start()
+    try:
+        imu = XsensSerialImu(os.ttyname(slave), timeout_s=0.05, config_attempts=2, min_wall_timeout_s=0.05)
+        t0 = time.monotonic()
+        with pytest.raises(DriverTimeout, match="no GoToConfig acknowledgement"):
+            imu.open()
+        elapsed = time.monotonic() - t0
+        assert 0.1 < elapsed < 2 * 20 * 0.05 + 1.0  # restarted (more than 2 x 0.05 s), and bounded
+    finally:
+        stop.set()
+        feeder.join()
+        os.close(master)
+        os.close(slave)
