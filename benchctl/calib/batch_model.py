@@ -161,7 +161,7 @@ class BatchModel:
     gauge: str = "symmetric"
     lever_arm: bool = False
     harmonics: int = 0
-    spin_mountings: set = field(default_factory=set)
+    spin_mountings: set = field(init=False, default_factory=set)  # mountings with a spin (frame parameters)
 
     def __post_init__(self):
         self.B = gauge_basis(self.gauge)

@@ -227,7 +227,8 @@ def _calibration(model: BatchModel, fit: FitResult, sigma, gauge, recording, can
         "iterations": fit.iterations, "converged": fit.converged, "chi2": fit.cost,
         "n_samples": n, "n_parameters": model.n_params, "solve_time_s": seconds,
     }
-    imu = _plain_dict(getattr(recording, "imu", None))
+    meta = getattr(recording, "meta", None)
+    imu = _plain_dict(meta.get("imu") if isinstance(meta, dict) else getattr(recording, "imu", None))
     source = {}
     for key in ("path", "run_dir", "directory"):
         if getattr(recording, key, None) is not None:
