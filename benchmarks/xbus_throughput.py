@@ -82,11 +82,13 @@ def parser_table(n: int) -> list[tuple[str, float]]:
     imu._parser, imu._decode = xbus.XbusParser({0xFF}, True), xbus.Mtdata2Decoder()
 
     def driver_path():
+        queue, deliver, count = imu._queue, imu._deliver, 0
         for c in chunks:
             for m in imu._parser.feed(c):
                 imu._on_message(m)
-        count = len(imu._queue)
-        imu._queue.clear()
+            while queue:
+                deliver(queue.popleft())
+                count += 1
         return count
 
     dt, count = _timed(driver_path)
