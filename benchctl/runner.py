@@ -761,7 +761,7 @@ class Runner:
             # The segment starts with the first sample *measured* after now (the settling time is over), not the
             # first to arrive: under a fast virtual clock samples arrive seconds of virtual time late.
             t_now = self.recorder.imu_time_of(self.clock.now())
-            start = self.recorder.wait_after(t_now, 10.0, self._check_recorder)
+            start = self.recorder.wait_after(t_now, 10.0, lambda: self._poll(label, target))
             self.event("segment_start", start=start, attempt=attempt + 1, target_rad_s=target)
             n_gaps = len(self.recorder.gaps)
             end = start + duration

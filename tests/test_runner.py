@@ -294,8 +294,8 @@ def test_operator_abort_at_a_prompt(tmp_path, short_procedure):
 def test_imu_gap_in_a_spin_is_journaled_and_the_segment_recorded_again(tmp_path, short_procedure):
     run = tmp_path / "run"
 
-    def drop(st):  # ten consecutive samples, about 3 s ahead: inside the spin's segment
-        k = st.imu_emulator.frames_sent
+    def drop(st):  # ten consecutive samples, 3 s after the one the emulator generates next: inside the segment
+        k = st.imu_emulator._k_next  # sample index within the measurement period (no public accessor yet)
         st.imu_emulator.drop_samples(range(k + 300, k + 310))
 
     result, snapshot, hook = _run(short_procedure, run, hook=Hook(2, drop))
