@@ -64,6 +64,8 @@ SIGMA_FLOOR_F = 1e-4  # m/s^2 per sample: least noise assumed (noise-free simula
 SIGMA_FLOOR_W = 1e-5  # rad/s per sample
 ANNEAL_MIN_F = 0.03  # m/s^2 per sample: least noise assumed by the first of several passes
 ANNEAL_MIN_W = 0.03  # rad/s per sample
+ANNEAL_RETRY = 10.0  # factor on the first pass's noise when that pass diverged
+ANNEAL_RETRIES = 1
 CHI2_3DOF_99 = 11.345  # 99 % point of chi^2 with 3 degrees of freedom
 
 
@@ -810,20 +812,32 @@ def solve_ekf(recording, gauge: str = "symmetric", init: Calibration | None = No
         S_f = 0.5 * (c.S_f + c.S_f.T) if gauge == "symmetric" else np.triu(c.S_f)
         start = (S_f, c.b_f, c.S_w, c.b_w, c.lever_arm_m if c.lever_arm_m is not None else np.zeros(3))
     mountings = _prepare(recording, lever_arm)
-    # noise of each pass: geometric from the annealed first pass down to the sensor's (see the docstring)
-    first = (max(anneal * sigma_f, ANNEAL_MIN_F), max(anneal * sigma_w, ANNEAL_MIN_W))
-    for k in range(passes):
-        x = k / (passes - 1) if passes > 1 else 1.0
-        # the noise is estimated on raw samples; the filter's is that of the calibrated ones (S n)
-        gain_f, gain_w = (float(np.sqrt(np.mean(np.linalg.svd(S, compute_uv=False) ** 2))) for S in start[0:4:2])
-        sf = first[0] ** (1 - x) * (sigma_f * gain_f) ** x
-        sw = first[1] ** (1 - x) * (sigma_w * gain_w) ** x
-        filt = _Filter(*start, gauge, lever_arm, g, sf, sw, prior)
+    # noise of each pass: geometric from the annealed first pass down to the sensor's (see the docstring); a
+    # linearisation pass that diverges is repeated with ANNEAL_RETRY times more noise (gentler gains)
+    initial = start
+    for attempt in range(ANNEAL_RETRIES + 1):
+        a_k = anneal * ANNEAL_RETRY**attempt
+        first = (max(a_k * sigma_f, ANNEAL_MIN_F), max(a_k * sigma_w, ANNEAL_MIN_W))
+        start = initial
         try:
-            per_mounting = _filter_pass(recording, mountings, filt, limits, iterations, final=k == passes - 1)
+            for k in range(passes):
+                x = k / (passes - 1) if passes > 1 else 1.0
+                # the noise is estimated on raw samples; the filter's is that of the calibrated ones (S n)
+                gain_f, gain_w = (float(np.sqrt(np.mean(np.linalg.svd(S, compute_uv=False) ** 2)))
+                                  for S in start[0:4:2])
+                sf = first[0] ** (1 - x) * (sigma_f * gain_f) ** x
+                sw = first[1] ** (1 - x) * (sigma_w * gain_w) ** x
+                filt = _Filter(*start, gauge, lever_arm, g, sf, sw, prior)
+                try:
+                    per_mounting = _filter_pass(recording, mountings, filt, limits, iterations,
+                                                final=k == passes - 1)
+                except SolverDiverged as exc:
+                    raise SolverDiverged(f"pass {k + 1} of {passes}: {exc}", k < passes - 1) from None
+                start = (filt.S_f.copy(), filt.b_f.copy(), filt.S_w.copy(), filt.b_w.copy(), filt.r.copy())
+            break
         except SolverDiverged as exc:
-            raise SolverDiverged(f"pass {k + 1} of {passes}: {exc}") from None
-        start = (filt.S_f.copy(), filt.b_f.copy(), filt.S_w.copy(), filt.b_w.copy(), filt.r.copy())
+            if not exc.args[1] or attempt == ANNEAL_RETRIES:
+                raise SolverDiverged(exc.args[0]) from None
 
     nis_cat = np.concatenate([pm["nis"] for pm in per_mounting])
     n_out = 27 if lever_arm else 24
@@ -842,6 +856,7 @@ def solve_ekf(recording, gauge: str = "symmetric", init: Calibration | None = No
         "noise": {"sigma_f_m_s2": sigma_f, "sigma_w_rad_s": sigma_w, "source": noise_source},
         "start": "nominal" if init is None else f"init ({init.method})",
         "passes": passes,
+        "anneal": a_k if passes > 1 else None,
         "block_s": {"moving": BLOCK_MOVING_S, "stop": BLOCK_STOP_S},
         "lever_arm_estimated": bool(lever_arm),
     }
@@ -849,7 +864,8 @@ def solve_ekf(recording, gauge: str = "symmetric", init: Calibration | None = No
         extra["earth_rate"] = "neglected by the EKF (its azimuth is not aligned)"
     return Calibration(S_f=filt.S_f.copy(), b_f=filt.b_f.copy(), S_w=filt.S_w.copy(), b_w=filt.b_w.copy(),
                        gauge=gauge, method="ekf", lever_arm_m=filt.r.copy() if lever_arm else None,
-                       covariance=cov, residuals=_stop_residuals(recording, filt, g), extra=extra)
+                       covariance=cov, residuals={**_stop_residuals(recording, filt, g),
+                                                  "nis_per_dof": extra["nis_per_dof"]}, extra=extra)
 
 
 # ----------------------------------------------------------------------------------------------- checks
