@@ -97,6 +97,7 @@ class XsensSerialImu(ImuDriver):
         self._last_stf: int | None = None
         self._ticks = 0
         self._after_reply: list[xbus.Message] = []
+        self._last_sent, self._last_sent_mid, self._echoes = b"", -1, 0
         self._reset_stream()
 
     # ------------------------------------------------------------------ port
@@ -119,6 +120,7 @@ class XsensSerialImu(ImuDriver):
         self._decode = xbus.Mtdata2Decoder()
         self._info = None
         self._bytes_in = 0
+        self._echoes = 0  # our own frames read back (a loopback)
         self._reset_stream()
         self._last_stf = None
         self._ticks = 0
@@ -144,6 +146,7 @@ class XsensSerialImu(ImuDriver):
 
     def _write(self, frame: bytes) -> None:
         ser = self._require_open()
+        self._last_sent, self._last_sent_mid = frame, frame[2]
         try:
             ser.write(frame)
         except (serial.SerialException, OSError) as exc:
@@ -176,6 +179,9 @@ class XsensSerialImu(ImuDriver):
                 f"{p.discarded_bytes} bytes discarded")
 
     def _silence_hint(self) -> str:
+        if self._echoes and self._echoes == self._parser.frames:
+            return ("the port only echoes what is sent (loop://, a loopback plug, or an adapter's echo): no device "
+                    "answers")
         if self._bytes_in == 0:
             return "no bytes at all: no device on this port, powered off, a wrong port or a wrong baud rate"
         if self._parser.discarded_bytes > 0.5 * self._bytes_in:  # a frame or two may pass by chance in garbage
@@ -189,7 +195,9 @@ class XsensSerialImu(ImuDriver):
         data still arriving (a backlog ahead of the reply) restarts the wait, within the deadline's limit."""
         while not deadline.expired():
             msgs = self._read_messages(idle_flush=True)
-            if msgs:
+            echoes = sum(1 for m in msgs if m.mid == self._last_sent_mid and m.to_bytes() == self._last_sent)
+            self._echoes += echoes
+            if len(msgs) > echoes:
                 deadline.restart()
             for k, msg in enumerate(msgs):
                 if msg.mid == expect_mid:

@@ -365,10 +365,13 @@ class XsensSerialEmulator:
         self.sensor.set_ranges(accel_m_s2, gyro_rad_s)
 
     def disconnect(self) -> None:
-        """The cable is pulled: the pty goes away (the driver's reads fail)."""
+        """The cable is pulled: the pty goes away (the driver's reads fail) and so does ``link_path``, as udev
+        removes a /dev/serial/by-id link (the freed /dev/pts number may soon belong to another program)."""
         with self._lock:
             master, slave = self._master, self._slave
             self._master = self._slave = None
+            if self.link_path and os.path.islink(self.link_path):
+                os.unlink(self.link_path)
         for fd in (master, slave):
             if fd is not None:
                 os.close(fd)

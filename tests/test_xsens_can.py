@@ -98,7 +98,7 @@ def test_virtual_bus_20_s_zero_lost_exact_times(bench):
     ticks = np.array([round(s.t * 1e4) for s in samples])
     t = np.array([s.t for s in samples])
     assert np.all(np.diff(ticks) == 100) and np.array_equal(t, ticks / 1e4)
-    assert imu.stats.lost_samples == 0 and imu.incomplete_groups == 0
+    assert imu.stats.lost_samples == 0 and imu.incomplete_groups <= 1  # 1: joined the stream mid-group
     accel, gyro, temp = smooth_source(t)
     half_lsb_acc, half_lsb_gyr = 2.0**-9, 2.0**-10  # CAN quantisation: 2^-8 m/s^2, 2^-9 rad/s
     np.testing.assert_allclose([s.accel for s in samples], accel, rtol=0, atol=half_lsb_acc)

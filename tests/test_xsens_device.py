@@ -159,10 +159,9 @@ def test_mtdata2_content_delta_v_and_delta_q_are_consistent(config_device):
 def test_stable_link_follows_a_reconnect():
     emu = serial_emulator_on_tempdir(still_source, VirtualClock(speed=50))
     first = emu.start()
-    target = os.readlink(first)
+    assert os.readlink(first).startswith("/dev/pts/")
     emu.disconnect()
-    assert emu.reconnect() == first
-    assert os.path.exists(first)
+    assert not os.path.lexists(first)  # unplugged: the link goes, as a by-id link does
+    assert emu.reconnect() == first and os.path.exists(first)
     emu.close()
     assert not os.path.lexists(first) and not os.path.exists(os.path.dirname(first))
-    assert target  # the link pointed at a real pty

@@ -7,6 +7,7 @@ import tty
 
 import numpy as np
 import pytest
+import serial
 
 from benchctl.clock import VirtualClock
 from drivers import load_imu_driver, xbus
@@ -199,7 +200,7 @@ def test_disconnect_raises_and_a_returning_port_reopens(clock):
         assert time.monotonic() - t0 < 2.0
         imu.close()
         with pytest.raises(Disconnected, match="cannot open"):
-            imu.open()  # the link points at a pty that no longer exists
+            imu.open()  # unplugged: the by-id style link is gone
         emu.reconnect()
         imu.open()
         imu.configure(100)
@@ -318,3 +319,51 @@ def test_device_that_streams_but_never_answers_fails_in_bounded_time():
         feeder.join()
         os.close(master)
         os.close(slave)
+
+
+def test_loop_url_opens_and_the_echo_is_named():
+    """serial_for_url handles URLs: loop:// opens like a port, and a port that only echoes is told apart."""
+    imu = XsensSerialImu("loop://", timeout_s=0.1, config_attempts=2, min_wall_timeout_s=0.1)
+    with pytest.raises(DriverTimeout, match="only echoes"):
+        imu.open()
+
+
+def test_socket_url_reaches_the_emulator_through_a_tcp_bridge(emulator, clock):
+    """socket://127.0.0.1:PORT (a serial-to-Ethernet converter): a relay between a TCP socket and the pty."""
+    import socket
+    import threading
+
+    server = socket.create_server(("127.0.0.1", 0))
+    host_port = server.getsockname()[1]
+    stop = threading.Event()
+
+    def relay():
+        conn, _ = server.accept()
+        conn.settimeout(0.01)
+        with serial.Serial(emulator.path, BAUD, timeout=0.005) as tty_side, conn:
+            while not stop.is_set():
+                try:
+                    data = conn.recv(65536)
+                    if not data:
+                        return
+                    tty_side.write(data)
+                except socket.timeout:
+                    pass
+                data = tty_side.read(tty_side.in_waiting or 1)
+                if data:
+                    conn.sendall(data)
+
+    bridge = threading.Thread(target=relay, daemon=True)
+    bridge.start()
+    try:
+        with XsensSerialImu(f"socket://127.0.0.1:{host_port}", baudrate=BAUD, clock=clock, timeout_s=5.0,
+                            min_wall_timeout_s=1.0) as imu:
+            assert imu.device_info().serial == "03700001"
+            imu.configure(200)
+            imu.start()
+            samples = record(imu, 400)
+        assert np.all(np.diff([round(s.t * 1e4) for s in samples]) == 50) and imu.stats.lost_samples == 0
+    finally:
+        stop.set()
+        bridge.join(timeout=2)
+        server.close()
