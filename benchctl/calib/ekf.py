@@ -605,11 +605,12 @@ class _Filter:
         self.L = np.eye(3)
 
     # -- restart -----------------------------------------------------------------------------------------
-    def align(self, accel_raw_window: np.ndarray, accel_regressor: np.ndarray) -> None:
+    def align(self, accel_raw_window: np.ndarray, accel_regressor: np.ndarray) -> np.ndarray:
         """Static alignment on a window of raw accelerometer samples at rest; resets beta with the
         cross-covariance of the alignment error with the accelerometer parameters (algorithms.md 4.2):
         beta = K_h L H_f theta + noise, H_f theta = dS_f f' + db_f, with f' the mounting's regressor over the
-        window (the same the later Jacobians use, so that the tilt-bias combination stays unobservable)."""
+        window (the same the later Jacobians use, so that the tilt-bias combination stays unobservable).
+        Returns A, the map beta = A theta (3 x parameters)."""
         fbar = accel_raw_window.mean(axis=0)
         self.L = _align(self.S_f @ fbar + self.b_f)
         H = np.zeros((3, self.n - 3))
@@ -787,10 +788,15 @@ def solve_ekf(recording, gauge: str = "symmetric", init: Calibration | None = No
     noise: (sigma_f m/s^2, sigma_w rad/s) white noise per sample; estimated from the stops when None.
     prior: 1-sigma of the initial errors (default :class:`Prior`).
     passes: the filter runs this many times over the recording, each pass starting from the previous one's
-    estimate with the same prior (algorithms.md 4.3, "repeated passes"): the first pass from a nominal start
-    keeps the linearisation errors of its first minutes in its estimate; the second linearises about a
-    point already near the solution. The result (and its covariance) is that of the last pass alone, so no
-    data are counted twice. Raises :class:`SolverDiverged`.
+    estimate with the same prior (algorithms.md 4.3, "repeated passes"); the noise assumed goes geometrically
+    from ``anneal`` times the sensor's (at least ANNEAL_MIN_*) in the first pass down to the sensor's in the
+    last. The first pass, with its gentle gains, survives the linearisation errors of a nominal start; the last
+    linearises about a point already near the solution. A linearisation pass that diverges is repeated once
+    with ANNEAL_RETRY times more noise. The result and its covariance are those of the last pass alone, so no
+    data are counted twice.
+    iterations: runs per mounting inside a pass (iterated EKF: each further run linearises about the previous
+    run's result, the starting estimate kept as the prior mean).
+    Raises :class:`SolverDiverged` (with what to try) instead of returning a diverged result.
     """
     prior = prior or Prior()
     limits = limits or Limits()
