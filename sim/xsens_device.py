@@ -383,6 +383,12 @@ class XsensSerialEmulator:
             self._power_up()
         return self.path
 
+    @property
+    def next_sample_index(self) -> int:
+        """Index (from 0 at GoToMeasurement) of the next sample the device will take; fault requests such as
+        ``drop_samples(range(k + 300, k + 310))`` count in it."""
+        return self._k_next
+
     # ------------------------------------------------------------------ measurement
     def _rate(self) -> int:
         explicit = [f for x, f in self.output if f not in (0, 0xFFFF)]

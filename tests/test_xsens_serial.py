@@ -104,6 +104,7 @@ def test_injected_corruption_loses_exactly_the_corrupted_frames(emulator, clock)
     missing = {c for c in range(first, counters[-1] + 1) if c not in seen}
     assert missing == set(emulator.corrupted_counters) | set(emulator.dropped_counters)
     assert len(emulator.corrupted_counters) == len(corrupt) and len(emulator.dropped_counters) == 1
+    assert emulator.next_sample_index >= 10_000
     assert imu.stats.checksum_errors >= len(corrupt)  # the garbage may add candidate failures of its own
     assert imu.stats.lost_samples == len(corrupt) + 1 and imu.stats.gaps == 5  # 10-11 adjacent: one gap
     ticks = np.array([round(s.t * 1e4) for s in samples])
