@@ -97,3 +97,21 @@ def test_too_short_spin_refused():
     rec = _custom([physics.MountingPlan(a, (stop, spin)) for a in ("+x", "+y", "+z")])
     with pytest.raises(NotObservable, match=r"revolutions"):
         extract_features(rec)
+
+
+def test_samples_missing_inside_a_spin_still_solve():
+    from dataclasses import replace
+    rec, truth = simulate_procedure(PROC, seed=3, noise=False)
+    sl = rec.segment_samples(rec.segments[1])
+    keep = np.ones(len(rec.t), bool)
+    keep[sl.start + 500:sl.start + 510] = False  # ten samples lost in the first spin
+    cal = solve_fft(replace(rec, t=rec.t[keep], accel=rec.accel[keep], gyro=rec.gyro[keep]), lever_arm=False)
+    assert max_error(cal, truth) < 1e-7
+
+
+def test_a_stop_that_is_not_steady_is_refused_by_name():
+    rec, _ = simulate_procedure(PROC, seed=3)
+    sl = rec.segment_samples(rec.segments[8])
+    rec.accel[sl.start + 100:sl.start + 400] += 3.0  # the IMU was knocked during the last stop
+    with pytest.raises(NotObservable, match=r"not steady.*segment 9 \(mounting 3, stop"):
+        solve_fft(rec)

@@ -91,16 +91,22 @@ def spin_rate(t: np.ndarray, accel: np.ndarray, rate_hint: float | None = None) 
     """|table rate| (rad/s) of one spin from the accelerometers (algorithms.md 2.2 step 2).
 
     Hann window and zero padding to >= 8N, summed power of the three axes, parabola through the log-power
-    of the peak, then the bounded 1-D polish that maximises the energy captured by a least-squares fit on
-    [1, cos wt, sin wt] (the ML single-tone estimator).
+    of the peak, then the Gauss-Newton polish of the least-squares fit on [1, cos wt, sin wt] on the actual
+    sample times (the ML single-tone estimator). Samples missing from the IMU stream are bridged by linear
+    interpolation for the coarse spectrum only.
     """
-    n = len(t)
-    dt = (t[-1] - t[0]) / (n - 1)
-    x = (accel - accel.mean(axis=0)) * np.hanning(n)[:, None]
+    dt = float(np.median(np.diff(t)))
+    grid = np.arange(t[0], t[-1] + 0.5 * dt, dt)
+    if len(grid) != len(t) or not np.allclose(grid, t, rtol=0, atol=0.01 * dt):
+        accel_grid = np.column_stack([np.interp(grid, t, accel[:, i]) for i in range(3)])
+    else:
+        accel_grid = accel
+    n = len(grid)
+    x = (accel_grid - accel_grid.mean(axis=0)) * np.hanning(n)[:, None]
     nfft = scipy.fft.next_fast_len(8 * n)
     power = (np.abs(scipy.fft.rfft(x, nfft, axis=0)) ** 2).sum(axis=1)
     omega = 2 * np.pi * scipy.fft.rfftfreq(nfft, dt)
-    band = omega > 2 * np.pi * MIN_REVOLUTIONS / (t[-1] - t[0]) / 2
+    band = omega > np.pi * MIN_REVOLUTIONS / (t[-1] - t[0])
     if rate_hint:
         band &= (omega > 0.5 * abs(rate_hint)) & (omega < 1.5 * abs(rate_hint))
     k = np.flatnonzero(band)[np.argmax(power[band])]
@@ -167,7 +173,32 @@ def extract_features(recording) -> Features:
         direction = 1 if (seg.rate is None or seg.rate >= 0) else -1
         feats.spins.append(SpinFeatures(i, seg.mounting, direction, rate, len(t), cf[0], cf[1], cf[2],
                                         cw[0], cw[1], cw[2], vf, vw))
+    _check_steady(feats, recording)
     return feats
+
+
+STEADY_FACTOR = 10.0  # a segment whose fit residual exceeds this multiple of the run's noise is not steady
+
+
+def _check_steady(feats: Features, recording) -> None:
+    """Refuse segments whose data do not follow a steady stop or spin (residual far above the noise of the
+    other segments): a remount, a bump or a wrong boundary inside a segment would bias every parameter."""
+    segs = feats.spins + feats.stops
+    if len(segs) < 3:
+        return
+    res_f = np.array([np.sqrt(np.max(s.res_var_f)) for s in segs])
+    res_w = np.array([np.sqrt(np.max(s.res_var_w)) for s in segs])
+    noise_f, noise_w = np.median(res_f), np.median(res_w)
+    bad = []
+    for s, rf, rw in zip(segs, res_f, res_w):
+        if rf > STEADY_FACTOR * noise_f + SIGMA_FLOOR_F or rw > STEADY_FACTOR * noise_w + SIGMA_FLOOR_W:
+            seg = recording.segments[s.index]
+            bad.append(f"segment {s.index + 1} (mounting {seg.mounting}, {seg.kind} {seg.start:g}-{seg.end:g} s): "
+                       f"residual {rf:.3g} m/s^2, {rw:.3g} rad/s against {noise_f:.3g} m/s^2, {noise_w:.3g} rad/s "
+                       "in the other segments")
+    if bad:
+        raise NotObservable("segments that are not steady (the IMU moved during a stop, or the rate was not "
+                            "constant in a spin; check the segment boundaries): " + "; ".join(bad))
 
 
 # ----------------------------------------------------------------------------------------------- closed form
@@ -450,7 +481,9 @@ def solve_fft(recording, gauge: str = "symmetric", lever_arm: bool | str = "auto
     x0 = np.concatenate([[S_f[0, 0], S_f[1, 1], S_f[2, 2], S_f[0, 1], S_f[0, 2], S_f[1, 2]], b_f, [gsb],
                          r if lever else [], S_w.ravel(), b_w, np.zeros(2 * len(model.mountings)), phases, angles])
     if refine:
-        sol = least_squares(model.residuals, x0, method="lm", x_scale="jac", xtol=1e-15, ftol=1e-15, gtol=1e-15)
+        # Started from the closed form, this converges in a few iterations; the cap bounds a bad recording.
+        sol = least_squares(model.residuals, x0, method="lm", x_scale="jac", xtol=1e-14, ftol=1e-14, gtol=1e-14,
+                            max_nfev=100 * (model.n + 1))
         x, J, res = sol.x, sol.jac, sol.fun
     else:
         x = x0
