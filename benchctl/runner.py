@@ -424,13 +424,16 @@ class Runner:
     """Runs ``procedure`` on an open ``station`` into ``run_dir``.
 
     ``operator`` answers prompts; ``reporter`` shows events and progress; ``interrupts`` carries the signal
-    state (the CLI installs its handlers); ``dut``: serial to record instead of the IMU's device id.
+    state (the CLI installs its handlers); ``dut``: serial to record instead of the IMU's device id;
+    ``store_path``: results database (SQLite) the verdict and result are added to, or None.
     """
 
     def __init__(self, procedure: Procedure, station, run_dir: str | Path, *, operator: Operator,
                  reporter: Reporter | None = None, interrupts: Interrupts | None = None, operator_name: str = "",
-                 dut: str | None = None, resume: ResumeState | None = None, solve: bool = True):
+                 dut: str | None = None, resume: ResumeState | None = None, solve: bool = True,
+                 store_path: str | Path | None = None):
         self.procedure = procedure
+        self.store_path = None if store_path is None else Path(store_path)
         self.station = station
         self.run_dir = Path(run_dir)
         self.operator = operator
@@ -831,19 +834,25 @@ class Runner:
         proc = self.procedure
         try:
             recording = read_recording(self.run_dir)
-            calibrations = []
-            for i, method in enumerate(proc.methods):
-                cal = solve_recording(recording, method=method, gauge=proc.gauge)
-                path = self.run_dir / ("calibration.yaml" if i == 0 else f"calibration-{method}.yaml")
-                cal.write(path)
-                calibrations.append(cal)
-                self.event("solved", method=method, file=str(path), residuals=dict(cal.residuals))
+            cal = solve_recording(recording, method=proc.methods[0], gauge=proc.gauge)
+            path = self.run_dir / "calibration.yaml"
+            cal.write(path)
+            self.event("solved", method=proc.methods[0], file=str(path), residuals=dict(cal.residuals))
         except Exception as exc:  # noqa: BLE001 - any solver failure is reported, the recording stays
             message = f"solving failed: {type(exc).__name__}: {exc}"
             self.event("solve_error", level="error", message=message, hint=f"benchctl solve {self.run_dir}")
             self.writer.update_meta(result={"verdict": None, "error": message})
             return RunResult(EXIT_ABORTED, "complete", run_dir=self.run_dir, message=message)
-        cal = calibrations[0]
+        # The other methods are for comparison: one that fails (an EKF that diverges) is reported, not fatal.
+        for method in proc.methods[1:]:
+            try:
+                other = solve_recording(recording, method=method, gauge=proc.gauge)
+                path = self.run_dir / f"calibration-{method}.yaml"
+                other.write(path)
+                self.event("solved", method=method, file=str(path), residuals=dict(other.residuals))
+            except Exception as exc:  # noqa: BLE001
+                self.event("solve_error", level="warning", method=method,
+                           message=f"{method} (comparison only) failed: {type(exc).__name__}: {exc}")
         verdicts = proc.limits.evaluate(cal)
         verdict = overall_verdict(verdicts)
         self.writer.update_meta(result={"verdict": verdict, "method": proc.methods[0],
@@ -858,6 +867,15 @@ class Runner:
             self.event("report", file=str(report))
         except Exception as exc:  # noqa: BLE001 - the result stands without its HTML page
             self.event("report_error", level="warning", message=f"report.html not written: {exc}")
+        if self.store_path is not None:
+            try:
+                from benchctl.store import ResultStore
+
+                with ResultStore(self.store_path) as store:
+                    self.event("stored", database=str(self.store_path),
+                               id=store.add(cal, verdict, str(self.run_dir)))
+            except Exception as exc:  # noqa: BLE001 - the run directory holds the result regardless
+                self.event("store_error", level="warning", message=f"result not stored in {self.store_path}: {exc}")
         self.event("verdict", verdict=verdict, checks=[list(v) for v in verdicts])
         return RunResult(EXIT_FAIL if verdict == "FAIL" else EXIT_PASS, "complete", verdict, verdicts,
                          self.run_dir, cal)

@@ -33,6 +33,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                    help="simulated station: virtual clock speed-up (default 50; lower it on a slow machine)")
     p.add_argument("--seed", type=int, default=None, help="simulated station: seed of the simulated IMU")
     p.add_argument("--no-solve", action="store_true", help="record only; solve later with benchctl solve")
+    p.add_argument("--store", metavar="DB", help="results database (SQLite) to add the result to (default: "
+                   "results.sqlite beside the run directory; 'none' to skip)")
     p.add_argument("--json", action="store_true", help="one JSON object per event on stdout, for automation")
 
 
@@ -233,7 +235,9 @@ def run(args: argparse.Namespace) -> int:
             runner = Runner(procedure, station, run_dir, operator=operator, reporter=reporter, interrupts=interrupts,
                             operator_name=args.operator or meta.get("operator", ""),
                             dut=args.dut or ((meta.get("imu") or {}).get("serial") if resume else None),
-                            resume=resume, solve=not args.no_solve)
+                            resume=resume, solve=not args.no_solve,
+                            store_path=None if args.store == "none" else (
+                                args.store or Path(run_dir).resolve().parent / "results.sqlite"))
             result = runner.run()
     finally:
         reporter.close()
