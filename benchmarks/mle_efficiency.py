@@ -1,7 +1,8 @@
 """Efficiency of the maximum-likelihood solver: Monte Carlo RMS errors (J1-J3) beside the Cramer-Rao bound.
 
 For each variant the paper's procedure is simulated with fresh MEMS-grade truth, fixture errors, table phases
-and noise per trial and solved as ``benchctl solve --method auto`` does (FFT, then ML). Printed per J: the
+and noise per trial and solved as ``benchctl solve --method auto`` does (FFT, then ML; ML from nominal
+values when the FFT refuses a recording as not steady, as it does for the 0.01 rad wobble). Printed per J: the
 Monte Carlo RMS of the ML solver, the bound of the procedure (``benchctl crlb``: nominal geometry, mean over
 start angles; the extended model when the variant has a lever arm or wobble) and the RMS of the per-recording
 bounds (each trial's own geometry, at the ML estimate), with the ratios. The issue asks for ML/bound <= 1.2
@@ -25,11 +26,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchctl.calib.crlb import crlb_for_procedure, crlb_for_recording  # noqa: E402
-from benchctl.calib.model import j_metrics, parameter_errors  # noqa: E402
+from benchctl.calib.fft import NotObservable, solve_fft  # noqa: E402
+from benchctl.calib.mle import solve_mle  # noqa: E402
+from benchctl.calib.model import Calibration, j_metrics, parameter_errors  # noqa: E402
 from benchctl.procedure import load_procedure  # noqa: E402
 from benchctl.simulate import simulate_procedure  # noqa: E402
-from benchctl.solve import solve_recording  # noqa: E402
 
+NOMINAL = Calibration(S_f=np.eye(3), b_f=np.zeros(3), S_w=np.eye(3), b_w=np.zeros(3))
 VARIANTS = {  # simulate_procedure keywords, bound model (lever arm, harmonics), required ML/bound
     "paper": (dict(), (False, 0), 1.2),
     "lever": (dict(lever_arm_m=0.02), (True, 0), 1.4),
@@ -43,7 +46,11 @@ def one_trial(args):
     sim_kw, (lever, harmonics), _ = VARIANTS[variant]
     proc = load_procedure(ROOT / "procedures" / f"paper-T{T}.yaml")
     rec, truth = simulate_procedure(proc, seed=seed, **sim_kw)
-    cal = solve_recording(rec, "auto")
+    try:
+        start = solve_fft(rec)
+    except NotObservable:  # a rate too non-uniform for the FFT's steadiness check: ML from nominal values
+        start = NOMINAL
+    cal = solve_mle(rec, start)
     bound = crlb_for_recording(rec, sigma_f=1e-3, sigma_w=1e-3, calibration=cal, lever_arm=lever,
                                harmonics=harmonics)
     sel = cal.extra["model_selection"]

@@ -71,7 +71,7 @@ def test_model_selection_finds_wobble_and_lever_arm():
     assert "BIC" in sel["criterion"] and len(sel["candidates"]) >= 3
 
     wobbly, _ = simulate_procedure(PAPER, seed=3, wobble_rad=0.01)
-    cal = solve_mle(wobbly, solve_fft(wobbly, lever_arm=False))
+    cal = solve_mle(wobbly, NOMINAL)  # the FFT refuses a rate this non-uniform as not steady
     assert cal.extra["model_selection"]["harmonics"] == 1
     assert np.allclose(cal.extra["spin_wobble_rad"], 0.01, rtol=0.02)
 
