@@ -49,7 +49,7 @@ from benchctl.yamlpos import YamlDocument
 
 FORMAT = "benchctl-procedure/1"
 AXES = ("+x", "-x", "+y", "-y", "+z", "-z")
-METHODS = ("fft", "ekf", "mle")
+from benchctl.solve import METHODS  # noqa: E402  auto, fft, ekf, mle: the solvers `benchctl solve` runs
 GAUGES = ("symmetric", "upper-triangular")
 DEFAULT_ACCEL_RAD_S2 = 1.0
 DEFAULT_SETTLE_S = 2.0

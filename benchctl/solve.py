@@ -54,7 +54,8 @@ def solve_recording(recording, method: str = "auto", gauge: str = "symmetric", i
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("run", help="run directory (benchctl-recording/1)")
-    p.add_argument("--method", choices=METHODS, default="fft", help="solver (default: fft)")
+    p.add_argument("--method", choices=METHODS, default="auto",
+                   help="solver (default: auto = FFT, then maximum likelihood from it)")
     p.add_argument("--gauge", choices=GAUGES, default="symmetric", help="frame convention of the result")
     p.add_argument("--init", choices=("auto", "nominal", "fft"), default="auto",
                    help="starting point of the iterative solvers (ekf default: nominal; mle: fft)")
@@ -80,7 +81,8 @@ def run(args: argparse.Namespace) -> int:
         return 2
     out = Path(args.out) if args.out else Path(args.run) / "calibration.yaml"
     cal.write(out)
-    report = write_report(out.with_name("report.html"), cal, recording=recording, trace=trace_record(recording))
+    report_path = out.with_name("report.html") if not args.out else out.with_suffix(".html")
+    report = write_report(report_path, cal, recording=recording, trace=trace_record(recording))
     print(f"IMU {cal.imu.get('serial', '?')}, run {args.run}")
     print(cal.summary())
     print(f"wrote {out} and {report}")

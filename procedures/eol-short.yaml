@@ -13,7 +13,7 @@ mountings:
   - {name: -y, axis: -y, prompt: "y axis along the shaft, pointing to the motor", steps: [{stop: {duration: 10 s}}, {spin: {rate: 30 rpm, duration: 15 s}}]}
   - {name: +z, axis: +z, prompt: "z axis along the shaft, pointing away from the motor", steps: [{stop: {duration: 10 s}}, {spin: {rate: 30 rpm, duration: 15 s}}]}
   - {name: -z, axis: -z, prompt: "z axis along the shaft, pointing to the motor", steps: [{stop: {duration: 10 s}}, {spin: {rate: 30 rpm, duration: 15 s}}]}
-solve: {methods: [fft], gauge: symmetric}
+solve: {methods: [auto], gauge: symmetric}
 limits:
   marginal: 0.8
   accelerometer: {scale_error: 0.05, misalignment: 0.05, bias: 0.5 m/s^2}

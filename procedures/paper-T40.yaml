@@ -31,7 +31,7 @@ mountings:
       - spin: {rate: 2 rad/s, duration: 40 s}
       - stop: {duration: 40 s}
 solve:
-  methods: [fft]
+  methods: [auto, fft, ekf]   # the first gives the verdict; the others are the paper's comparison
   gauge: symmetric
 limits:
   # acceptance limits on the calibrated result; marginal = within the last 'marginal' fraction of the limit
