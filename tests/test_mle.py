@@ -133,6 +133,16 @@ def test_upper_triangular_gauge_is_the_same_calibration():
     assert np.linalg.norm(up.b_w_std) == pytest.approx(np.linalg.norm(sym.b_w_std), rel=0.05)
 
 
+def test_unobservable_recording_is_refused_with_the_reason():
+    from benchctl.calib.mle import NotObservable
+
+    no_stops = replace(PAPER, mountings=tuple(replace(m, steps=tuple(s for s in m.steps if s.kind == "spin"))
+                                              for m in PAPER.mountings))
+    rec, _ = simulate_procedure(shortened(no_stops, 10), seed=2)
+    with pytest.raises(NotObservable, match="gyroscope bias"):
+        solve_mle(rec)  # default start: nominal values
+
+
 def test_bad_options_are_refused():
     rec, _ = simulate_procedure(shortened(PAPER, 3), seed=1)
     with pytest.raises(ValueError, match="harmonics"):

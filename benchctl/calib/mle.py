@@ -111,9 +111,19 @@ def full_rank(A: np.ndarray, rtol: float = 1e-9) -> bool:
     return bool(ev[0] > rtol * ev[-1])
 
 
-def solve_mle(recording, init: Calibration, gauge: str = "symmetric", lever_arm="auto", harmonics="auto",
-              max_harmonics: int = MAX_HARMONICS) -> Calibration:
-    """Maximum-likelihood calibration of a recording, started from ``init`` (e.g. the FFT solution).
+class NotObservable(ValueError):
+    """The recording's plan cannot determine the calibration; the message names what and why."""
+
+
+def nominal_calibration() -> Calibration:
+    """The nominal start: S = I, b = 0 (the ML fit converges from it; tests/test_mle.py)."""
+    return Calibration(S_f=np.eye(3), b_f=np.zeros(3), S_w=np.eye(3), b_w=np.zeros(3), method="nominal")
+
+
+def solve_mle(recording, init: Calibration | None = None, gauge: str = "symmetric", lever_arm="auto",
+              harmonics="auto", max_harmonics: int = MAX_HARMONICS) -> Calibration:
+    """Maximum-likelihood calibration of a recording, started from ``init`` (e.g. the FFT solution; None:
+    nominal values). Raises NotObservable when the plan cannot determine the calibration.
 
     lever_arm: True, False or "auto" (estimate when identifiable and BIC prefers it); harmonics: an int
     (rate harmonics per spin) or "auto" (BIC). Returns a Calibration in ``gauge`` with method "mle", the
@@ -126,13 +136,19 @@ def solve_mle(recording, init: Calibration, gauge: str = "symmetric", lever_arm=
         raise ValueError(f"harmonics must be a non-negative integer or 'auto', got {harmonics!r}")
     segments = segments_from_recording(recording)
     site = site_of(recording)
-    start = init.in_gauge(gauge)
+    start = (init if init is not None else nominal_calibration()).in_gauge(gauge)
     has_spin = any(s.kind == "spin" for s in segments)
     H0 = 0 if harmonics == "auto" else int(harmonics)
     lever0 = bool(lever_arm is True)
     model = BatchModel(segments, site, gauge, lever_arm=lever0, harmonics=H0 if has_spin else 0)
     st = initial_state(model, start.S_f, start.b_f, start.S_w, start.b_w,
                        start.lever_arm_m if lever0 else None)
+    A_struct = model.normal_equations(st, np.ones(6))[0]
+    if not full_rank(A_struct):
+        from benchctl.calib.crlb import bound_from_fisher
+
+        problems = bound_from_fisher(model, st, A_struct, np.ones(6)).problems
+        raise NotObservable("the recording cannot determine the calibration: " + " ".join(problems))
     n = sum(s.n for s in segments)
     # first weights: the larger of the white-noise estimate and the misfit of the start, so that a poor start
     # (nominal values) is fitted with loose weights first; then reweight until the noise levels settle
