@@ -37,12 +37,23 @@ def solve_recording(recording, method: str = "auto", gauge: str = "symmetric", i
             init if isinstance(init, Calibration) else None)
         cal = solve_ekf(recording, gauge=gauge, init=start, lever_arm=bool(lever_arm is True))
     else:  # mle, auto
+        from benchctl.calib.fft import NotObservable as FftRefused
         from benchctl.calib.mle import solve_mle
 
-        start = init if isinstance(init, Calibration) else solve_fft(recording, lever_arm=lever_arm)
+        pipeline = "fft -> mle"
+        if isinstance(init, Calibration):
+            start, pipeline = init, "given start -> mle"
+        elif init == "nominal":
+            start, pipeline = None, "nominal start -> mle"
+        else:
+            try:
+                start = solve_fft(recording, lever_arm=lever_arm)
+            except FftRefused as exc:
+                # e.g. a stop that is not at rest: the ML fit (which converges from nominal values on these
+                # plans) is still tried, and the result says so
+                start, pipeline = None, f"fft refused ({exc}) -> mle from nominal start"
         cal = solve_mle(recording, init=start, gauge=gauge, lever_arm=lever_arm)
-        if method == "auto":
-            cal.extra["pipeline"] = "fft -> mle"
+        cal.extra["pipeline"] = pipeline
     imu = recording.meta.get("imu") or {}
     cal.imu = {k: imu[k] for k in ("serial", "model") if k in imu}
     cal.source = {"run": str(recording.path), "created": recording.meta.get("created")}

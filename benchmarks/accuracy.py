@@ -76,7 +76,8 @@ def crlb_row(T: int, variant: str):
     procedure = load_procedure(ROOT / "procedures" / f"paper-T{T}.yaml")
     res = crlb_for_procedure(procedure, sigma_f=1e-3, sigma_w=1e-3, lever_arm=lever,
                              earth_rate=sim_kw.get("earth_rate", False),
-                             tilt_rad=np.radians(sim_kw.get("tilt_deg", 0.0)))
+                             tilt_rad=np.radians(sim_kw.get("tilt_deg", 0.0)),
+                             harmonics=1 if variant == "wobble" else 0)
     return tuple(res.J[a][j] for a, j in KEYS)
 
 

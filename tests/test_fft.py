@@ -113,5 +113,18 @@ def test_a_stop_that_is_not_steady_is_refused_by_name():
     rec, _ = simulate_procedure(PROC, seed=3)
     sl = rec.segment_samples(rec.segments[8])
     rec.accel[sl.start + 100:sl.start + 400] += 3.0  # the IMU was knocked during the last stop
-    with pytest.raises(NotObservable, match=r"not steady.*segment 9 \(mounting 3, stop"):
+    with pytest.raises(NotObservable, match=r"not at rest.*segment 9 \(mounting 3, stop"):
         solve_fft(rec)
+
+
+def test_rate_wobble_does_not_stop_the_spectral_solver():
+    """The spectral features are biased by an angle-periodic rate wobble (the FFT method ignores it), but the
+    solver still gives a start from which the ML pipeline (`auto`) lands on the truth within 5 of its sigmas."""
+    from benchctl.solve import solve_recording
+    rec, truth = simulate_procedure(PROC, seed=6, wobble_rad=0.01)
+    solve_fft(rec, lever_arm=False)  # does not refuse
+    cal = solve_recording(rec, "auto", lever_arm=False)
+    assert cal.extra["pipeline"] == "fft -> mle"
+    for est, true, std in ((cal.S_f, truth.S_f, cal.S_f_std), (cal.b_f, truth.b_f, cal.b_f_std),
+                           (cal.S_w, truth.S_w, cal.S_w_std), (cal.b_w, truth.b_w, cal.b_w_std)):
+        assert np.all(np.abs(est - true) < 5 * std)

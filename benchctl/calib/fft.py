@@ -177,13 +177,15 @@ def extract_features(recording) -> Features:
     return feats
 
 
-STEADY_FACTOR = 10.0  # a segment whose fit residual exceeds this multiple of the run's noise is not steady
+STEADY_FACTOR = 10.0  # a stop whose residual exceeds this multiple of the other stops' noise is not at rest
 
 
 def _check_steady(feats: Features, recording) -> None:
-    """Refuse segments whose data do not follow a steady stop or spin (residual far above the noise of the
-    other segments): a remount, a bump or a wrong boundary inside a segment would bias every parameter."""
-    segs = feats.spins + feats.stops
+    """Refuse stops whose data are not at rest (residual far above the noise of the other stops): a remount, a
+    bump or a wrong boundary inside a stop would bias every parameter."""
+    # Only stops are judged: a spin's residual legitimately holds the table's rate non-uniformity (a 0.01 rad
+    # angle wobble leaves ~0.1 m/s^2), which the ML solver models and the runner's steadiness check bounds.
+    segs = feats.stops
     if len(segs) < 3:
         return
     res_f = np.array([np.sqrt(np.max(s.res_var_f)) for s in segs])
@@ -195,10 +197,10 @@ def _check_steady(feats: Features, recording) -> None:
             seg = recording.segments[s.index]
             bad.append(f"segment {s.index + 1} (mounting {seg.mounting}, {seg.kind} {seg.start:g}-{seg.end:g} s): "
                        f"residual {rf:.3g} m/s^2, {rw:.3g} rad/s against {noise_f:.3g} m/s^2, {noise_w:.3g} rad/s "
-                       "in the other segments")
+                       "in the other stops")
     if bad:
-        raise NotObservable("segments that are not steady (the IMU moved during a stop, or the rate was not "
-                            "constant in a spin; check the segment boundaries): " + "; ".join(bad))
+        raise NotObservable("stops that are not at rest (the IMU moved during the stop; check the segment "
+                            "boundaries): " + "; ".join(bad))
 
 
 # ----------------------------------------------------------------------------------------------- closed form
