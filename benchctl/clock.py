@@ -14,18 +14,11 @@ from __future__ import annotations
 import threading
 import time
 
+from drivers.base import WallClock
 
-class RealClock:
-    """Wall-clock time (monotonic, s)."""
 
-    speed = 1.0
-
-    def now(self) -> float:
-        return time.monotonic()
-
-    def sleep(self, seconds: float) -> None:
-        if seconds > 0:
-            time.sleep(seconds)
+class RealClock(WallClock):
+    """Wall-clock time (monotonic, s): the drivers' own clock."""
 
 
 class VirtualClock:

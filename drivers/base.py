@@ -9,11 +9,27 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Iterator
 
 log = logging.getLogger(__name__)
+
+
+# ----------------------------------------------------------------------------------------------- clock
+class WallClock:
+    """Wall-clock time (monotonic, s): the default clock of drivers and emulators. Anything with ``now()`` and
+    ``sleep(seconds)`` can replace it (``benchctl.clock.VirtualClock`` in simulated runs)."""
+
+    speed = 1.0
+
+    def now(self) -> float:
+        return time.monotonic()
+
+    def sleep(self, seconds: float) -> None:
+        if seconds > 0:
+            time.sleep(seconds)
 
 
 # ----------------------------------------------------------------------------------------------- errors

@@ -18,14 +18,13 @@ from __future__ import annotations
 
 import math
 import threading
-import time
 
 import can
 import canopen
 from canopen.profiles.p402 import State402
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
-from drivers.base import DriverError, DriverTimeout, TableFault, TableState, TurntableDriver
+from drivers.base import WallClock, DriverError, DriverTimeout, TableFault, TableState, TurntableDriver
 
 TWO_PI = 2.0 * math.pi
 CONTROLWORD, STATUSWORD = 0x6040, 0x6041
@@ -75,13 +74,6 @@ def _od() -> canopen.ObjectDictionary:
     return od
 
 
-class _MonotonicClock:
-    def now(self) -> float:
-        return time.monotonic()
-
-    def sleep(self, seconds: float) -> None:
-        if seconds > 0:
-            time.sleep(seconds)
 
 
 class Cia402Table(TurntableDriver):
@@ -120,7 +112,7 @@ class Cia402Table(TurntableDriver):
         self.max_rate_rad_s = max_rate_rad_s
         self.stop_accel_rad_s2 = float(stop_accel_rad_s2)
         self._bus_kwargs = dict(bus_kwargs or {})
-        self._clock = clock or _MonotonicClock()
+        self._clock = clock or WallClock()
         self._bus = bus
         self._own_bus = bus is None
         self._network: canopen.Network | None = None

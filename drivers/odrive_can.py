@@ -24,12 +24,11 @@ from __future__ import annotations
 import math
 import struct
 import threading
-import time
 from dataclasses import dataclass
 
 import can
 
-from drivers.base import DriverError, DriverTimeout, TableFault, TableState, TurntableDriver
+from drivers.base import WallClock, DriverError, DriverTimeout, TableFault, TableState, TurntableDriver
 
 TWO_PI = 2.0 * math.pi
 
@@ -136,15 +135,6 @@ def decode_encoder_estimates(data: bytes) -> tuple[float, float]:
     return pos, vel
 
 
-class _MonotonicClock:
-    """Wall clock (``drivers`` never imports ``benchctl.clock``; any object with now()/sleep() will do)."""
-
-    def now(self) -> float:
-        return time.monotonic()
-
-    def sleep(self, seconds: float) -> None:
-        if seconds > 0:
-            time.sleep(seconds)
 
 
 # ----------------------------------------------------------------------------------------------- driver
@@ -188,7 +178,7 @@ class ODriveCanTable(TurntableDriver):
         self.stop_accel_rad_s2 = float(stop_accel_rad_s2)
         self.vel_ramp_rate_endpoint = vel_ramp_rate_endpoint
         self._bus_kwargs = dict(bus_kwargs or {})
-        self._clock = clock or _MonotonicClock()
+        self._clock = clock or WallClock()
         self._bus = bus
         self._own_bus = bus is None
         self._notifier: can.Notifier | None = None

@@ -25,7 +25,7 @@ import can
 import cantools
 
 from drivers import xbus
-from drivers.base import (DeviceInfo, Disconnected, DriverError, DriverTimeout, ImuDriver, ImuSample,
+from drivers.base import (WallClock, DeviceInfo, Disconnected, DriverError, DriverTimeout, ImuDriver, ImuSample,
                           ProtocolError, StreamStats)
 
 DBC_PATH = os.path.join(os.path.dirname(__file__), "dbc", "xsens_mti.dbc")
@@ -90,13 +90,6 @@ class _QueueListener(can.Listener):
         self.q.put(exc)
 
 
-class _MonotonicClock:
-    def now(self) -> float:
-        return time.monotonic()
-
-    def sleep(self, seconds: float) -> None:
-        if seconds > 0:
-            time.sleep(seconds)
 
 
 class XsensCanImu(ImuDriver):
@@ -110,7 +103,7 @@ class XsensCanImu(ImuDriver):
                  clock=None, timeout_s: float = 1.0, *, serial: str = "", dbc_path: str = DBC_PATH,
                  id_base: int = 0, min_wall_timeout_s: float = 0.25, bus_kwargs: dict | None = None):
         self.interface, self.channel, self.bitrate = interface, channel, bitrate
-        self.clock = clock or _MonotonicClock()
+        self.clock = clock or WallClock()
         self.timeout_s = float(timeout_s)
         self.serial = serial
         self.min_wall_timeout_s = float(min_wall_timeout_s)

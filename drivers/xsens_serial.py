@@ -18,7 +18,7 @@ import time
 import serial
 
 from drivers import xbus
-from drivers.base import (DeviceError, DeviceInfo, Disconnected, DriverError, DriverTimeout, ImuDriver, ImuSample,
+from drivers.base import (WallClock, DeviceError, DeviceInfo, Disconnected, DriverError, DriverTimeout, ImuDriver, ImuSample,
                           ProtocolError, StreamStats)
 from drivers.xbus import Mid, Xdi
 
@@ -35,13 +35,6 @@ class PortBusy(DriverError):
     """Another program holds the port (exclusive open failed)."""
 
 
-class _MonotonicClock:
-    def now(self) -> float:
-        return time.monotonic()
-
-    def sleep(self, seconds: float) -> None:
-        if seconds > 0:
-            time.sleep(seconds)
 
 
 class _Deadline:
@@ -82,7 +75,7 @@ class XsensSerialImu(ImuDriver):
             raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
         self.port = port
         self.baudrate = int(baudrate)
-        self.clock = clock or _MonotonicClock()
+        self.clock = clock or WallClock()
         self.timeout_s = float(timeout_s)
         self.precision = PRECISIONS[precision]
         self.config_attempts = int(config_attempts)

@@ -18,10 +18,10 @@ Times are seconds of the duck-typed ``clock``; the shaft is a ``sim.physics.Shaf
 
 from __future__ import annotations
 
+from drivers.base import WallClock
 import math
 import struct
 import threading
-import time
 
 import can
 import canopen
@@ -86,13 +86,6 @@ class _Network(canopen.Network):
             super().notify(can_id, data, timestamp)
 
 
-class _WallClock:
-    def now(self) -> float:
-        return time.monotonic()
-
-    def sleep(self, seconds: float) -> None:
-        if seconds > 0:
-            time.sleep(seconds)
 
 
 class EmulatedCia402Drive:
@@ -102,7 +95,7 @@ class EmulatedCia402Drive:
                  gear_ratio: float = 1.0, units_per_rev: int = 65536, heartbeat_period_s: float = 0.1,
                  coast_decel_rad_s2: float = 0.5):
         self.node = node
-        self.clock = clock or _WallClock()
+        self.clock = clock or WallClock()
         self.shaft = shaft if shaft is not None else ShaftTrajectory(t0_s=self.clock.now())
         self.gear_ratio = float(gear_ratio)
         self.units_per_rev = int(units_per_rev)

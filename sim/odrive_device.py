@@ -22,10 +22,10 @@ same time line, so an emulated IMU sampling it sees the motion the driver comman
 
 from __future__ import annotations
 
+from drivers.base import WallClock
 import math
 import struct
 import threading
-import time
 from dataclasses import dataclass
 
 import can
@@ -73,13 +73,6 @@ class DriveSnapshot:
         return self.axis_state == IDLE
 
 
-class _WallClock:
-    def now(self) -> float:
-        return time.monotonic()
-
-    def sleep(self, seconds: float) -> None:
-        if seconds > 0:
-            time.sleep(seconds)
 
 
 class EmulatedODrive:
@@ -98,7 +91,7 @@ class EmulatedODrive:
                  vel_ramp_rate_endpoint: int | None = VEL_RAMP_RATE_ENDPOINT):
         self.bus = bus
         self.node = node
-        self.clock = clock or _WallClock()
+        self.clock = clock or WallClock()
         self.shaft = shaft if shaft is not None else ShaftTrajectory(t0_s=self.clock.now())
         self.gear_ratio = float(gear_ratio)
         self.vel_ramp_rate_rev_s2 = float(vel_ramp_rate_rev_s2)

@@ -301,8 +301,8 @@ def fit_gyro(spins, stops, axes, earth_along: float, earth_body_stops: list[np.n
     """S_w, b_w row by row: [W_k^T, 1][s_w,i; b_w,i] = (w_k + u_a) e_k,i (F3) and the stops (step 7)."""
     rows, rhs, wts = [], [], []
     for s in spins:
-        e = s.direction * axes[s.mounting]
-        rows.append(np.append(s.W, 1.0)), rhs.append((s.direction * s.rate + earth_along) * axes[s.mounting])
+        rows.append(np.append(s.W, 1.0))
+        rhs.append((s.direction * s.rate + earth_along) * axes[s.mounting])
         wts.append(np.sqrt(s.n))
     for s, u in zip(stops, earth_body_stops):
         rows.append(np.append(s.w, 1.0)), rhs.append(u), wts.append(np.sqrt(s.n))
