@@ -25,6 +25,19 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+def bus_option(text: str) -> tuple[str, object]:
+    """argparse type of ``--bus-opt KEY=VALUE`` (python-can bus options): numbers and true/false converted."""
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"--bus-opt expects KEY=VALUE, got {text!r}")
+    for convert in (int, float):
+        try:
+            return key, convert(value)
+        except ValueError:
+            pass
+    return key, {"true": True, "false": False}.get(value.lower(), value)
+
+
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="benchctl", description="IMU calibration on a single-axis turntable.")
     parser.add_argument("--version", action="version", version=f"benchctl {__version__}")

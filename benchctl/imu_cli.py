@@ -22,22 +22,13 @@ import uuid
 
 from drivers import load_imu_driver
 from drivers.base import DriverError
+from benchctl.cli import bus_option
 
 CSV_COLUMNS = ("t", "ax", "ay", "az", "gx", "gy", "gz", "temp", "counter", "status")
 EXIT_OK, EXIT_DEVICE, EXIT_USAGE, EXIT_SIGINT = 0, 1, 2, 130
 FLUSH_EVERY = 200  # samples between flushes of the CSV file
 
 
-def _bus_option(text: str) -> tuple[str, object]:
-    key, sep, value = text.partition("=")
-    if not sep or not key:
-        raise argparse.ArgumentTypeError(f"--bus-opt expects KEY=VALUE, got {text!r}")
-    for convert in (int, float):
-        try:
-            return key, convert(value)
-        except ValueError:
-            pass
-    return key, {"true": True, "false": False}.get(value.lower(), value)
 
 
 def _positive_int(text: str) -> int:
@@ -73,7 +64,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     can_group.add_argument("--channel", help="python-can channel (can0, /dev/ttyACM0, ...); 'sim' runs an emulated MTi")
     can_group.add_argument("--bitrate", type=_positive_int, default=None, help="CAN bitrate, bit/s")
     can_group.add_argument("--serial", default="", help="DUT serial to report (CAN frames carry no identity)")
-    can_group.add_argument("--bus-opt", type=_bus_option, action="append", default=[], metavar="KEY=VALUE",
+    can_group.add_argument("--bus-opt", type=bus_option, action="append", default=[], metavar="KEY=VALUE",
                            help="extra python-can bus argument, e.g. sleep_after_open=0.1 for slcan (repeatable)")
     rec = p.add_argument_group("record")
     rec.add_argument("--rate", type=_positive_float, default=100.0, help="output rate, Hz (default 100)")

@@ -16,6 +16,7 @@ import uuid
 
 from drivers import load_table_driver
 from drivers.base import DriverError, table_safe_state
+from benchctl.cli import bus_option
 
 EXIT_FAULT, EXIT_SIGINT, EXIT_SIGTERM = 1, 130, 143
 
@@ -24,16 +25,6 @@ class Terminated(Exception):
     """SIGTERM arrived; raised in the main thread so that the safe-state context runs."""
 
 
-def _bus_option(text: str) -> tuple[str, object]:
-    key, sep, value = text.partition("=")
-    if not sep or not key:
-        raise argparse.ArgumentTypeError(f"--bus-opt expects KEY=VALUE, got {text!r}")
-    for convert in (int, float):
-        try:
-            return key, convert(value)
-        except ValueError:
-            pass
-    return key, {"true": True, "false": False}.get(value.lower(), value)
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
@@ -50,7 +41,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ramp-endpoint", type=int, default=None, metavar="ID",
                    help="ODrive: endpoint id of axis0.controller.config.vel_ramp_rate in the firmware's "
                         "flat_endpoints.json, so that the drive ramps at --accel itself (default: host-side ramp)")
-    p.add_argument("--bus-opt", type=_bus_option, action="append", default=[], metavar="KEY=VALUE",
+    p.add_argument("--bus-opt", type=bus_option, action="append", default=[], metavar="KEY=VALUE",
                    help="extra python-can bus argument, e.g. sleep_after_open=0.1 for slcan (repeatable)")
 
 
