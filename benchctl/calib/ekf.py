@@ -67,6 +67,8 @@ ANNEAL_MIN_W = 0.03  # rad/s per sample
 ANNEAL_RETRY = 10.0  # factor on the first pass's noise when that pass diverged
 ANNEAL_RETRIES = 1
 CHI2_3DOF_99 = 11.345  # 99 % point of chi^2 with 3 degrees of freedom
+REST_HALF_WINDOW_S = 0.05  # s, half window of the averaged rate that tells rest outside the segments
+REST_SIGMAS = 6.0  # ... at rest while within this many sigma of zero (Gaussian false 'moving': 2e-9 per sample)
 
 
 @dataclass(frozen=True)
@@ -509,6 +511,33 @@ def _gyro_regressor(recording, sl: slice, half_window_s: float = 0.5):
     return reg, steady
 
 
+def _still_outside_segments(rate: np.ndarray, stops: list[slice], segments: list[slice], fs: float) -> np.ndarray:
+    """Mask of the samples outside every segment at which the table is at rest: the raw rate about the shaft
+    (rad/s, rest removed), averaged over +-REST_HALF_WINDOW_S, is within REST_SIGMAS of that average's noise
+    (the per-sample spread inside each stop, about the stop's own mean).
+
+    The procedure runner closes a stop segment before it commands the ramp (0.9 s earlier on the simulated
+    station) and opens segments only after measured settling, so a mounting holds rest outside its segments.
+    There the raw rate is pure gyro noise: integrated into the reference table angle it turns the Jacobians
+    by 1e-5 .. 1e-4 rad, which the filter takes as a measurement of the directions the stop left uncertain
+    (tilt against accelerometer bias and scale, prior 0.5 m/s^2); the innovations hold no such signal, the
+    large gains walk the estimate out of the linear zone and the filter diverged at the ramp onset. The table
+    is still there, so its reference rate is zero, as in a stop. A gyro bias that drifts between stops by
+    more than the threshold only makes such rest look like motion (the former behaviour).
+    """
+    n = len(rate)
+    outside = np.ones(n, bool)
+    for ss in segments:
+        outside[ss] = False
+    if not stops or not np.any(outside):
+        return np.zeros(n, bool)
+    within = np.concatenate([rate[ss] - rate[ss].mean() for ss in stops if ss.stop - ss.start > 1] or [[0.0]])
+    sigma = float(np.sqrt(np.mean(within**2)))
+    h = max(1, int(round(REST_HALF_WINDOW_S * fs)))
+    smooth = _moving_average(rate[:, None], h)[:, 0]
+    return outside & (np.abs(smooth) <= REST_SIGMAS * sigma / np.sqrt(2 * h + 1))
+
+
 def _mounting_reference(recording, m, sl: slice, lever_arm: bool) -> _Reference:
     """The fixed regressors of mounting ``m`` (see :class:`_Reference`).
 
@@ -540,10 +569,12 @@ def _mounting_reference(recording, m, sl: slice, lever_arm: bool) -> _Reference:
     u = np.concatenate([w[ss] for _, ss in spins]).mean(axis=0) - rest
     u /= np.linalg.norm(u)
     # table rate and angle: the raw rate about the axis (it follows ramps and any rate wobble), zero in stops
-    # so that the reference is exactly constant there
+    # and at rest outside them so that the reference is exactly constant there
     rate = (w - rest) @ u
+    still = _still_outside_segments(rate, stops, [ss for _, ss in local], 1.0 / np.median(np.diff(t)))
     for ss in stops:
         rate[ss] = 0.0
+    rate[still] = 0.0
     psi = np.concatenate([[0.0], np.cumsum(0.5 * (rate[1:] + rate[:-1]) * np.diff(t))])
     # the true raw rate is rest + u * rate: the gyro regressor keeps only the along-shaft noise, where the
     # signal (the table rate) dwarfs it
