@@ -100,6 +100,9 @@ def run(args) -> int:
     table = cls(interface=interface, channel=channel, bitrate=args.bitrate, node=node,
                 gear_ratio=args.gear_ratio, bus_kwargs=dict(args.bus_opt), **extra)
     previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    # Ctrl-C must bring the table to rest even when the parent started us with SIGINT ignored (a background
+    # job of a non-interactive shell, nohup): Python keeps an inherited SIG_IGN, so ask for the default handler.
+    previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     estopped: list[str] = []  # filled when the controlled stop failed and the emergency stop was used
 
     def outcome() -> str:
@@ -137,6 +140,7 @@ def run(args) -> int:
             table.close()
         finally:
             signal.signal(signal.SIGTERM, previous)
+            signal.signal(signal.SIGINT, previous_int)
             if close_sim:
                 close_sim()
 

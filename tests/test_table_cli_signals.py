@@ -19,8 +19,7 @@ from sim.slcan_adapter import SlcanAdapter
 
 RATE, ACCEL = 2.0, 10.0  # rad/s, rad/s^2: 0.2 s ramp
 RAMP_S = RATE / ACCEL
-LATENCY_S = 1.0  # feed period 0.05 s + estimate period 0.02 s + IDLE confirmation + serial and scheduling slack
-# (typically 0.06 s: benchmarks/README_table.md; the rest is room for a loaded 2-core CI host)
+LATENCY_S = 0.4  # feed period 0.05 s + estimate period 0.02 s + IDLE confirmation + serial and scheduling slack
 WATCHDOG_S = 0.5  # the emulated drive's watchdog timeout, s
 
 
