@@ -32,6 +32,27 @@ class WallClock:
             time.sleep(seconds)
 
 
+class Deadline:
+    """Expires when ``timeout_s`` passed on ``clock`` *and* at least ``min_wall_s`` of wall time.
+
+    ``restart()`` starts the wait again (the device is visibly alive), but never past ``restarts_limit`` times
+    the first wait, so that a device that streams and never answers still fails in bounded time."""
+
+    def __init__(self, clock, timeout_s: float, min_wall_s: float, restarts_limit: float = 1.0):
+        self._clock, self._timeout_s, self._min_wall_s = clock, timeout_s, min_wall_s
+        self._end = clock.now() + timeout_s
+        self._wall_end = time.monotonic() + min_wall_s
+        self._hard_end = clock.now() + restarts_limit * timeout_s
+        self._hard_wall_end = time.monotonic() + restarts_limit * min_wall_s
+
+    def restart(self) -> None:
+        self._end = min(self._clock.now() + self._timeout_s, self._hard_end)
+        self._wall_end = min(time.monotonic() + self._min_wall_s, self._hard_wall_end)
+
+    def expired(self) -> bool:
+        return self._clock.now() >= self._end and time.monotonic() >= self._wall_end
+
+
 # ----------------------------------------------------------------------------------------------- errors
 class DriverError(Exception):
     """Base of every driver error. The message says which port, what was expected and what came."""

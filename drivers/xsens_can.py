@@ -19,13 +19,12 @@ from __future__ import annotations
 import collections
 import os
 import queue
-import time
 
 import can
 import cantools
 
 from drivers import xbus
-from drivers.base import (WallClock, DeviceInfo, Disconnected, DriverError, DriverTimeout, ImuDriver, ImuSample,
+from drivers.base import (Deadline, WallClock, DeviceInfo, Disconnected, DriverError, DriverTimeout, ImuDriver, ImuSample,
                           ProtocolError, StreamStats)
 
 DBC_PATH = os.path.join(os.path.dirname(__file__), "dbc", "xsens_mti.dbc")
@@ -66,15 +65,6 @@ def status_word(signals: dict) -> int:
     for name, (bit, width) in STATUS_BITS.items():
         word |= (int(signals.get(name, 0)) & ((1 << width) - 1)) << bit
     return word
-
-
-class _Deadline:
-    def __init__(self, clock, timeout_s: float, min_wall_s: float):
-        self._clock, self._end = clock, clock.now() + timeout_s
-        self._wall_end = time.monotonic() + min_wall_s
-
-    def expired(self) -> bool:
-        return self._clock.now() >= self._end and time.monotonic() >= self._wall_end
 
 
 class _QueueListener(can.Listener):
@@ -198,9 +188,7 @@ class XsensCanImu(ImuDriver):
         self._queue: collections.deque[ImuSample] = collections.deque()
         self._group: dict = {}
         self._expected: set = set()
-        self._last_time: int | None = None
-        self._ticks = 0
-        self._last_counter: int | None = None
+        self._timeline = xbus.SampleTimeline()
         self.stats = StreamStats()
 
     def read(self, timeout_s: float | None = None) -> ImuSample:
@@ -211,7 +199,7 @@ class XsensCanImu(ImuDriver):
             return self._queue.popleft()
         if self._bus is None or not self._streaming:
             raise DriverError(f"{self.where}: not streaming (call open() and start() first)")
-        deadline = _Deadline(self.clock, self.timeout_s if timeout_s is None else timeout_s, self.min_wall_timeout_s)
+        deadline = Deadline(self.clock, self.timeout_s if timeout_s is None else timeout_s, self.min_wall_timeout_s)
         while not self._queue:
             try:
                 msg = self._frames.get(timeout=0.02)
@@ -276,22 +264,12 @@ class XsensCanImu(ImuDriver):
             return
         self._expected = set(group)
         stf = int(group["time"])
-        if self._last_time is None:
-            self._ticks = stf
-        else:
-            self._ticks += (stf - self._last_time) & 0xFFFFFFFF
-        self._last_time = stf
+        t = self._timeline.time_s(stf)
         counter = group.get("counter")
-        stats = self.stats
         if counter is not None:
             counter = int(counter)
-            if self._last_counter is not None:
-                step = (counter - self._last_counter) & 0xFFFF
-                if step != 1:
-                    stats.gaps += 1
-                    stats.lost_samples += (step - 1) if step else 0
-            self._last_counter = counter
+        self._timeline.count(counter, self.stats)
         status = group.get("status")
         temp = group.get("temp")
-        self._queue.append(ImuSample(self._ticks / xbus.SAMPLE_TIME_FINE_HZ, group["accel"], group["gyro"],
+        self._queue.append(ImuSample(t, group["accel"], group["gyro"],
                                      None if temp is None else float(temp), counter, status))

@@ -18,7 +18,7 @@ import time
 import serial
 
 from drivers import xbus
-from drivers.base import (WallClock, DeviceError, DeviceInfo, Disconnected, DriverError, DriverTimeout, ImuDriver, ImuSample,
+from drivers.base import (Deadline, WallClock, DeviceError, DeviceInfo, Disconnected, DriverError, DriverTimeout, ImuDriver, ImuSample,
                           ProtocolError, StreamStats)
 from drivers.xbus import Mid, Xdi
 
@@ -35,27 +35,6 @@ class PortBusy(DriverError):
     """Another program holds the port (exclusive open failed)."""
 
 
-
-
-class _Deadline:
-    """Expires when ``timeout_s`` passed on ``clock`` *and* at least ``min_wall_s`` of wall time.
-
-    ``restart()`` starts the wait again (the device is visibly alive), but never past ``restarts_limit`` times
-    the first wait, so that a device that streams and never answers still fails in bounded time."""
-
-    def __init__(self, clock, timeout_s: float, min_wall_s: float, restarts_limit: float = 1.0):
-        self._clock, self._timeout_s, self._min_wall_s = clock, timeout_s, min_wall_s
-        self._end = clock.now() + timeout_s
-        self._wall_end = time.monotonic() + min_wall_s
-        self._hard_end = clock.now() + restarts_limit * timeout_s
-        self._hard_wall_end = time.monotonic() + restarts_limit * min_wall_s
-
-    def restart(self) -> None:
-        self._end = min(self._clock.now() + self._timeout_s, self._hard_end)
-        self._wall_end = min(time.monotonic() + self._min_wall_s, self._hard_wall_end)
-
-    def expired(self) -> bool:
-        return self._clock.now() >= self._end and time.monotonic() >= self._wall_end
 
 
 class XsensSerialImu(ImuDriver):
@@ -87,8 +66,7 @@ class XsensSerialImu(ImuDriver):
         self.rate_hz: float | None = None
         self._ser = None
         self._info: DeviceInfo | None = None
-        self._last_stf: int | None = None
-        self._ticks = 0
+        self._timeline = xbus.SampleTimeline()
         self._after_reply: list[xbus.Message] = []
         self._last_sent, self._last_sent_mid, self._echoes = b"", -1, 0
         self._reset_stream()
@@ -115,8 +93,7 @@ class XsensSerialImu(ImuDriver):
         self._bytes_in = 0
         self._echoes = 0  # our own frames read back (a loopback)
         self._reset_stream()
-        self._last_stf = None
-        self._ticks = 0
+        self._timeline.reset_time()
         try:
             ser.reset_input_buffer()
             self._go_to_config()
@@ -162,8 +139,8 @@ class XsensSerialImu(ImuDriver):
         self._bytes_in += len(chunk)
         return self._parser.feed(chunk)
 
-    def _deadline(self, timeout_s: float | None = None) -> _Deadline:
-        return _Deadline(self.clock, self.timeout_s if timeout_s is None else timeout_s, self.min_wall_timeout_s,
+    def _deadline(self, timeout_s: float | None = None) -> Deadline:
+        return Deadline(self.clock, self.timeout_s if timeout_s is None else timeout_s, self.min_wall_timeout_s,
                          BACKLOG_WAIT_LIMIT)
 
     def _wire_summary(self) -> str:
@@ -183,7 +160,7 @@ class XsensSerialImu(ImuDriver):
         return "the device stopped answering"
 
     # ------------------------------------------------------------------ request / reply
-    def _await(self, expect_mid: int, what: str, deadline: _Deadline) -> xbus.Message | None:
+    def _await(self, expect_mid: int, what: str, deadline: Deadline) -> xbus.Message | None:
         """The first message with ``expect_mid``; MTData2 and other messages in between are skipped. Streamed
         data still arriving (a backlog ahead of the reply) restarts the wait, within the deadline's limit."""
         while not deadline.expired():
@@ -305,7 +282,7 @@ class XsensSerialImu(ImuDriver):
 
     def _reset_stream(self) -> None:
         self._queue: collections.deque[ImuSample] = collections.deque()
-        self._last_counter: int | None = None
+        self._timeline.reset_counter()
         self.stats = StreamStats()
         parser = getattr(self, "_parser", None)
         self._base_checksum_errors = parser.checksum_errors if parser else 0
@@ -333,21 +310,9 @@ class XsensSerialImu(ImuDriver):
         except KeyError as exc:
             raise ProtocolError(f"{self.port}: MTData2 without {Xdi(exc.args[0]).name} (has "
                                 f"{[hex(k) for k in d]}); was the output configuration changed?") from None
-        if self._last_stf is None:
-            self._ticks = stf
-        else:
-            self._ticks += (stf - self._last_stf) & 0xFFFFFFFF
-        self._last_stf = stf
+        t = self._timeline.time_s(stf)
         counter = d.get(Xdi.PACKET_COUNTER)
-        stats = self.stats
-        if counter is not None:
-            if self._last_counter is not None:
-                step = (counter - self._last_counter) & 0xFFFF
-                if step != 1:
-                    stats.gaps += 1
-                    stats.lost_samples += (step - 1) if step else 0
-            self._last_counter = counter
+        self._timeline.count(counter, self.stats)
         status = d.get(Xdi.STATUS_WORD)
         temp = d.get(Xdi.TEMPERATURE)
-        return ImuSample(self._ticks / xbus.SAMPLE_TIME_FINE_HZ, accel, gyro, temp[0] if temp else None, counter,
-                         status)
+        return ImuSample(t, accel, gyro, temp[0] if temp else None, counter, status)
