@@ -50,6 +50,7 @@ far above its expectation over a window, or absurd parameters raise :class:`Solv
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import numpy as np
@@ -67,6 +68,7 @@ ANNEAL_MIN_W = 0.03  # rad/s per sample
 ANNEAL_RETRY = 10.0  # factor on the first pass's noise when that pass diverged
 ANNEAL_RETRIES = 1
 CHI2_3DOF_99 = 11.345  # 99 % point of chi^2 with 3 degrees of freedom
+LINEARISED_FINAL_PASS = True  # see solve_ekf
 REST_HALF_WINDOW_S = 0.05  # s, half window of the averaged rate that tells rest outside the segments
 REST_SIGMAS = 6.0  # ... at rest while within this many sigma of zero (Gaussian false 'moving': 2e-9 per sample)
 
@@ -351,11 +353,19 @@ def _linearise_block(k, e, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, S_f, b_f
 
 @njit(cache=True)
 def _run_blocks(ends, update, k_start, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, S_f, b_f, S_w, b_w, r, L,
-                P, D, lever, g, sigma_f, sigma_w, innovation_limit, m0, nis_out, znorm_out):
+                P, D, lever, g, sigma_f, sigma_w, innovation_limit, m0, nis_out, znorm_out, linear, track_var):
     """The filter over one mounting's blocks (end indices ``ends``, from sample k_start); updates the state
     (S_f, b_f, S_w, b_w, r, L, P) in place. m0: the error state's mean at the start (zero, except when the
     mounting is re-run about a new linearisation point). Returns (status, block): status 0 = done,
-    1 = non-finite state, 2 = innovation beyond ``innovation_limit`` (m/s^2) at that block."""
+    1 = non-finite state, 2 = innovation beyond ``innovation_limit`` (m/s^2) at that block.
+
+    linear: the linearised filter of the final pass (see :func:`solve_ekf`): the parameters stay at their
+    starting values (the linearisation point) and the estimated errors accumulate in the mean m, returned in
+    m0; the attitude L is the nominal trajectory, kept near the truth by an attitude-only tracker (a scalar
+    Kalman filter per horizontal axis with the parameters fixed, variance track_var[0] rad^2 in/out) whose
+    corrections c move the linearisation point, so that m_beta loses c. Nothing the filter estimates feeds
+    back into the nonlinear propagation: its wander along weakly observed directions (tilt against bias at the
+    first ramp of a mounting, O(prior) before the spin resolves it) stays linear."""
     n = P.shape[0]
     H = np.zeros((3, n))
     Phi = np.zeros((3, 12))
@@ -383,10 +393,22 @@ def _run_blocks(ends, update, k_start, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_r
         P[0:3, :] = T
         P[:, 0:3] = T.T
         P[0:3, 0:3] = 0.5 * (Pbb + Pbb.T)
+        rm = sigma_f * sigma_f / M
+        c0 = 0.0
+        c1 = 0.0
+        if linear:  # the nominal attitude's own tracker: beta_1, beta_2 from z1 = -g beta_1, z0 = g beta_2
+            pa = track_var[0]
+            pz = g * g * (pa + s_mean) + rm
+            if update[bi]:
+                kg = g * (pa + s_cross) / pz
+                c0 = -kg * z1
+                c1 = kg * z0
+                track_var[0] = pa + q_end - kg * g * (pa + s_cross)
+            else:
+                track_var[0] = pa + q_end
         if update[bi]:
             # joint Gaussian of (block-end state, block-mean measurement), conditioned on the measurement
             S = H @ PH
-            rm = sigma_f * sigma_f / M
             S[0, 0] += rm + s_mean * g * g
             S[1, 1] += rm + s_mean * g * g
             S[2, 2] += rm
@@ -413,14 +435,22 @@ def _run_blocks(ends, update, k_start, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_r
             return 1, bi
         if znorm_out[bi] > innovation_limit:
             return 2, bi
-        m[:] = 0.0  # the feedback below folds the mean into the estimate
         # beta_3 (azimuth) is a sink: neither fed back nor kept (see _Filter.run)
         for a in range(n):
             P[2, a] = 0.0
             P[a, 2] = 0.0
-        # feedback, the attitude correction turned from the reference level frame into the running one
         ca = np.cos(az)
         sa = np.sin(az)
+        if linear:  # the nominal moves by the tracker's correction only; the estimate stays in m
+            m[:] = dx
+            m[0] -= c0
+            m[1] -= c1
+            m[2] = 0.0
+            _rodrigues(-(ca * c0 - sa * c1), -(sa * c0 + ca * c1), 0.0, Rfb)
+            L[:, :] = Rfb @ L_end
+            continue
+        m[:] = 0.0  # the feedback below folds the mean into the estimate
+        # feedback, the attitude correction turned from the reference level frame into the running one
         _rodrigues(-(ca * dx[0] - sa * dx[1]), -(sa * dx[0] + ca * dx[1]), 0.0, Rfb)
         L[:, :] = Rfb @ L_end
         for p in range(9):
@@ -436,6 +466,7 @@ def _run_blocks(ends, update, k_start, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_r
         if lever:
             for a in range(3):
                 r[a] += dx[24 + a]
+    m0[:] = m
     return 0, len(ends)
 
 
@@ -634,6 +665,7 @@ class _Filter:
             p[24:27] = prior.lever_arm_m
         self.P = np.diag(p**2)
         self.L = np.eye(3)
+        self.m = np.zeros(self.n)  # error-state mean of the linearised filter (truth - linearisation point)
 
     # -- restart -----------------------------------------------------------------------------------------
     def align(self, accel_raw_window: np.ndarray, accel_regressor: np.ndarray) -> np.ndarray:
@@ -673,7 +705,7 @@ class _Filter:
 
     # -- the recursion ---------------------------------------------------------------------------------------
     def run(self, t, f_raw, w_raw, ref: _Reference, ends: np.ndarray, update: np.ndarray, k_start: int,
-            innovation_limit: float, m0: np.ndarray | None = None):
+            innovation_limit: float, m0: np.ndarray | None = None, linear: bool = False):
         """Filter one mounting's blocks (mounting-local sample indices); returns (status, block, NIS per
         block, |innovation| per block), status as in :func:`_run_blocks`.
 
@@ -687,12 +719,21 @@ class _Filter:
         """
         nis = np.full(len(ends), np.nan)
         znorm = np.full(len(ends), np.nan)
+        if linear:  # the error mean lives across mountings (set at the alignment); the tracker restarts here
+            m0 = self.m
+        track_var = np.array([0.5 * (self.P[0, 0] + self.P[1, 1])])
         status, block = _run_blocks(
             np.asarray(ends, np.int64), np.asarray(update, np.bool_), int(k_start), t, f_raw, w_raw, ref.f_reg,
             ref.w_reg, ref.L_ref, ref.w_ref, self.S_f, self.b_f, self.S_w, self.b_w, self.r, self.L, self.P,
             self.D, self.lever, self.g, self.sigma_f, self.sigma_w, innovation_limit,
-            np.zeros(self.n) if m0 is None else m0, nis, znorm)
+            np.zeros(self.n) if m0 is None else m0, nis, znorm, bool(linear), track_var)
         return int(status), int(block), nis, znorm
+
+    def estimate(self) -> "_Filter":
+        """The linearised filter's estimate: linearisation point plus the error mean, folded (m = 0)."""
+        self.set_theta(self.theta() + self.m[3:])
+        self.m[:] = 0.0
+        return self
 
     def renormalise(self) -> None:
         u, _, vt = np.linalg.svd(self.L)
@@ -773,6 +814,9 @@ def _filter_pass(recording, mountings: list[_Mounting], filt: "_Filter", limits:
     """
     g = filt.g
     out = []
+    linear = final and LINEARISED_FINAL_PASS
+    if linear:
+        iterations = 1
     for mt in mountings:
         sl = mt.sl
         t, f, w = recording.t[sl], np.ascontiguousarray(recording.accel[sl]), np.ascontiguousarray(recording.gyro[sl])
@@ -789,8 +833,10 @@ def _filter_pass(recording, mountings: list[_Mounting], filt: "_Filter", limits:
                 m0[3:] = theta0 - lin
                 m0[0:3] = A @ m0[3:]
             mt.ref.attach(filt.L, k_start, filt.S_w)
+            if linear:  # the nominal alignment's tilt error follows the parameter errors' mean
+                filt.m[0:3] = A @ filt.m[3:]
             status, block, nis, znorm = filt.run(t, f, w, mt.ref, mt.ends, mt.update, k_start,
-                                                 limits.innovation_rad * g, m0)
+                                                 limits.innovation_rad * g, m0, linear=linear)
             if status:
                 when = t[mt.ends[min(block, len(mt.ends) - 1)]]
                 what = "non-finite state" if status == 1 else (
@@ -798,12 +844,12 @@ def _filter_pass(recording, mountings: list[_Mounting], filt: "_Filter", limits:
                     "the linear zone)")
                 raise SolverDiverged(f"EKF diverged in mounting {mt.number} at t = {when:.2f} s: {what}" + _ADVICE)
             filt.renormalise()
-            _check_parameters(filt, limits, mt.number)
+            _check_parameters(copy.deepcopy(filt).estimate() if linear else filt, limits, mt.number)
         ok = np.isfinite(nis)
         t_end, nis = t[mt.ends][ok], nis[ok]
         if final:  # the consistency test applies to the result, not to a linearisation pass
             _check_nis_windows(nis, t_end, limits, mt.number)
-        out.append({"mounting": int(mt.number), "blocks": int(len(mt.ends)), "nis": nis,
+        out.append({"mounting": int(mt.number), "blocks": int(len(mt.ends)), "nis": nis, "t_end": t_end,
                     "accel_regressor_rms_m_s2": mt.ref.fit_rms, "shaft_gyro_scale": mt.ref.kappa})
     return out
 
@@ -868,6 +914,7 @@ def solve_ekf(recording, gauge: str = "symmetric", init: Calibration | None = No
                 try:
                     per_mounting = _filter_pass(recording, mountings, filt, limits, iterations,
                                                 final=k == passes - 1)
+                    filt.estimate()  # a linearised pass leaves its estimate in the error mean
                 except SolverDiverged as exc:
                     raise SolverDiverged(f"pass {k + 1} of {passes}: {exc}", k < passes - 1) from None
                 start = (filt.S_f.copy(), filt.b_f.copy(), filt.S_w.copy(), filt.b_w.copy(), filt.r.copy())
