@@ -107,6 +107,30 @@ def test_mems_nominal_start_converges_with_honest_sigma(seed):
     assert max_error(cal, truth) < 2e-4
 
 
+def test_quiet_accelerometer_first_ramp_stays_linear():
+    """Started at the truth with a quiet accelerometer (1e-6 m/s^2 per sample, the filter assumes its floor
+    of 1e-4): the wide prior's tilt-against-bias direction is resolved within the first second of the first
+    ramp. A feedback filter moved its estimate by O(prior) there (0.5 m/s^2 in 0.3 s) and diverged at
+    t = 43.3 s on this recording; the linearised final pass keeps that wander in its error mean."""
+    rec, truth = simulate_procedure(PAPER_T40, seed=1000, sigma_f=1e-6, sigma_w=1e-3)
+    cal = solve_ekf(rec, init=truth, passes=1)
+    z = (cal.vector() - truth.vector()) / np.sqrt(np.diag(cal.covariance))
+    assert np.max(np.abs(z)) < 5.0
+    assert all(m["nis_per_dof"] < 1.25 for m in cal.extra["mountings"])
+
+
+@pytest.mark.slow
+def test_t160_trial_is_consistent_in_every_mounting():
+    """Seed 1004 of the T = 160 s Monte Carlo: its mounting 1 had NIS 1.105 per degree of freedom and an
+    accelerometer scale error of 9 sigma before the final pass was linearised. Every parameter's error is now
+    within 4 of its reported sigma and every mounting's NIS within 5 % of 1."""
+    rec, truth = simulate_procedure(load_procedure(ROOT / "procedures" / "paper-T160.yaml"), seed=1004)
+    cal = solve_ekf(rec)
+    z = (cal.vector() - truth.vector()) / np.sqrt(np.diag(cal.covariance))
+    assert np.max(np.abs(z)) < 4.0
+    assert all(abs(m["nis_per_dof"] - 1.0) < 0.05 for m in cal.extra["mountings"])
+
+
 def test_init_from_fft_solution():
     rec, truth = simulate_procedure(PAPER_T40, seed=23)
     start = solve_fft(rec, lever_arm=False)
@@ -152,8 +176,8 @@ def test_result_file_round_trip(tmp_path):
 
 
 def test_iterated_mountings_agree_with_single_run():
-    """Re-running each mounting about its first result (iterated EKF, prior mean kept) changes the estimate
-    by much less than its 1-sigma once the annealed pass has put the linearisation point near the solution."""
+    """Re-running each mounting of the annealed (feedback) pass about its first result (iterated EKF, prior
+    mean kept) moves the final pass's linearisation point; the result changes by much less than its 1-sigma."""
     rec, truth = simulate_procedure(PAPER_T40, seed=27)
     one = solve_ekf(rec)
     two = solve_ekf(rec, iterations=2)

@@ -31,6 +31,16 @@ Three things make the textbook filter work on this bench (each was found necessa
    moderate gains the linearisation errors of a nominal start cannot throw it out of the linear zone. The last
    pass starts again from the prior covariance, about the previous pass's estimate, with the real noise; its
    estimate and covariance are the result, so no data are counted twice (algorithms.md 4.3 "repeated passes").
+   That last pass is *linearised* about the previous estimate (LINEARISED_FINAL_PASS): the parameters in the
+   propagation and in Z_f stay at the linearisation point, the attitude follows a nominal trajectory kept near
+   the truth by an attitude-only tracker, and the estimated errors accumulate in the error mean without
+   feedback. A feedback filter restarted from the wide prior moves its estimate by O(prior) along directions
+   that are only weakly observed for a while (tilt against accelerometer bias and scale during the first
+   ramp of mounting 1: 0.5 m/s^2 and 0.05 rad within 0.3 s, measured) and the second-order terms of such a
+   move (g beta^2 / 2 ~ 1e-2 m/s^2) broke its consistency (NIS 40 per degree of freedom at the ramp, a
+   9-sigma scale error on seed 1004 at T = 160 s, divergence with a quiet accelerometer). Linearised, the
+   wander stays in the linear error mean, and the model is nonlinear only in the true error of the
+   linearisation point (about 1e-5), whose second-order terms are far below the noise.
 3. **Block measurements.** The covariance is updated on the mean of the per-sample Z_f over short blocks
    (0.1 s while the table moves, 0.5 s at rest) while the attitude is propagated at the full rate. The block
    model is exact to first order: its Jacobian is the block mean of the per-sample ones (including the drift
@@ -868,11 +878,11 @@ def solve_ekf(recording, gauge: str = "symmetric", init: Calibration | None = No
     estimate with the same prior (algorithms.md 4.3, "repeated passes"); the noise assumed goes geometrically
     from ``anneal`` times the sensor's (at least ANNEAL_MIN_*) in the first pass down to the sensor's in the
     last. The first pass, with its gentle gains, survives the linearisation errors of a nominal start; the last
-    linearises about a point already near the solution. A linearisation pass that diverges is repeated once
-    with ANNEAL_RETRY times more noise. The result and its covariance are those of the last pass alone, so no
-    data are counted twice.
-    iterations: runs per mounting inside a pass (iterated EKF: each further run linearises about the previous
-    run's result, the starting estimate kept as the prior mean).
+    is a linearised filter about the previous pass's estimate (module docstring, item 2; with passes=1 about
+    the start itself). A linearisation pass that diverges is repeated once with ANNEAL_RETRY times more
+    noise. The result and its covariance are those of the last pass alone, so no data are counted twice.
+    iterations: runs per mounting inside a feedback pass (iterated EKF: each further run linearises about the
+    previous run's result, the starting estimate kept as the prior mean); the linearised last pass runs once.
     Raises :class:`SolverDiverged` (with what to try) instead of returning a diverged result.
     """
     prior = prior or Prior()
