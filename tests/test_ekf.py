@@ -119,6 +119,18 @@ def test_quiet_accelerometer_first_ramp_stays_linear():
     assert all(m["nis_per_dof"] < 1.25 for m in cal.extra["mountings"])
 
 
+def test_linearised_pass_is_repeated_about_a_poor_first_pass():
+    """A quiet gyro (1e-5 rad/s per sample) is 3000x below the annealing floor of the first pass, whose
+    result is then too far from the truth for one linearised step: on this recording one step left an
+    error of 4.6 sigma (RMS 1.6 over the 24 parameters). The last pass is repeated about its own result
+    until it moves no parameter by more than one sigma."""
+    rec, truth = simulate_procedure(PAPER_T40, seed=1003, sigma_w=1e-5)
+    cal = solve_ekf(rec)
+    z = (cal.vector() - truth.vector()) / np.sqrt(np.diag(cal.covariance))
+    assert cal.extra["linearisations"] >= 2 and cal.extra["last_step_sigma"] < ekf.RELINEARISE_SIGMA
+    assert np.max(np.abs(z)) < 3.5 and np.sqrt(np.mean(z**2)) < 1.3
+
+
 @pytest.mark.slow
 def test_t160_trial_is_consistent_in_every_mounting():
     """Seed 1004 of the T = 160 s Monte Carlo: its mounting 1 had NIS 1.105 per degree of freedom and an

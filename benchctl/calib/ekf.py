@@ -79,6 +79,8 @@ ANNEAL_RETRY = 10.0  # factor on the first pass's noise when that pass diverged
 ANNEAL_RETRIES = 1
 CHI2_3DOF_99 = 11.345  # 99 % point of chi^2 with 3 degrees of freedom
 LINEARISED_FINAL_PASS = True  # see solve_ekf
+RELINEARISE_SIGMA = 1.0  # the linearised last pass is repeated while it moves a parameter by more sigma ...
+RELINEARISE_MAX = 3  # ... at most this many runs in all
 REST_HALF_WINDOW_S = 0.05  # s, half window of the averaged rate that tells rest outside the segments
 REST_SIGMAS = 6.0  # ... at rest while within this many sigma of zero (Gaussian false 'moving': 2e-9 per sample)
 
@@ -879,8 +881,9 @@ def solve_ekf(recording, gauge: str = "symmetric", init: Calibration | None = No
     from ``anneal`` times the sensor's (at least ANNEAL_MIN_*) in the first pass down to the sensor's in the
     last. The first pass, with its gentle gains, survives the linearisation errors of a nominal start; the last
     is a linearised filter about the previous pass's estimate (module docstring, item 2; with passes=1 about
-    the start itself). A linearisation pass that diverges is repeated once with ANNEAL_RETRY times more
-    noise. The result and its covariance are those of the last pass alone, so no data are counted twice.
+    the start itself), repeated about its own result while that moves a parameter by more than
+    RELINEARISE_SIGMA (at most RELINEARISE_MAX runs; ``extra.linearisations``, ``extra.last_step_sigma``).
+    A linearisation pass that diverges is repeated once with ANNEAL_RETRY times more noise. The result and its covariance are those of the last pass alone, so no data are counted twice.
     iterations: runs per mounting inside a feedback pass (iterated EKF: each further run linearises about the
     previous run's result, the starting estimate kept as the prior mean); the linearised last pass runs once.
     Raises :class:`SolverDiverged` (with what to try) instead of returning a diverged result.
@@ -920,14 +923,23 @@ def solve_ekf(recording, gauge: str = "symmetric", init: Calibration | None = No
                                   for S in start[0:4:2])
                 sf = first[0] ** (1 - x) * (sigma_f * gain_f) ** x
                 sw = first[1] ** (1 - x) * (sigma_w * gain_w) ** x
-                filt = _Filter(*start, gauge, lever_arm, g, sf, sw, prior)
-                try:
-                    per_mounting = _filter_pass(recording, mountings, filt, limits, iterations,
-                                                final=k == passes - 1)
-                    filt.estimate()  # a linearised pass leaves its estimate in the error mean
-                except SolverDiverged as exc:
-                    raise SolverDiverged(f"pass {k + 1} of {passes}: {exc}", k < passes - 1) from None
-                start = (filt.S_f.copy(), filt.b_f.copy(), filt.S_w.copy(), filt.b_w.copy(), filt.r.copy())
+                final = k == passes - 1
+                # the linearised last pass is repeated about its own result (Gauss-Newton) while that moves
+                # any parameter by more than RELINEARISE_SIGMA of its sigma: a poor first pass (e.g. the
+                # annealing floor far above a quiet gyro's noise) leaves the point too far for one step
+                for lin in range(RELINEARISE_MAX if final and LINEARISED_FINAL_PASS else 1):
+                    filt = _Filter(*start, gauge, lever_arm, g, sf, sw, prior)
+                    theta_lin = filt.theta()
+                    try:
+                        per_mounting = _filter_pass(recording, mountings, filt, limits, iterations, final=final)
+                        filt.estimate()  # a linearised pass leaves its estimate in the error mean
+                    except SolverDiverged as exc:
+                        raise SolverDiverged(f"pass {k + 1} of {passes}: {exc}", not final) from None
+                    start = (filt.S_f.copy(), filt.b_f.copy(), filt.S_w.copy(), filt.b_w.copy(), filt.r.copy())
+                    linearisations = lin + 1
+                    last_step = float(np.max(np.abs(filt.theta() - theta_lin) / np.sqrt(np.diag(filt.P)[3:])))
+                    if last_step < RELINEARISE_SIGMA:
+                        break
             break
         except SolverDiverged as exc:
             if not exc.args[1] or attempt == ANNEAL_RETRIES:
@@ -950,6 +962,8 @@ def solve_ekf(recording, gauge: str = "symmetric", init: Calibration | None = No
         "noise": {"sigma_f_m_s2": sigma_f, "sigma_w_rad_s": sigma_w, "source": noise_source},
         "start": "nominal" if init is None else f"init ({init.method})",
         "passes": passes,
+        "linearisations": linearisations,  # runs of the last pass (relinearised about its own result)
+        "last_step_sigma": last_step,  # largest parameter change of the last run, in its sigma
         "anneal": a_k if passes > 1 else None,
         "block_s": {"moving": BLOCK_MOVING_S, "stop": BLOCK_STOP_S},
         "lever_arm_estimated": bool(lever_arm),
