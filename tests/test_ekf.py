@@ -54,7 +54,7 @@ def test_block_jacobian_matches_finite_differences():
     def block(F):
         H, Phi, L_end = np.zeros((3, F.n)), np.zeros((3, 12)), np.zeros((3, 3))
         out = ekf._linearise_block(k, k + 10, t, f, w, ref.f_reg, ref.w_reg, ref.L_ref, ref.w_ref, F.S_f, F.b_f,
-                                   F.S_w, F.b_w, F.r, F.L, F.D, True, 9.81, 1e-3, H, Phi, L_end)
+                                   F.S_w, F.b_w, F.r, F.L, F.D, True, 9.81, 1e-3, F.omega_n, H, Phi, L_end)
         return np.array(out[:3]), H
 
     z0, H = block(filt)
@@ -141,6 +141,17 @@ def test_t160_trial_is_consistent_in_every_mounting():
     z = (cal.vector() - truth.vector()) / np.sqrt(np.diag(cal.covariance))
     assert np.max(np.abs(z)) < 4.0
     assert all(abs(m["nis_per_dof"] - 1.0) < 0.05 for m in cal.extra["mountings"])
+
+
+def test_earth_rate_is_modelled_with_the_site_azimuth():
+    """Earth rate on and the shaft tilted by 1 deg (the solver is not told the tilt): each mounting's azimuth
+    comes from the site's shaft azimuth and the spin axis, and the Earth rate is taken out of the gyro rate.
+    Neglected (as in the paper), it left errors of 6.2 sigma (RMS 2.0) on this recording."""
+    rec, truth = simulate_procedure(PAPER_T40, seed=40, earth_rate=True, tilt_deg=1.0)
+    cal = solve_ekf(rec)
+    z = (cal.vector() - truth.vector()) / np.sqrt(np.diag(cal.covariance))
+    assert np.max(np.abs(z)) < 4.0 and np.sqrt(np.mean(z**2)) < 1.4
+    assert "modelled" in cal.extra["earth_rate"]
 
 
 def test_init_from_fft_solution():

@@ -65,6 +65,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from benchctl.calib.fft import earth_rate_nav
 from benchctl.calib.model import Calibration
 
 # ----------------------------------------------------------------------------------------------- constants
@@ -225,12 +226,14 @@ def _rodrigues(p0, p1, p2, out):
 
 @njit(cache=True)
 def _linearise_block(k, e, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, S_f, b_f, S_w, b_w, r, L, D, lever,
-                     g, sigma_w, H, Phi_end, L_end):
+                     g, sigma_w, omega_n, H, Phi_end, L_end):
     """Propagate the attitude L from sample k through e (Poisson's equation with the corrected rate: exact
     rotation of the trapezoidal increment plus coning) and linearise the block-mean measurement
     Z_f = L~ (S_f f' + b_f) + g_n about the estimate, with the Jacobians on the mounting's fixed references.
 
-    The Jacobians are evaluated at the reference attitude L_ref (see :class:`_Reference`).
+    The Jacobians are evaluated at the reference attitude L_ref (see :class:`_Reference`). omega_n: the Earth
+    rate in the level frame (rad/s, zeros when neglected), taken out of the corrected rate in body axes with the
+    running attitude (the level frame turns with the Earth).
     Fills H (3,n) w.r.t. the state at sample k, Phi_end (3,12) (beta at e from the gyro errors) and L_end;
     returns (z0, z1, z2, Q_end, s_cross, s_mean, azimuth): the innovation in the reference level frame, the
     attitude random walk's variance over the block, its covariance with the block mean and the block mean's
@@ -263,7 +266,8 @@ def _linearise_block(k, e, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, S_f, b_f
     wc = np.empty(3)
     fc = np.empty(3)
     for a in range(3):
-        wp[a] = b_w[a] + S_w[a, 0] * w_raw[k, 0] + S_w[a, 1] * w_raw[k, 1] + S_w[a, 2] * w_raw[k, 2]
+        wp[a] = (b_w[a] + S_w[a, 0] * w_raw[k, 0] + S_w[a, 1] * w_raw[k, 1] + S_w[a, 2] * w_raw[k, 2]
+                 - L[0, a] * omega_n[0] - L[1, a] * omega_n[1] - L[2, a] * omega_n[2])
     q_end = 0.0
     s_cross = 0.0
     s_mean = 0.0
@@ -271,7 +275,8 @@ def _linearise_block(k, e, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, S_f, b_f
         i = k + j
         dt = t[i] - t[i - 1]
         for a in range(3):
-            wc[a] = b_w[a] + S_w[a, 0] * w_raw[i, 0] + S_w[a, 1] * w_raw[i, 1] + S_w[a, 2] * w_raw[i, 2]
+            wc[a] = (b_w[a] + S_w[a, 0] * w_raw[i, 0] + S_w[a, 1] * w_raw[i, 1] + S_w[a, 2] * w_raw[i, 2]
+                     - Lc[0, a] * omega_n[0] - Lc[1, a] * omega_n[1] - Lc[2, a] * omega_n[2])
         h = dt * dt / 12.0
         p0 = 0.5 * (wp[0] + wc[0]) * dt + (wp[1] * wc[2] - wp[2] * wc[1]) * h
         p1 = 0.5 * (wp[1] + wc[1]) * dt + (wp[2] * wc[0] - wp[0] * wc[2]) * h
@@ -365,7 +370,8 @@ def _linearise_block(k, e, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, S_f, b_f
 
 @njit(cache=True)
 def _run_blocks(ends, update, k_start, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, S_f, b_f, S_w, b_w, r, L,
-                P, D, lever, g, sigma_f, sigma_w, innovation_limit, m0, nis_out, znorm_out, linear, track_var):
+                P, D, lever, g, sigma_f, sigma_w, innovation_limit, m0, nis_out, znorm_out, linear, track_var,
+                omega_n):
     """The filter over one mounting's blocks (end indices ``ends``, from sample k_start); updates the state
     (S_f, b_f, S_w, b_w, r, L, P) in place. m0: the error state's mean at the start (zero, except when the
     mounting is re-run about a new linearisation point). Returns (status, block): status 0 = done,
@@ -389,7 +395,7 @@ def _run_blocks(ends, update, k_start, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_r
         e = ends[bi]
         z0, z1, z2, q_end, s_cross, s_mean, az = _linearise_block(
             k, e, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, S_f, b_f, S_w, b_w, r, L, D, lever, g, sigma_w,
-            H, Phi, L_end)
+            omega_n, H, Phi, L_end)
         M = e - k
         k = e
         z = np.array([z0, z1, z2]) - H @ m  # innovation against the mean
@@ -514,6 +520,7 @@ class _Reference:
     kappa: float
     L_ref: np.ndarray | None = None
     w_ref: np.ndarray | None = None
+    shaft_sign: float = 1.0  # sign of the spins' commanded rate: axis_raw * shaft_sign is the shaft's s1
 
     def attach(self, L0: np.ndarray, k0: int, S_w: np.ndarray) -> None:
         """References for the alignment L0 at sample k0 and the gyro calibration S_w (for the axis)."""
@@ -650,15 +657,17 @@ def _mounting_reference(recording, m, sl: slice, lever_arm: bool) -> _Reference:
     coef, *_ = np.linalg.lstsq(G[fit], f[fit], rcond=None)
     f_reg = G @ coef
     rms = float(np.sqrt(np.mean((f[fit] - f_reg[fit]) ** 2)))
+    sign = float(np.sign(sum(float(seg.rate or 0.0) * (ss.stop - ss.start) for seg, ss in spins)) or 1.0)
     return _Reference(np.ascontiguousarray(f_reg), np.ascontiguousarray(w_reg), steady, u, kappa * psi,
-                      kappa * rate, rms, kappa)
+                      kappa * rate, rms, kappa, shaft_sign=sign)
 
 
 # ----------------------------------------------------------------------------------------------- filter
 class _Filter:
     """State, covariance and the block recursion; one instance per solve."""
 
-    def __init__(self, S_f, b_f, S_w, b_w, r, gauge, lever_arm, g, sigma_f, sigma_w, prior: Prior):
+    def __init__(self, S_f, b_f, S_w, b_w, r, gauge, lever_arm, g, sigma_f, sigma_w, prior: Prior,
+                 omega_n=None):
         self.S_f, self.b_f = np.array(S_f, float), np.array(b_f, float)
         self.S_w, self.b_w = np.array(S_w, float), np.array(b_w, float)
         self.r = np.array(r, float)
@@ -678,16 +687,26 @@ class _Filter:
         self.P = np.diag(p**2)
         self.L = np.eye(3)
         self.m = np.zeros(self.n)  # error-state mean of the linearised filter (truth - linearisation point)
+        self.omega_n = np.zeros(3) if omega_n is None else np.asarray(omega_n, float)  # Earth rate, ENU rad/s
 
     # -- restart -----------------------------------------------------------------------------------------
-    def align(self, accel_raw_window: np.ndarray, accel_regressor: np.ndarray) -> np.ndarray:
+    def align(self, accel_raw_window: np.ndarray, accel_regressor: np.ndarray,
+              shaft: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
         """Static alignment on a window of raw accelerometer samples at rest; resets beta with the
         cross-covariance of the alignment error with the accelerometer parameters (algorithms.md 4.2):
         beta = K_h L H_f theta + noise, H_f theta = dS_f f' + db_f, with f' the mounting's regressor over the
         window (the same the later Jacobians use, so that the tilt-bias combination stays unobservable).
-        Returns A, the map beta = A theta (3 x parameters)."""
+        Returns A, the map beta = A theta (3 x parameters).
+
+        shaft: (direction in body axes, direction in ENU) of the table shaft; when given, the azimuth is the
+        one that puts the shaft's horizontal part on the site's (needed to model the Earth rate, whose
+        azimuth error is left to the unobservable sink)."""
         fbar = accel_raw_window.mean(axis=0)
         self.L = _align(self.S_f @ fbar + self.b_f)
+        if shaft is not None:
+            have, want = self.L @ shaft[0], shaft[1]
+            turn = np.arctan2(want[0], want[1]) - np.arctan2(have[0], have[1])  # azimuth, clockwise from North
+            self.L = _rotation(np.array([0.0, 0.0, -turn])) @ self.L
         H = np.zeros((3, self.n - 3))
         H[:, 0:6] = np.kron(np.eye(3), accel_regressor.mean(axis=0)[None, :]) @ self.D
         H[:, 6:9] = np.eye(3)
@@ -738,7 +757,7 @@ class _Filter:
             np.asarray(ends, np.int64), np.asarray(update, np.bool_), int(k_start), t, f_raw, w_raw, ref.f_reg,
             ref.w_reg, ref.L_ref, ref.w_ref, self.S_f, self.b_f, self.S_w, self.b_w, self.r, self.L, self.P,
             self.D, self.lever, self.g, self.sigma_f, self.sigma_w, innovation_limit,
-            np.zeros(self.n) if m0 is None else m0, nis, znorm, bool(linear), track_var)
+            np.zeros(self.n) if m0 is None else m0, nis, znorm, bool(linear), track_var, self.omega_n)
         return int(status), int(block), nis, znorm
 
     def estimate(self) -> "_Filter":
@@ -816,13 +835,14 @@ def _prepare(recording, lever_arm: bool) -> list[_Mounting]:
 
 
 def _filter_pass(recording, mountings: list[_Mounting], filt: "_Filter", limits: Limits,
-                 iterations: int, final: bool = True) -> list[dict]:
+                 iterations: int, final: bool = True, shaft_nav: np.ndarray | None = None) -> list[dict]:
     """One pass of the filter over every mounting; returns per-mounting diagnostics (NIS per block...).
 
     Each mounting is filtered ``iterations`` times from the same starting covariance: the first run
     linearises (alignment, references) about the estimate the mounting starts with, every further run about
     the previous run's result, with the starting estimate kept as the prior mean (the error state starts at
     start - linearisation point), as in an iterated EKF; nothing is counted twice.
+    shaft_nav: the shaft s1 in ENU (Earth rate modelled): each alignment then takes its azimuth from it.
     """
     g = filt.g
     out = []
@@ -840,7 +860,11 @@ def _filter_pass(recording, mountings: list[_Mounting], filt: "_Filter", limits:
                 lin = filt.theta()
                 filt.set_theta(lin)
                 filt.P = P0.copy()
-            A = filt.align(recording.accel[mt.align], mt.ref.f_reg[mt.align.start - sl.start:mt.align.stop - sl.start])
+            shaft = None
+            if shaft_nav is not None and mt.ref.axis_raw is not None:
+                shaft = (mt.ref.shaft_sign * (filt.S_w @ mt.ref.axis_raw), shaft_nav)
+            A = filt.align(recording.accel[mt.align], mt.ref.f_reg[mt.align.start - sl.start:mt.align.stop - sl.start],
+                           shaft)
             if it:
                 m0[3:] = theta0 - lin
                 m0[0:3] = A @ m0[3:]
@@ -908,6 +932,10 @@ def solve_ekf(recording, gauge: str = "symmetric", init: Calibration | None = No
         S_f = 0.5 * (c.S_f + c.S_f.T) if gauge == "symmetric" else np.triu(c.S_f)
         start = (S_f, c.b_f, c.S_w, c.b_w, c.lever_arm_m if c.lever_arm_m is not None else np.zeros(3))
     mountings = _prepare(recording, lever_arm)
+    omega_n, shaft_nav = earth_rate_nav(recording.site), None
+    if np.any(omega_n):  # the Earth rate needs the azimuth: the shaft's, from the site (validated with it)
+        a = np.radians(float(recording.site.shaft_azimuth_deg or 0.0))
+        shaft_nav = np.array([np.sin(a), np.cos(a), 0.0])
     # noise of each pass: geometric from the annealed first pass down to the sensor's (see the docstring); a
     # linearisation pass that diverges is repeated with ANNEAL_RETRY times more noise (gentler gains)
     initial = start
@@ -928,10 +956,11 @@ def solve_ekf(recording, gauge: str = "symmetric", init: Calibration | None = No
                 # any parameter by more than RELINEARISE_SIGMA of its sigma: a poor first pass (e.g. the
                 # annealing floor far above a quiet gyro's noise) leaves the point too far for one step
                 for lin in range(RELINEARISE_MAX if final and LINEARISED_FINAL_PASS else 1):
-                    filt = _Filter(*start, gauge, lever_arm, g, sf, sw, prior)
+                    filt = _Filter(*start, gauge, lever_arm, g, sf, sw, prior, omega_n)
                     theta_lin = filt.theta()
                     try:
-                        per_mounting = _filter_pass(recording, mountings, filt, limits, iterations, final=final)
+                        per_mounting = _filter_pass(recording, mountings, filt, limits, iterations, final=final,
+                                                    shaft_nav=shaft_nav)
                         filt.estimate()  # a linearised pass leaves its estimate in the error mean
                     except SolverDiverged as exc:
                         raise SolverDiverged(f"pass {k + 1} of {passes}: {exc}", not final) from None
@@ -968,8 +997,9 @@ def solve_ekf(recording, gauge: str = "symmetric", init: Calibration | None = No
         "block_s": {"moving": BLOCK_MOVING_S, "stop": BLOCK_STOP_S},
         "lever_arm_estimated": bool(lever_arm),
     }
-    if getattr(recording.site, "earth_rate", False):
-        extra["earth_rate"] = "neglected by the EKF (its azimuth is not aligned)"
+    if shaft_nav is not None:
+        extra["earth_rate"] = ("modelled: each mounting's azimuth from the site's shaft azimuth and the spin axis; "
+                               "its coupling into the attitude error (Omega x beta) is neglected")
     return Calibration(S_f=filt.S_f.copy(), b_f=filt.b_f.copy(), S_w=filt.S_w.copy(), b_w=filt.b_w.copy(),
                        gauge=gauge, method="ekf", lever_arm_m=filt.r.copy() if lever_arm else None,
                        covariance=cov, residuals={**_stop_residuals(recording, filt, g),

@@ -326,7 +326,8 @@ def _stand_to_nav(azimuth_deg: float, sin_beta: float) -> np.ndarray:
     return np.column_stack([s1, s2, np.cross(s1, s2)])
 
 
-def _earth_rate_nav(site) -> np.ndarray:
+def earth_rate_nav(site) -> np.ndarray:
+    """The Earth rate in ENU (rad/s) at the recording's site, zero when the site does not model it."""
     if not getattr(site, "earth_rate", False):
         return np.zeros(3)
     lat = np.radians(site.latitude_deg or 0.0)
@@ -453,7 +454,7 @@ def solve_fft(recording, gauge: str = "symmetric", lever_arm: bool | str = "auto
     if unknown:
         raise NotObservable(f"stops in mounting(s) {sorted(set(unknown))} have no spin in the same mounting: "
                             "their shaft direction is unknown")
-    omega_n = _earth_rate_nav(site)
+    omega_n = earth_rate_nav(site)
     azimuth = site.shaft_azimuth_deg or 0.0
 
     # closed form, iterated on the tilt (steps 4-6)
