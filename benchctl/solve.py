@@ -72,7 +72,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                    help="starting point of the iterative solvers (ekf default: nominal; mle: fft)")
     p.add_argument("--lever-arm", choices=("auto", "on", "off"), default="auto",
                    help="estimate the accelerometer offset from the shaft (auto: when the plan separates it)")
-    p.add_argument("--out", help="calibration file to write (default RUN/calibration.yaml)")
+    p.add_argument("--out", help="calibration file to write (default RUN/calibration.yaml, or "
+                   "RUN/calibration-METHOD.yaml when the run already has one)")
     p.add_argument("--store", metavar="DB", help="also add the result to this results database (SQLite)")
 
 
@@ -91,8 +92,14 @@ def run(args: argparse.Namespace) -> int:
         print(f"benchctl solve: {args.method}: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else Path(args.run) / "calibration.yaml"
+    if not args.out and out.exists():
+        # the run already has its result (the runner's, with the verdict in run.yaml): a re-solve goes beside
+        # it under the runner's name for comparisons instead of replacing it
+        out = out.with_name(f"calibration-{args.method}.yaml")
+        print(f"benchctl solve: {args.run} already has calibration.yaml; writing {out.name} beside it "
+              "(--out to choose)", file=sys.stderr)
     cal.write(out)
-    report_path = out.with_name("report.html") if not args.out else out.with_suffix(".html")
+    report_path = out.with_name("report.html") if out.name == "calibration.yaml" else out.with_suffix(".html")
     report = write_report(report_path, cal, recording=recording, trace=trace_record(recording))
     print(f"IMU {cal.imu.get('serial', '?')}, run {args.run}")
     print(cal.summary())

@@ -36,3 +36,17 @@ def test_written_recording_reads_back_identical(tmp_path):
 def test_solve_reports_bad_run_directory(tmp_path, capsys):
     assert main(["solve", str(tmp_path / "missing")]) == 2
     assert "missing" in capsys.readouterr().err
+
+
+def test_second_solve_keeps_the_runs_result(tmp_path, capsys):
+    """Re-solving a run with another method writes calibration-METHOD.yaml beside the run's calibration.yaml
+    (the runner's result, with its verdict) instead of replacing it."""
+    run = tmp_path / "run"
+    assert main(["simulate", "procedures/paper-T40.yaml", "--seed", "6", "--out", str(run)]) == 0
+    assert main(["solve", str(run), "--method", "fft"]) == 0
+    first = (run / "calibration.yaml").read_bytes()
+    assert main(["solve", str(run), "--method", "ekf"]) == 0
+    assert "writing calibration-ekf.yaml beside it" in capsys.readouterr().err
+    assert (run / "calibration.yaml").read_bytes() == first
+    assert Calibration.read(run / "calibration-ekf.yaml").method == "ekf"
+    assert (run / "calibration-ekf.html").exists() and (run / "report.html").exists()

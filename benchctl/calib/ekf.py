@@ -17,7 +17,9 @@ The filter runs through the continuous record of every mounting (stops, ramps an
 * **Restart** at every mounting: static alignment of the tilt on the first second of its first stop, with the
   alignment error's cross-covariance with the parameters (algorithms.md 4.2): beta = K_h L H_f dtheta + noise,
   P_bt = K_h L H_f P_tt, P_bb = K_h L H_f P_tt H_f^T L^T K_h^T + P_align. Parameters and their covariance are
-  kept. The azimuth is arbitrary (Earth rate neglected, as in the paper): its error is an unobservable sink.
+  kept. The azimuth is arbitrary when the Earth rate is neglected (as in the paper); when the site models
+  it, the azimuth is the one that puts the spin axis on the site's shaft azimuth and the Earth rate is taken
+  out of the corrected rate. Either way the azimuth error is an unobservable sink.
 
 Three things make the textbook filter work on this bench (each was found necessary; see README_ekf.md):
 
@@ -745,7 +747,7 @@ class _Filter:
         stop), which no small-angle linearisation covers; instead the innovation is rotated back by that angle
         about the vertical (gravity and the isotropic noise do not change) and the attitude correction
         forward. The azimuth error beta_3 enters neither the measurement nor any other state's dynamics
-        (Earth rate neglected): it is a sink, neither fed back (a large vertical part of one rotation vector
+        (the Earth rate's coupling Omega x beta is neglected): it is a sink, neither fed back (a large vertical part of one rotation vector
         would tilt the attitude) nor kept in the covariance.
         """
         nis = np.full(len(ends), np.nan)
