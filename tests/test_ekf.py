@@ -53,7 +53,7 @@ def test_block_jacobian_matches_finite_differences():
 
     def block(F):
         H, Phi, L_end = np.zeros((3, F.n)), np.zeros((3, 12)), np.zeros((3, 3))
-        out = ekf._linearise_block(k, k + 10, t, f, w, ref.f_reg, ref.w_reg, ref.L_ref, ref.w_ref, F.S_f, F.b_f,
+        out = ekf._linearise_block(k, k + 10, t, f, w, ref.f_reg, ref.w_reg, ref.L_ref, ref.w_ref, ref.a_ref, F.S_f, F.b_f,
                                    F.S_w, F.b_w, F.r, F.L, F.D, True, 9.81, 1e-3, F.omega_n, H, Phi, L_end)
         return np.array(out[:3]), H
 
@@ -152,6 +152,19 @@ def test_earth_rate_is_modelled_with_the_site_azimuth():
     z = (cal.vector() - truth.vector()) / np.sqrt(np.diag(cal.covariance))
     assert np.max(np.abs(z)) < 4.0 and np.sqrt(np.mean(z**2)) < 1.4
     assert "modelled" in cal.extra["earth_rate"]
+
+
+def test_lever_arm_with_tangential_term_in_the_ramps_stays_consistent():
+    """A 2 cm lever arm: the ramps are updated with the tangential term [w_dot x] r from the reference table
+    acceleration, except the blocks at a ramp's corners (there the averaged acceleration is smeared; updating
+    them too raised the NIS to 1.18 per degree of freedom on this recording)."""
+    rec, truth = simulate_procedure(PAPER_T40, seed=1001, lever_arm_m=0.02)
+    cal = solve_ekf(rec, lever_arm=True)
+    std = np.sqrt(np.diag(cal.covariance))
+    z = (cal.vector()[:24] - truth.vector()[:24]) / std[:24]
+    z_r = (cal.lever_arm_m - truth.lever_arm_m) / std[24:27]
+    assert np.max(np.abs(z)) < 4.0 and np.max(np.abs(z_r)) < 4.0
+    assert all(m["nis_per_dof"] < 1.1 for m in cal.extra["mountings"])
 
 
 def test_init_from_fft_solution():

@@ -84,6 +84,9 @@ CHI2_3DOF_99 = 11.345  # 99 % point of chi^2 with 3 degrees of freedom
 LINEARISED_FINAL_PASS = True  # see solve_ekf
 RELINEARISE_SIGMA = 1.0  # the linearised last pass is repeated while it moves a parameter by more sigma ...
 RELINEARISE_MAX = 3  # ... at most this many runs in all
+LEVER_RAMP_UPDATES = True
+ACCEL_CORNER_FRACTION = 0.2  # see _corner_blocks
+ACCEL_HALF_WINDOW_S = 0.05  # s, half window of the averaged table rate differentiated for the tangential term
 REST_HALF_WINDOW_S = 0.05  # s, half window of the averaged rate that tells rest outside the segments
 REST_SIGMAS = 6.0  # ... at rest while within this many sigma of zero (Gaussian false 'moving': 2e-9 per sample)
 
@@ -227,8 +230,8 @@ def _rodrigues(p0, p1, p2, out):
 
 
 @njit(cache=True)
-def _linearise_block(k, e, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, S_f, b_f, S_w, b_w, r, L, D, lever,
-                     g, sigma_w, omega_n, H, Phi_end, L_end):
+def _linearise_block(k, e, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, a_ref, S_f, b_f, S_w, b_w, r, L, D,
+                     lever, g, sigma_w, omega_n, H, Phi_end, L_end):
     """Propagate the attitude L from sample k through e (Poisson's equation with the corrected rate: exact
     rotation of the trapezoidal increment plus coning) and linearise the block-mean measurement
     Z_f = L~ (S_f f' + b_f) + g_n about the estimate, with the Jacobians on the mounting's fixed references.
@@ -294,11 +297,15 @@ def _linearise_block(k, e, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, S_f, b_f
                 Lmid[a, b] = 0.5 * (L_ref[i - 1, a, b] + L_ref[i, a, b])
         for a in range(3):
             fc[a] = b_f[a] + S_f[a, 0] * f_raw[i, 0] + S_f[a, 1] * f_raw[i, 1] + S_f[a, 2] * f_raw[i, 2]
-        if lever:  # remove the centripetal term of the current lever-arm estimate: f - [w x]^2 r
+        if lever:  # remove the lever-arm terms of the current estimate: f - [w x]^2 r - [w_dot x] r
             wr_dot = wc[0] * r[0] + wc[1] * r[1] + wc[2] * r[2]
             w2 = wc[0] * wc[0] + wc[1] * wc[1] + wc[2] * wc[2]
             for a in range(3):
                 fc[a] -= wc[a] * wr_dot - w2 * r[a]
+            # tangential: the reference table acceleration (the gyros' derivative is too noisy)
+            fc[0] -= a_ref[i, 1] * r[2] - a_ref[i, 2] * r[1]
+            fc[1] -= a_ref[i, 2] * r[0] - a_ref[i, 0] * r[2]
+            fc[2] -= a_ref[i, 0] * r[1] - a_ref[i, 1] * r[0]
         for a in range(3):
             z[a] += Lc[a, 0] * fc[0] + Lc[a, 1] * fc[1] + Lc[a, 2] * fc[2]
         # Jacobians on the references
@@ -322,6 +329,10 @@ def _linearise_block(k, e, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, S_f, b_f
                 lw = Lj[nn, 0] * w_ref[i, 0] + Lj[nn, 1] * w_ref[i, 1] + Lj[nn, 2] * w_ref[i, 2]
                 for b in range(3):
                     A[nn, b] += lw * w_ref[i, b] - w2 * Lj[nn, b]
+                # + L [a x]: column b of [a x] is a x e_b
+                A[nn, 0] += Lj[nn, 1] * a_ref[i, 2] - Lj[nn, 2] * a_ref[i, 1]
+                A[nn, 1] += Lj[nn, 2] * a_ref[i, 0] - Lj[nn, 0] * a_ref[i, 2]
+                A[nn, 2] += Lj[nn, 0] * a_ref[i, 1] - Lj[nn, 1] * a_ref[i, 0]
         q = (sigma_w * dt) ** 2
         q_end += q
         s_cross += q * ci
@@ -371,7 +382,7 @@ def _linearise_block(k, e, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, S_f, b_f
 
 
 @njit(cache=True)
-def _run_blocks(ends, update, k_start, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, S_f, b_f, S_w, b_w, r, L,
+def _run_blocks(ends, update, k_start, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, a_ref, S_f, b_f, S_w, b_w, r, L,
                 P, D, lever, g, sigma_f, sigma_w, innovation_limit, m0, nis_out, znorm_out, linear, track_var,
                 omega_n):
     """The filter over one mounting's blocks (end indices ``ends``, from sample k_start); updates the state
@@ -396,8 +407,8 @@ def _run_blocks(ends, update, k_start, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_r
     for bi in range(len(ends)):
         e = ends[bi]
         z0, z1, z2, q_end, s_cross, s_mean, az = _linearise_block(
-            k, e, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, S_f, b_f, S_w, b_w, r, L, D, lever, g, sigma_w,
-            omega_n, H, Phi, L_end)
+            k, e, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, a_ref, S_f, b_f, S_w, b_w, r, L, D, lever, g,
+            sigma_w, omega_n, H, Phi, L_end)
         M = e - k
         k = e
         z = np.array([z0, z1, z2]) - H @ m  # innovation against the mean
@@ -518,10 +529,12 @@ class _Reference:
     axis_raw: np.ndarray | None  # shaft axis in raw gyro coordinates (None: the mounting does not turn)
     psi: np.ndarray  # table angle (rad), kappa-scaled
     rate: np.ndarray  # table rate (rad/s), kappa-scaled
+    accel: np.ndarray  # table acceleration (rad/s^2): derivative of the rate averaged over +-ACCEL_HALF_WINDOW_S
     fit_rms: float
     kappa: float
     L_ref: np.ndarray | None = None
     w_ref: np.ndarray | None = None
+    a_ref: np.ndarray | None = None
     shaft_sign: float = 1.0  # sign of the spins' commanded rate: axis_raw * shaft_sign is the shaft's s1
 
     def attach(self, L0: np.ndarray, k0: int, S_w: np.ndarray) -> None:
@@ -530,11 +543,13 @@ class _Reference:
         if self.axis_raw is None:
             self.L_ref = np.ascontiguousarray(np.broadcast_to(L0, (n, 3, 3)))
             self.w_ref = np.zeros((n, 3))
+            self.a_ref = np.zeros((n, 3))
             return
         u = S_w @ self.axis_raw
         u /= np.linalg.norm(u)
         self.L_ref = np.ascontiguousarray(L0[None] @ _rotations(np.outer(self.psi - self.psi[k0], u)))
         self.w_ref = np.ascontiguousarray(self.rate[:, None] * u)
+        self.a_ref = np.ascontiguousarray(self.accel[:, None] * u)
 
 
 def _moving_average(x: np.ndarray, h: int) -> np.ndarray:
@@ -616,7 +631,8 @@ def _mounting_reference(recording, m, sl: slice, lever_arm: bool) -> _Reference:
         reg = _moving_average(f, max(1, int(round(0.5 * fs))))
         for ss in stops:
             reg[ss] = f[ss].mean(axis=0)
-        return _Reference(reg, w_reg, steady, None, np.zeros(n), np.zeros(n), float("nan"), float("nan"))
+        return _Reference(reg, w_reg, steady, None, np.zeros(n), np.zeros(n), np.zeros(n), float("nan"),
+                          float("nan"))
 
     u = np.concatenate([w[ss] for _, ss in spins]).mean(axis=0) - rest
     u /= np.linalg.norm(u)
@@ -660,8 +676,10 @@ def _mounting_reference(recording, m, sl: slice, lever_arm: bool) -> _Reference:
     f_reg = G @ coef
     rms = float(np.sqrt(np.mean((f[fit] - f_reg[fit]) ** 2)))
     sign = float(np.sign(sum(float(seg.rate or 0.0) * (ss.stop - ss.start) for seg, ss in spins)) or 1.0)
+    h = max(1, int(round(ACCEL_HALF_WINDOW_S / np.median(np.diff(t)))))
+    accel = np.gradient(_moving_average(rate[:, None], h)[:, 0], t)  # ramps are piecewise linear in rate
     return _Reference(np.ascontiguousarray(f_reg), np.ascontiguousarray(w_reg), steady, u, kappa * psi,
-                      kappa * rate, rms, kappa, shaft_sign=sign)
+                      kappa * rate, kappa * accel, rms, kappa, shaft_sign=sign)
 
 
 # ----------------------------------------------------------------------------------------------- filter
@@ -757,7 +775,7 @@ class _Filter:
         track_var = np.array([0.5 * (self.P[0, 0] + self.P[1, 1])])
         status, block = _run_blocks(
             np.asarray(ends, np.int64), np.asarray(update, np.bool_), int(k_start), t, f_raw, w_raw, ref.f_reg,
-            ref.w_reg, ref.L_ref, ref.w_ref, self.S_f, self.b_f, self.S_w, self.b_w, self.r, self.L, self.P,
+            ref.w_reg, ref.L_ref, ref.w_ref, ref.a_ref, self.S_f, self.b_f, self.S_w, self.b_w, self.r, self.L, self.P,
             self.D, self.lever, self.g, self.sigma_f, self.sigma_w, innovation_limit,
             np.zeros(self.n) if m0 is None else m0, nis, znorm, bool(linear), track_var, self.omega_n)
         return int(status), int(block), nis, znorm
@@ -795,6 +813,19 @@ def _blocks(t: np.ndarray, in_stop: np.ndarray, k0: int, k1: int, fs: float):
     return ends
 
 
+def _corner_blocks(accel: np.ndarray, ends: np.ndarray, k0: int) -> np.ndarray:
+    """Blocks (end indices ``ends`` from sample k0) over which the reference table acceleration (rad/s^2)
+    changes by more than ACCEL_CORNER_FRACTION of its largest value: a ramp starts or ends inside them, and
+    the averaged acceleration there is wrong by up to half the step (a tangential error of a r ~ 1e-2 m/s^2
+    for 1 rad/s^2 and 2 cm, far above the noise), so they are only propagated."""
+    peak = float(np.max(np.abs(accel))) if len(accel) else 0.0
+    starts = np.concatenate([[k0], ends[:-1]])
+    if peak == 0.0:
+        return np.zeros(len(ends), bool)
+    span = np.array([np.ptp(accel[a:b + 1]) for a, b in zip(starts, ends)])
+    return span > ACCEL_CORNER_FRACTION * peak
+
+
 @dataclass
 class _Mounting:
     """What a pass needs of one mounting: its samples, alignment window, reference and blocks."""
@@ -829,9 +860,13 @@ def _prepare(recording, lever_arm: bool) -> list[_Mounting]:
             raise ValueError(f"{recording.path}: mounting {m} has no samples after its alignment window")
         ref = _mounting_reference(recording, m, sl, lever_arm)
         ends = np.asarray(_blocks(t, in_stop, k_align_end, sl.stop - 1, fs)) - sl.start
-        # with the lever arm modelled, ramps are only propagated: their tangential term [w_dot x] r needs a
-        # rate derivative that the gyros give only noisily (and they carry little information)
-        update = ref.steady[ends] if lever_arm else np.ones(len(ends), bool)
+        # with the lever arm modelled, the ramps' tangential term [w_dot x] r uses the reference table
+        # acceleration (LEVER_RAMP_UPDATES False: ramps are only propagated, as before)
+        update = np.ones(len(ends), bool)
+        if lever_arm and not LEVER_RAMP_UPDATES:
+            update = ref.steady[ends]
+        elif lever_arm:  # ... except the blocks at a ramp's corners, where the averaged acceleration is smeared
+            update = ~_corner_blocks(ref.accel, ends, k_align_end - sl.start)
         out.append(_Mounting(m, sl, slice(stop_sl.start, k_align_end + 1), ref, ends, update))
     return out
 
