@@ -22,8 +22,9 @@ class SolveError(RuntimeError):
 
 
 def solve_recording(recording, method: str = "auto", gauge: str = "symmetric", init: str | Calibration = "auto",
-                    lever_arm: bool | str = "auto") -> Calibration:
-    """Calibrate one recording. ``init``: 'nominal', 'fft', 'auto' (the method's own default) or a Calibration."""
+                    lever_arm: bool | str = "auto", noise: tuple[float, float] | None = None) -> Calibration:
+    """Calibrate one recording. ``init``: 'nominal', 'fft', 'auto' (the method's own default) or a Calibration.
+    ``noise``: (sigma_f m/s^2, sigma_w rad/s) white noise per sample for the EKF (default: from the stops)."""
     from benchctl.calib.fft import solve_fft
 
     if method not in METHODS:
@@ -35,7 +36,7 @@ def solve_recording(recording, method: str = "auto", gauge: str = "symmetric", i
 
         start = solve_fft(recording, lever_arm=False) if init == "fft" else (
             init if isinstance(init, Calibration) else None)
-        cal = solve_ekf(recording, gauge=gauge, init=start, lever_arm=bool(lever_arm is True))
+        cal = solve_ekf(recording, gauge=gauge, init=start, lever_arm=bool(lever_arm is True), noise=noise)
     else:  # mle, auto
         from benchctl.calib.fft import NotObservable as FftRefused
         from benchctl.calib.mle import solve_mle
@@ -75,6 +76,19 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", help="calibration file to write (default RUN/calibration.yaml, or "
                    "RUN/calibration-METHOD.yaml when the run already has one)")
     p.add_argument("--store", metavar="DB", help="also add the result to this results database (SQLite)")
+    p.add_argument("--noise", type=_noise_pair, metavar="SIGMA_F,SIGMA_W",
+                   help="ekf: white noise per sample, m/s^2 and rad/s (default: estimated from the stops)")
+
+
+def _noise_pair(text: str) -> tuple[float, float]:
+    try:
+        sigma_f, sigma_w = (float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected SIGMA_F,SIGMA_W (accelerometer m/s^2, gyro rad/s per sample), got {text!r}") from None
+    if not (sigma_f > 0 and sigma_w > 0):
+        raise argparse.ArgumentTypeError(f"noise must be positive, got {text!r}")
+    return sigma_f, sigma_w
 
 
 def run(args: argparse.Namespace) -> int:
@@ -87,7 +101,10 @@ def run(args: argparse.Namespace) -> int:
         return 2
     lever = {"auto": "auto", "on": True, "off": False}[args.lever_arm]
     try:
-        cal = solve_recording(recording, args.method, args.gauge, args.init, lever)
+        if args.noise and args.method != "ekf":
+            print(f"benchctl solve: --noise applies to --method ekf only (got {args.method})", file=sys.stderr)
+            return 2
+        cal = solve_recording(recording, args.method, args.gauge, args.init, lever, noise=args.noise)
     except (NotObservable, SolveError, RuntimeError, ValueError) as exc:
         print(f"benchctl solve: {args.method}: {exc}", file=sys.stderr)
         return 2

@@ -50,3 +50,13 @@ def test_second_solve_keeps_the_runs_result(tmp_path, capsys):
     assert (run / "calibration.yaml").read_bytes() == first
     assert Calibration.read(run / "calibration-ekf.yaml").method == "ekf"
     assert (run / "calibration-ekf.html").exists() and (run / "report.html").exists()
+
+
+def test_ekf_noise_given_on_the_command_line(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main(["simulate", "procedures/paper-T40.yaml", "--seed", "7", "--out", str(run)]) == 0
+    assert main(["solve", str(run), "--method", "ekf", "--noise", "1e-3,1e-3"]) == 0
+    cal = Calibration.read(run / "calibration.yaml")
+    assert cal.extra["noise"] == {"sigma_f_m_s2": 1e-3, "sigma_w_rad_s": 1e-3, "source": "given"}
+    assert main(["solve", str(run), "--method", "fft", "--noise", "1e-3,1e-3"]) == 2
+    assert "--noise applies to --method ekf only" in capsys.readouterr().err
