@@ -151,14 +151,9 @@ def _print_result(result: RunResult, station, out) -> None:
             print(f"  {v.name:<28} {v.value:+.4g}  limit {v.limit:.4g}  {v.verdict}", file=out)
     truth_path = result.run_dir / "sim-truth.yaml"
     if truth_path.exists():
-        from benchctl.calib.model import Calibration, parameter_errors
+        from benchctl.calib.model import Calibration, truth_comparison
 
-        errors = parameter_errors(cal, Calibration.read(truth_path))
-        print("\nagainst sim-truth.yaml (gauge removed), largest |error|:", file=out)
-        for triad, unit in (("accelerometer", "m/s^2"), ("gyroscope", "rad/s")):
-            e = errors[triad]
-            print(f"  {triad:<14} scale {abs(e['scale']).max():.2e}  misalignment {abs(e['misalignment']).max():.2e} "
-                  f"rad  bias {abs(e['bias']).max():.2e} {unit}", file=out)
+        print("\n" + truth_comparison(cal, Calibration.read(truth_path)), file=out)
     print(f"\nRESULT: {result.verdict}  ({result.run_dir / 'calibration.yaml'})", file=out)
 
 

@@ -120,6 +120,11 @@ def run(args: argparse.Namespace) -> int:
     report = write_report(report_path, cal, recording=recording, trace=trace_record(recording))
     print(f"IMU {cal.imu.get('serial', '?')}, run {args.run}")
     print(cal.summary())
+    truth_path = Path(args.run) / "sim-truth.yaml"
+    if truth_path.exists():  # a simulated run: how far the result is from the truth, in its own sigma
+        from benchctl.calib.model import truth_comparison
+
+        print(truth_comparison(cal, Calibration.read(truth_path)))
     print(f"wrote {out} and {report}")
     if args.store:
         from benchctl.store import ResultStore

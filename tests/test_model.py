@@ -1,5 +1,7 @@
 """The calibration model: gauges, file, apply, gauge-free comparison."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -73,3 +75,16 @@ def test_truth_in_symmetric_gauge():
     t = truth_calibration(S, np.ones(3), np.eye(3), np.zeros(3))
     assert np.allclose(t.S_f, t.S_f.T)
     assert np.allclose(t.S_f.T @ t.S_f, S.T @ S)  # same ellipsoid
+
+
+def test_normalised_errors_measure_the_error_in_reported_sigma():
+    """An estimate off the truth by exactly 2 sigma in one parameter and exact elsewhere."""
+    from benchctl.calib.model import normalised_errors
+
+    truth = truth_calibration(np.eye(3) * 1.001, np.array([0.01, 0.0, 0.0]), np.eye(3), np.zeros(3))
+    cov = np.diag(np.full(24, 1e-6**2))
+    est = replace(truth, covariance=cov, method="fft")
+    est.b_f = truth.b_f + np.array([2e-6, 0.0, 0.0])
+    z = normalised_errors(est, truth)
+    assert z.shape == (24,) and z[9] == pytest.approx(2.0) and np.count_nonzero(np.abs(z) > 1e-6) == 1
+    assert normalised_errors(replace(truth, covariance=None), truth) is None

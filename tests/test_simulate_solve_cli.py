@@ -15,6 +15,9 @@ def test_simulate_then_solve(tmp_path, capsys):
     assert main(["solve", str(run), "--method", "fft"]) == 0
     out = capsys.readouterr().out
     assert "ppm" in out and "deg/h" in out and "mg" in out
+    # a simulated run: the result against its truth, in the result's own sigma
+    rms = float(out.split("error / reported sigma: RMS ")[1].split(",")[0])
+    assert 0.3 < rms < 2.0
     cal = Calibration.read(run / "calibration.yaml")
     truth = Calibration.read(run / "sim-truth.yaml")
     assert cal.imu["serial"] == "SIM-0005" and cal.source["procedure"]["name"] == "paper-T40"

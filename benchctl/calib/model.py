@@ -272,6 +272,35 @@ def parameter_errors(estimate: Calibration, truth: Calibration) -> dict:
     return out
 
 
+def normalised_errors(estimate: Calibration, truth: Calibration) -> np.ndarray | None:
+    """(estimate - truth) / reported 1-sigma per parameter of the file vector (lever arm when both have it),
+    in the estimate's gauge, where the gauge leaves no freedom; None without a covariance. Their mean square
+    is the NEES per degree of freedom of a diagonal check: about 1 for an honest sigma."""
+    if estimate.covariance is None:
+        return None
+    t = truth.in_gauge(estimate.gauge) if truth.gauge != estimate.gauge else truth
+    e, v = estimate.vector(), t.vector()
+    n = min(len(e), len(v))
+    std = np.sqrt(np.clip(np.diag(estimate.covariance)[:n], 0.0, None))
+    ok = std > 0
+    return (e[:n] - v[:n])[ok] / std[ok]
+
+
+def truth_comparison(estimate: Calibration, truth: Calibration) -> str:
+    """Lines for a simulated run: largest gauge-free errors per triad and the normalised errors."""
+    errors = parameter_errors(estimate, truth)
+    lines = ["against sim-truth.yaml (gauge removed), largest |error|:"]
+    for triad, unit in (("accelerometer", "m/s^2"), ("gyroscope", "rad/s")):
+        e = errors[triad]
+        lines.append(f"  {triad:<14} scale {abs(e['scale']).max():.2e}  misalignment "
+                     f"{abs(e['misalignment']).max():.2e} rad  bias {abs(e['bias']).max():.2e} {unit}")
+    z = normalised_errors(estimate, truth)
+    if z is not None and len(z):
+        lines.append(f"  error / reported sigma: RMS {np.sqrt(np.mean(z**2)):.2f}, largest {np.max(np.abs(z)):.2f} "
+                     f"over {len(z)} parameters (an honest sigma gives RMS about 1)")
+    return "\n".join(lines)
+
+
 def j_metrics(errors: list[dict] | dict) -> dict:
     """J1 (scale factors), J2 (misalignments), J3 (biases) per triad: RMS over entries and trials
     (DESIGN.md section 7)."""
