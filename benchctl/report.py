@@ -1,7 +1,7 @@
 """``RUN/report.html``: one self-contained page a technician or an auditor reads after a run.
 
-It shows the verdict and the acceptance checks, the parameters with their 1-sigma in engineering units, the
-traceability record (DUT, station, operator, procedure and its sha256, software, timestamps), and a plot of
+It shows the verdict and the acceptance checks, the parameters with their 1-sigma in engineering units (with
+the procedure's comparison methods and, on a simulated run, the truth beside them), the traceability record (DUT, station, operator, procedure and its sha256, software, timestamps), and a plot of
 the raw record (|f'| and the along-shaft rate) with the steady segments shaded, drawn as inline SVG so the
 page needs nothing else to open.
 """
@@ -77,8 +77,39 @@ def _parameter_rows(cal: Calibration) -> list[tuple[str, str, str]]:
     return rows
 
 
+def _methods_table(cal: Calibration, comparisons, truth: Calibration | None) -> list[str]:
+    """The paper's comparison: every method's value and 1-sigma per parameter, the simulator's truth beside
+    them on a simulated run, and each method's error in its own sigma."""
+    from benchctl.calib.model import normalised_errors
+
+    esc = html.escape
+    cals = [cal, *comparisons]
+    columns = [{name: f"{value} +- {sigma}" if sigma else value for name, value, sigma in _parameter_rows(c)}
+               for c in cals]
+    truth_col = {} if truth is None else {name: value for name, value, _ in _parameter_rows(truth)}
+    heads = [f"{c.method} (result)" if i == 0 else c.method for i, c in enumerate(cals)]
+    out = ["<h2>Methods</h2><p>The result's method and the procedure's comparison methods on the same record"
+           + (", and the simulator's truth" if truth is not None else "") + ".</p>",
+           "<table><tr><th>parameter</th>" + "".join(f"<th>{esc(h)}</th>" for h in heads)
+           + ("<th>truth</th>" if truth is not None else "") + "</tr>"]
+    for name, _, _ in _parameter_rows(cal):
+        out.append(f"<tr><td>{esc(name)}</td>" + "".join(f"<td>{esc(col.get(name, ''))}</td>" for col in columns)
+                   + (f"<td>{esc(truth_col.get(name, ''))}</td>" if truth is not None else "") + "</tr>")
+    out.append("</table>")
+    if truth is not None:
+        lines = []
+        for c in cals:
+            z = normalised_errors(c, truth)
+            if z is not None and len(z):
+                lines.append(f"<li>{esc(c.method)}: error / reported sigma RMS {np.sqrt(np.mean(z**2)):.2f}, "
+                             f"largest {np.max(np.abs(z)):.2f} over {len(z)} parameters</li>")
+        if lines:
+            out.append("<ul>" + "".join(lines) + "</ul>")
+    return out
+
+
 def render_report(cal: Calibration, verdicts=(), overall: str | None = None, recording=None,
-                  trace: dict | None = None) -> str:
+                  trace: dict | None = None, comparisons=(), truth: Calibration | None = None) -> str:
     esc = html.escape
     color = {"PASS": "#1e8449", "MARGINAL": "#b9770e", "FAIL": "#c0392b"}.get(overall or "", "#555")
     out = ["<!doctype html><html><head><meta charset='utf-8'><title>benchctl report</title>",
@@ -101,6 +132,8 @@ def render_report(cal: Calibration, verdicts=(), overall: str | None = None, rec
                "<table><tr><th>parameter</th><th>value</th><th>1-sigma</th></tr>")
     out += [f"<tr><td>{esc(a)}</td><td>{esc(b)}</td><td>{esc(c)}</td></tr>" for a, b, c in _parameter_rows(cal)]
     out.append("</table>")
+    if comparisons or truth is not None:
+        out += _methods_table(cal, comparisons, truth)
     if cal.residuals:
         out.append("<h2>Residuals</h2><table>" + "".join(
             f"<tr><th>{esc(k)}</th><td>{v:.4g}</td></tr>" for k, v in cal.residuals.items()) + "</table>")
@@ -110,7 +143,8 @@ def render_report(cal: Calibration, verdicts=(), overall: str | None = None, rec
     return "\n".join(out)
 
 
-def write_report(path, cal: Calibration, verdicts=(), overall=None, recording=None, trace=None) -> Path:
+def write_report(path, cal: Calibration, verdicts=(), overall=None, recording=None, trace=None, comparisons=(),
+                 truth: Calibration | None = None) -> Path:
     path = Path(path)
-    path.write_text(render_report(cal, verdicts, overall, recording, trace))
+    path.write_text(render_report(cal, verdicts, overall, recording, trace, comparisons, truth))
     return path

@@ -844,11 +844,13 @@ class Runner:
             self.writer.update_meta(result={"verdict": None, "error": message})
             return RunResult(EXIT_ABORTED, "complete", run_dir=self.run_dir, message=message)
         # The other methods are for comparison: one that fails (an EKF that diverges) is reported, not fatal.
+        comparisons = []
         for method in proc.methods[1:]:
             try:
                 other = solve_recording(recording, method=method, gauge=proc.gauge)
                 path = self.run_dir / f"calibration-{method}.yaml"
                 other.write(path)
+                comparisons.append(other)
                 self.event("solved", method=method, file=str(path), residuals=dict(other.residuals))
             except Exception as exc:  # noqa: BLE001
                 self.event("solve_error", level="warning", method=method,
@@ -859,11 +861,14 @@ class Runner:
                                         "checks": [{"name": v.name, "value": v.value, "limit": v.limit,
                                                     "verdict": v.verdict} for v in verdicts]})
         try:
+            from benchctl.calib.model import Calibration
             from benchctl.report import write_report
             from benchctl.solve import trace_record
 
+            truth_path = self.run_dir / "sim-truth.yaml"
+            truth = Calibration.read(truth_path) if truth_path.exists() else None
             report = write_report(self.run_dir / "report.html", cal, verdicts, verdict, recording,
-                                  trace_record(recording))
+                                  trace_record(recording), comparisons, truth)
             self.event("report", file=str(report))
         except Exception as exc:  # noqa: BLE001 - the result stands without its HTML page
             self.event("report_error", level="warning", message=f"report.html not written: {exc}")

@@ -117,14 +117,15 @@ def run(args: argparse.Namespace) -> int:
               "(--out to choose)", file=sys.stderr)
     cal.write(out)
     report_path = out.with_name("report.html") if out.name == "calibration.yaml" else out.with_suffix(".html")
-    report = write_report(report_path, cal, recording=recording, trace=trace_record(recording))
+    truth_path = Path(args.run) / "sim-truth.yaml"
+    truth = Calibration.read(truth_path) if truth_path.exists() else None
+    report = write_report(report_path, cal, recording=recording, trace=trace_record(recording), truth=truth)
     print(f"IMU {cal.imu.get('serial', '?')}, run {args.run}")
     print(cal.summary())
-    truth_path = Path(args.run) / "sim-truth.yaml"
-    if truth_path.exists():  # a simulated run: how far the result is from the truth, in its own sigma
+    if truth is not None:  # a simulated run: how far the result is from the truth, in its own sigma
         from benchctl.calib.model import truth_comparison
 
-        print(truth_comparison(cal, Calibration.read(truth_path)))
+        print(truth_comparison(cal, truth))
     print(f"wrote {out} and {report}")
     if args.store:
         from benchctl.store import ResultStore

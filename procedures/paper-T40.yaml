@@ -31,7 +31,7 @@ mountings:
       - spin: {rate: 2 rad/s, duration: 40 s}
       - stop: {duration: 40 s}
 solve:
-  methods: [auto, fft]   # the first gives the verdict; fft is the paper's method, kept for comparison
+  methods: [auto, fft, ekf]   # the first gives the verdict; fft and ekf are the paper's two methods, kept for comparison
   gauge: symmetric
 limits:
   # acceptance limits on the calibrated result; marginal = within the last 'marginal' fraction of the limit

@@ -51,7 +51,7 @@ def _error(tmp_path, text):
 def test_paper_procedures_are_the_papers_experiment(T):
     path = ROOT / "procedures" / f"paper-T{T}.yaml"
     proc = load_procedure(path)
-    assert proc.sample_rate_hz == 100.0 and proc.methods == ("auto", "fft") and proc.gauge == "symmetric"
+    assert proc.sample_rate_hz == 100.0 and proc.methods == ("auto", "fft", "ekf") and proc.gauge == "symmetric"
     assert [m.axis for m in proc.mountings] == ["+x", "+y", "+z"]
     for m in proc.mountings:
         assert m.steps == (StopStep(T, 2.0), SpinStep(2.0, T, 1.0, 2.0), StopStep(T, 2.0))

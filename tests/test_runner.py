@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import yaml
 
-from benchctl.calib.model import Calibration, parameter_errors
+from benchctl.calib.model import Calibration, normalised_errors, parameter_errors
 from benchctl.procedure import load_procedure
 from benchctl.recording import read_recording
 from benchctl.runner import (EXIT_ABORTED, EXIT_PASS, AutoOperator, Interrupts, ResumeState, Runner,
@@ -194,6 +194,13 @@ def test_paper_T40_end_to_end_agrees_with_sim_truth(tmp_path):
     _assert_agrees_with_truth(result.calibration, truth)
     report = (run / "report.html").read_text()
     assert "PASS" in report and meta["imu"]["serial"] in report and procedure.sha256 in report
+    # the paper's two methods beside the result, on our own recording: both near the truth and honest
+    assert "<h2>Methods</h2>" in report and "<th>ekf</th>" in report and "<th>truth</th>" in report
+    for method in ("fft", "ekf"):
+        other = Calibration.read(run / f"calibration-{method}.yaml")
+        _assert_agrees_with_truth(other, truth)
+        z = normalised_errors(other, truth)
+        assert np.sqrt(np.mean(z**2)) < 2.0 and np.max(np.abs(z)) < 5.0
     journal = _journal(run)
     assert journal[0]["event"] == "run_start" and journal[-1]["event"] == "verdict"
     assert sum(e["event"] == "prompt" for e in journal) == 3

@@ -274,14 +274,22 @@ def parameter_errors(estimate: Calibration, truth: Calibration) -> dict:
 
 def normalised_errors(estimate: Calibration, truth: Calibration) -> np.ndarray | None:
     """(estimate - truth) / reported 1-sigma per parameter of the file vector (lever arm when both have it),
-    in the estimate's gauge, where the gauge leaves no freedom; None without a covariance. Their mean square
-    is the NEES per degree of freedom of a diagonal check: about 1 for an honest sigma."""
-    if estimate.covariance is None:
+    in the estimate's gauge, where the gauge leaves no freedom; None without a 1-sigma (the covariance, or the
+    standard deviations of a result file). Their mean square is the NEES per degree of freedom of a diagonal
+    check: about 1 for an honest sigma."""
+    if estimate.covariance is not None:
+        std = np.sqrt(np.clip(np.diag(estimate.covariance), 0.0, None))
+    elif estimate.S_f_std is not None and estimate.S_w_std is not None:
+        parts = [estimate.S_f_std.ravel(), estimate.b_f_std, estimate.S_w_std.ravel(), estimate.b_w_std]
+        if estimate.lever_arm_m is not None and estimate.lever_arm_std is not None:
+            parts.append(estimate.lever_arm_std)
+        std = np.concatenate(parts)
+    else:
         return None
     t = truth.in_gauge(estimate.gauge) if truth.gauge != estimate.gauge else truth
     e, v = estimate.vector(), t.vector()
-    n = min(len(e), len(v))
-    std = np.sqrt(np.clip(np.diag(estimate.covariance)[:n], 0.0, None))
+    n = min(len(e), len(v), len(std))
+    std = std[:n]
     ok = std > 0
     return (e[:n] - v[:n])[ok] / std[ok]
 
