@@ -1003,7 +1003,8 @@ def solve_ekf(recording, gauge: str = "symmetric", init: Calibration | None = No
                         raise SolverDiverged(f"pass {k + 1} of {passes}: {exc}", not final) from None
                     start = (filt.S_f.copy(), filt.b_f.copy(), filt.S_w.copy(), filt.b_w.copy(), filt.r.copy())
                     linearisations = lin + 1
-                    last_step = float(np.max(np.abs(filt.theta() - theta_lin) / np.sqrt(np.diag(filt.P)[3:])))
+                    sd = np.sqrt(np.maximum(np.diag(filt.P)[3:], 1e-300))
+                    last_step = float(np.max(np.abs(filt.theta() - theta_lin) / sd))
                     if last_step < RELINEARISE_SIGMA:
                         break
             break
