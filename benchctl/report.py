@@ -80,7 +80,7 @@ def _parameter_rows(cal: Calibration) -> list[tuple[str, str, str]]:
 def _methods_table(cal: Calibration, comparisons, truth: Calibration | None) -> list[str]:
     """The paper's comparison: every method's value and 1-sigma per parameter, the simulator's truth beside
     them on a simulated run, and each method's error in its own sigma."""
-    from benchctl.calib.model import normalised_errors
+    from benchctl.calib.model import normalised_errors, normalised_summary
 
     esc = html.escape
     cals = [cal, *comparisons]
@@ -101,8 +101,7 @@ def _methods_table(cal: Calibration, comparisons, truth: Calibration | None) -> 
         for c in cals:
             z = normalised_errors(c, truth)
             if z is not None and len(z):
-                lines.append(f"<li>{esc(c.method)}: error / reported sigma RMS {np.sqrt(np.mean(z**2)):.2f}, "
-                             f"largest {np.max(np.abs(z)):.2f} over {len(z)} parameters</li>")
+                lines.append(f"<li>{esc(c.method)}: error / reported sigma {esc(normalised_summary(z))}</li>")
         if lines:
             out.append("<ul>" + "".join(lines) + "</ul>")
     return out

@@ -304,9 +304,13 @@ def truth_comparison(estimate: Calibration, truth: Calibration) -> str:
                      f"{abs(e['misalignment']).max():.2e} rad  bias {abs(e['bias']).max():.2e} {unit}")
     z = normalised_errors(estimate, truth)
     if z is not None and len(z):
-        lines.append(f"  error / reported sigma: RMS {np.sqrt(np.mean(z**2)):.2f}, largest {np.max(np.abs(z)):.2f} "
-                     f"over {len(z)} parameters (an honest sigma gives RMS about 1)")
+        lines.append(f"  error / reported sigma: {normalised_summary(z)} (an honest sigma gives RMS about 1)")
     return "\n".join(lines)
+
+
+def normalised_summary(z: np.ndarray) -> str:
+    """'RMS r, largest m over n parameters' of normalised errors (:func:`normalised_errors`)."""
+    return f"RMS {np.sqrt(np.mean(z**2)):.2f}, largest {np.max(np.abs(z)):.2f} over {len(z)} parameters"
 
 
 def j_metrics(errors: list[dict] | dict) -> dict:
