@@ -306,8 +306,9 @@ class ODriveCanTable(TurntableDriver):
                 if feeding:
                     setpoint = self._advance_setpoint(now)
                     if self._halting and setpoint == 0.0 and now >= self._halt_end_t:
-                        self._feeding = self._halting = feeding = False  # blind halt done
+                        # blind halt done: zero and idle go out before stop(), waiting on the flag, returns
                         self._halt_quietly()
+                        self._feeding = self._halting = feeding = False
             if fault:
                 self._latch_fault(fault, blind=True)
             elif feeding:

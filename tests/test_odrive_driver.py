@@ -313,8 +313,8 @@ def test_lost_heartbeat_from_a_drive_that_still_hears_is_a_controlled_halt(rig):
             while True:
                 r.table.state()
                 time.sleep(0.01)
-    snap = r.drive.snapshot()
-    assert snap.idle and snap.rate_rad_s == 0.0
+    # the idle command has gone out (the driver cannot hear the drive confirm it); the drive acts on it at once
+    snap = r.wait_drive(lambda s: s.idle and s.rate_rad_s == 0.0, 0.2, "idle after the controlled halt")
     # it was stopped by commands (a coast from 2 rad/s at 0.25 rad/s^2 would take 8 s), never by its watchdog
     assert not snap.axis_error & ERR_WATCHDOG_TIMER_EXPIRED
     assert r.drive.clock.now() - t_mute < r.table.heartbeat_timeout_s + 2.0 / 4.0 + 0.3
