@@ -172,3 +172,41 @@ def test_safe_state_leaves_the_drive_at_rest_and_disabled(rig):
             r.wait(lambda: r.drive.rate_rad_s() > 1.99, 1.0, "spinning")
             raise KeyboardInterrupt
     assert r.drive.state == "SWITCH ON DISABLED" and r.drive.rate_rad_s() == 0.0 and r.drive.error_code == 0
+
+
+def test_virtual_clock_fifty_times_faster():
+    """The drive and the driver on one virtual clock at 50x: the ramp takes its virtual time (never less), the
+    heartbeats on both sides run in virtual time without tripping, and the drive ends disabled."""
+    from benchctl.clock import VirtualClock
+
+    clock = VirtualClock(speed=50)
+    ch = uuid.uuid4().hex
+    dev_bus = can.Bus(interface="virtual", channel=ch)
+    drive = EmulatedCia402Drive(dev_bus, clock=clock, units_per_rev=UNITS).start()
+    # timeouts in virtual s: 25 s is 0.5 s of wall time, room for a busy test machine; SDO answers are waited
+    # for on the wall clock by canopen
+    table = Cia402Table(channel=ch, clock=clock, units_per_rev=UNITS, host_heartbeat_period_s=0.5,
+                        drive_consumer_timeout_s=25.0, heartbeat_timeout_s=25.0, poll_period_s=0.25,
+                        connect_timeout_s=50.0)
+    try:
+        table.connect()
+        table.enable()
+        t0 = clock.now()
+        table.set_rate(2.0, 0.5)  # 4 virtual s of ramp
+        while clock.now() - t0 < 10.0:  # 0.2 s of wall time
+            time.sleep(0.01)
+        st = table.state()
+        assert st.enabled and st.fault is None
+        assert st.rate_rad_s == pytest.approx(2.0, abs=UNIT_RAD_S)
+        t_stop = clock.now()
+        table.stop()
+        assert clock.now() - t_stop >= 4.0 - 2 * table.poll_period_s  # 2 rad/s at 0.5 rad/s^2, never faster
+        assert abs(table.state().rate_rad_s) <= table.rest_rate_rad_s
+        table.disable()
+        assert drive.state == "SWITCH ON DISABLED" and drive.error_code == 0
+        t = np.arange(t0, t0 + 3.0, 0.01)
+        assert np.max(np.abs(drive.shaft.state(t)[2])) <= 0.5 * (1 + 1e-9)  # the drive's profile, virtual time
+    finally:
+        table.close()
+        drive.close()
+        dev_bus.shutdown()
