@@ -67,7 +67,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from benchctl.calib.fft import earth_rate_nav
+from benchctl.calib.fft import earth_rate_nav, shaft_nav
 from benchctl.calib.model import Calibration
 
 # ----------------------------------------------------------------------------------------------- constants
@@ -872,14 +872,14 @@ def _prepare(recording, lever_arm: bool) -> list[_Mounting]:
 
 
 def _filter_pass(recording, mountings: list[_Mounting], filt: "_Filter", limits: Limits,
-                 iterations: int, final: bool = True, shaft_nav: np.ndarray | None = None) -> list[dict]:
+                 iterations: int, final: bool = True, shaft_s1: np.ndarray | None = None) -> list[dict]:
     """One pass of the filter over every mounting; returns per-mounting diagnostics (NIS per block...).
 
     Each mounting is filtered ``iterations`` times from the same starting covariance: the first run
     linearises (alignment, references) about the estimate the mounting starts with, every further run about
     the previous run's result, with the starting estimate kept as the prior mean (the error state starts at
     start - linearisation point), as in an iterated EKF; nothing is counted twice.
-    shaft_nav: the shaft s1 in ENU (Earth rate modelled): each alignment then takes its azimuth from it.
+    shaft_s1: the shaft s1 in ENU (Earth rate modelled): each alignment then takes its azimuth from it.
     """
     g = filt.g
     out = []
@@ -898,8 +898,8 @@ def _filter_pass(recording, mountings: list[_Mounting], filt: "_Filter", limits:
                 filt.set_theta(lin)
                 filt.P = P0.copy()
             shaft = None
-            if shaft_nav is not None and mt.ref.axis_raw is not None:
-                shaft = (mt.ref.shaft_sign * (filt.S_w @ mt.ref.axis_raw), shaft_nav)
+            if shaft_s1 is not None and mt.ref.axis_raw is not None:
+                shaft = (mt.ref.shaft_sign * (filt.S_w @ mt.ref.axis_raw), shaft_s1)
             A = filt.align(recording.accel[mt.align], mt.ref.f_reg[mt.align.start - sl.start:mt.align.stop - sl.start],
                            shaft)
             if it:
@@ -969,10 +969,9 @@ def solve_ekf(recording, gauge: str = "symmetric", init: Calibration | None = No
         S_f = 0.5 * (c.S_f + c.S_f.T) if gauge == "symmetric" else np.triu(c.S_f)
         start = (S_f, c.b_f, c.S_w, c.b_w, c.lever_arm_m if c.lever_arm_m is not None else np.zeros(3))
     mountings = _prepare(recording, lever_arm)
-    omega_n, shaft_nav = earth_rate_nav(recording.site), None
+    omega_n, shaft_s1 = earth_rate_nav(recording.site), None
     if np.any(omega_n):  # the Earth rate needs the azimuth: the shaft's, from the site (validated with it)
-        a = np.radians(float(recording.site.shaft_azimuth_deg or 0.0))
-        shaft_nav = np.array([np.sin(a), np.cos(a), 0.0])
+        shaft_s1 = shaft_nav(float(recording.site.shaft_azimuth_deg or 0.0))
     # noise of each pass: geometric from the annealed first pass down to the sensor's (see the docstring); a
     # linearisation pass that diverges is repeated with ANNEAL_RETRY times more noise (gentler gains)
     initial = start
@@ -997,7 +996,7 @@ def solve_ekf(recording, gauge: str = "symmetric", init: Calibration | None = No
                     theta_lin = filt.theta()
                     try:
                         per_mounting = _filter_pass(recording, mountings, filt, limits, iterations, final=final,
-                                                    shaft_nav=shaft_nav)
+                                                    shaft_s1=shaft_s1)
                         filt.estimate()  # a linearised pass leaves its estimate in the error mean
                     except SolverDiverged as exc:
                         raise SolverDiverged(f"pass {k + 1} of {passes}: {exc}", not final) from None
@@ -1035,7 +1034,7 @@ def solve_ekf(recording, gauge: str = "symmetric", init: Calibration | None = No
         "block_s": {"moving": BLOCK_MOVING_S, "stop": BLOCK_STOP_S},
         "lever_arm_estimated": bool(lever_arm),
     }
-    if shaft_nav is not None:
+    if shaft_s1 is not None:
         extra["earth_rate"] = ("modelled: each mounting's azimuth from the site's shaft azimuth and the spin axis; "
                                "its coupling into the attitude error (Omega x beta) is neglected")
     return Calibration(S_f=filt.S_f.copy(), b_f=filt.b_f.copy(), S_w=filt.S_w.copy(), b_w=filt.b_w.copy(),

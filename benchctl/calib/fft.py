@@ -318,10 +318,17 @@ def fit_gyro(spins, stops, axes, earth_along: float, earth_body_stops: list[np.n
 
 
 # ----------------------------------------------------------------------------------------------- geometry
+def shaft_nav(azimuth_deg: float, sin_beta: float = 0.0) -> np.ndarray:
+    """The shaft axis s1 in ENU: azimuth in degrees clockwise from North, elevation sin_beta (DESIGN.md 3)."""
+    a = np.radians(azimuth_deg)
+    cb = np.sqrt(1 - sin_beta**2)
+    return np.array([cb * np.sin(a), cb * np.cos(a), sin_beta])
+
+
 def _stand_to_nav(azimuth_deg: float, sin_beta: float) -> np.ndarray:
     a = np.radians(azimuth_deg)
     cb = np.sqrt(1 - sin_beta**2)
-    s1 = np.array([cb * np.sin(a), cb * np.cos(a), sin_beta])
+    s1 = shaft_nav(azimuth_deg, sin_beta)
     s2 = np.array([-sin_beta * np.sin(a), -sin_beta * np.cos(a), cb])
     return np.column_stack([s1, s2, np.cross(s1, s2)])
 
