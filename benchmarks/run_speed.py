@@ -15,7 +15,8 @@ from pathlib import Path
 
 from benchctl.calib.model import Calibration, j_metrics, parameter_errors
 from benchctl.procedure import load_procedure
-from benchctl.runner import AutoOperator, Runner
+from benchctl.operators import AutoOperator
+from benchctl.runner import Runner
 from benchctl.station import build_station, simulated_station_config
 
 ROOT = Path(__file__).resolve().parents[1]

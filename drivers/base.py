@@ -166,6 +166,23 @@ class ImuDriver(ABC):
 
 # ----------------------------------------------------------------------------------------------- turntable
 @dataclass(frozen=True)
+class TableLimits:
+    """What a turntable may be asked to do (DESIGN.md section 8): the station states them (``table: {max_rate,
+    max_accel, max_segment, max_run}``), each driver has safe defaults; ``benchctl check``/``run`` refuse plans
+    beyond them and the table drivers refuse commands beyond them as the last line of defence.
+
+    max_rate_rad_s: largest |table rate| (rad/s); max_accel_rad_s2: largest ramp acceleration (rad/s^2), and
+    min_accel_rad_s2 the smallest (a slower ramp never ends in practice); max_segment_s: longest single step
+    (s); max_run_s: longest whole run (s)."""
+
+    max_rate_rad_s: float = 20.0
+    max_accel_rad_s2: float = 20.0
+    min_accel_rad_s2: float = 1e-3
+    max_segment_s: float = 3600.0
+    max_run_s: float = 8 * 3600.0
+
+
+@dataclass(frozen=True)
 class TableState:
     """Turntable feedback. t: s (driver clock); angle_rad and rate_rad_s about the shaft (positive: right-handed
     about s1); enabled: closed loop; fault: the drive's error in words, or None."""

@@ -3,7 +3,7 @@
 import numpy as np
 
 from benchctl.cli import main
-from benchctl.imu_cli import CSV_COLUMNS
+from benchctl.cli.imu import CSV_COLUMNS
 
 
 def read_csv(path):

@@ -21,8 +21,10 @@ import yaml
 from benchctl.calib.model import Calibration, normalised_errors, parameter_errors
 from benchctl.procedure import load_procedure
 from benchctl.recording import read_recording
-from benchctl.runner import (EXIT_ABORTED, EXIT_PASS, AutoOperator, Interrupts, ResumeState, Runner,
-                             ScriptedOperator, resume_info)
+from benchctl.errors import EXIT_ABORTED, EXIT_PASS, RunAborted
+from benchctl.interrupts import Interrupts
+from benchctl.operators import AutoOperator, ScriptedOperator, load_answers
+from benchctl.runner import ResumeState, Runner, resume_info
 from benchctl.station import build_station, simulated_station_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -396,7 +398,6 @@ def test_imu_that_stops_answering_times_out_and_the_table_stops(tmp_path, short_
 
 
 def test_answers_file(tmp_path):
-    from benchctl.runner import RunAborted, load_answers
 
     good = tmp_path / "answers.yaml"
     good.write_text("- yes\n- continue\n- abort\n")

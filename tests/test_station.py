@@ -13,7 +13,9 @@ import pytest
 from benchctl.clock import RealClock
 from benchctl.procedure import load_procedure
 from benchctl.recording import read_recording
-from benchctl.runner import EXIT_PASS, AutoOperator, Runner
+from benchctl.errors import EXIT_PASS
+from benchctl.operators import AutoOperator
+from benchctl.runner import Runner
 from benchctl.station import (StationError, build_station, load_station, merged_site, simulated_station_config)
 
 ROOT = Path(__file__).resolve().parents[1]

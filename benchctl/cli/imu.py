@@ -22,7 +22,7 @@ import uuid
 
 from drivers import load_imu_driver
 from drivers.base import DriverError
-from benchctl.cli import bus_option
+from benchctl.cli.common import bus_option
 
 CSV_COLUMNS = ("t", "ax", "ay", "az", "gx", "gy", "gz", "temp", "counter", "status")
 EXIT_OK, EXIT_DEVICE, EXIT_USAGE, EXIT_SIGINT = 0, 1, 2, 130

@@ -16,7 +16,7 @@ import uuid
 
 from drivers import load_table_driver
 from drivers.base import DriverError, table_safe_state
-from benchctl.cli import bus_option
+from benchctl.cli.common import bus_option
 
 EXIT_FAULT, EXIT_SIGINT, EXIT_SIGTERM = 1, 130, 143
 

@@ -1,0 +1,51 @@
+"""Command-line interface: one module per command in this package, the shared parsing in :mod:`.common`.
+
+Each command module provides ``configure_parser(parser)`` and ``run(args) -> int`` (the exit code, one of
+:mod:`benchctl.cli.common`'s ``EXIT_*``). Modules are imported only when their command runs (or for
+``--help``), so ``benchctl imu`` does not pay for scipy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from benchctl import __version__
+
+# command -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "run": ("benchctl.cli.run", "run a procedure on a station (simulated by default)"),
+    "check": ("benchctl.cli.check", "validate a procedure file and print its plan and predicted accuracy"),
+    "simulate": ("benchctl.cli.simulate", "simulate a procedure into a recording, with the truth beside it"),
+    "solve": ("benchctl.cli.solve", "solve a recording into a calibration file"),
+    "crlb": ("benchctl.cli.crlb", "Cramer-Rao lower bound of J1-J3 for a procedure or a recording"),
+    "imu": ("benchctl.cli.imu", "talk to an IMU by hand: info, record"),
+    "table": ("benchctl.cli.table", "drive the turntable by hand: status, spin, stop"),
+}
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="benchctl", description="IMU calibration on a single-axis turntable.")
+    parser.add_argument("--version", action="version", version=f"benchctl {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module_name, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        if only is None or only == name:
+            module = importlib.import_module(module_name)
+            module.configure_parser(p)
+            p.set_defaults(_module=module)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    # Import only the module of the command being run (first word naming a command).
+    only = next((a for a in argv if a in COMMANDS), None)
+    parser = build_parser(only)
+    args = parser.parse_args(argv)
+    if not getattr(args, "_module", None):
+        parser.print_help()
+        return 2
+    return int(args._module.run(args) or 0)
+

@@ -1,0 +1,54 @@
+"""``benchctl simulate``: a procedure through the truth model into a recording, with the truth beside it."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from benchctl.procedure import ProcedureError, load_procedure
+from benchctl.recording import write_recording
+from benchctl.simulate import simulate_procedure
+from sim import physics
+
+
+def configure_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("procedure", help="procedure file (YAML)")
+    p.add_argument("--seed", type=int, default=1, help="random seed (truth, fixture errors, noise)")
+    p.add_argument("--out", required=True, help="run directory to write")
+    p.add_argument("--truth", help="where to write the truth (calibration file; default RUN/sim-truth.yaml)")
+    p.add_argument("--grade", choices=sorted(physics.SensorErrors.GRADES), default="mems",
+                   help="spread of the true sensor errors")
+    p.add_argument("--earth-rate", action="store_true", help="the truth contains the Earth rate, and the "
+                   "recording's site says so (solvers model it)")
+    p.add_argument("--tilt-deg", type=float, default=0.0, help="shaft elevation above horizontal, deg")
+    p.add_argument("--lever-arm", type=float, default=0.0, metavar="M",
+                   help="accelerometer offset from the shaft axis, m (random direction)")
+    p.add_argument("--wobble", type=float, default=0.0, metavar="RAD",
+                   help="table angle non-uniformity, rad (theta = phi + A sin(phi + psi))")
+    p.add_argument("--sigma-f", type=float, default=1e-3, help="accelerometer white noise per sample, m/s^2")
+    p.add_argument("--sigma-w", type=float, default=1e-3, help="gyro white noise per sample, rad/s")
+    p.add_argument("--fixture-deg", type=float, default=2.0, help="1-sigma fixture error per axis, deg")
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        procedure = load_procedure(args.procedure)
+        recording, truth = simulate_procedure(
+            procedure, seed=args.seed, grade=args.grade, earth_rate=args.earth_rate, tilt_deg=args.tilt_deg,
+            lever_arm_m=args.lever_arm, wobble_rad=args.wobble, sigma_f=args.sigma_f, sigma_w=args.sigma_w,
+            fixture_deg=args.fixture_deg)
+    except (ProcedureError, ValueError) as exc:
+        print(f"benchctl simulate: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    write_recording(out, recording.meta, recording.t, recording.accel, recording.gyro, recording.segments,
+                    extra=recording.extra)
+    truth_path = Path(args.truth) if args.truth else out / "sim-truth.yaml"
+    truth.source["run"] = str(out)
+    truth.write(truth_path)
+    n_spin = sum(s.kind == "spin" for s in recording.segments)
+    print(f"wrote {out}: {len(recording.t)} samples at {recording.sample_rate_hz:g} Hz, "
+          f"{len(recording.segments)} segments ({n_spin} spins), {len(procedure.mountings)} mountings")
+    print(f"truth: {truth_path}")
+    return 0

@@ -1,0 +1,184 @@
+"""The IMU recorder thread: every sample from the driver into ``imu.csv``, with gaps counted and the IMU
+clock related to the host clock (segment boundaries are taken on the IMU's own clock)."""
+
+from __future__ import annotations
+
+import collections
+import math
+import threading
+import time
+from typing import Callable
+
+import numpy as np
+
+from benchctl.errors import RunAborted
+from benchctl.recording import RecordingWriter
+
+class ImuRecorder:
+    """Reads the IMU in a thread and appends every sample to the run directory (flushed in small batches).
+
+    ``time_offset_s`` is added to the IMU's sample times (non-zero only when a resumed run's new IMU session
+    started its clock before the recorded data ended; the journal says so). Gaps (packet counter jumps or a
+    sample interval over 1.5 periods) are reported through ``on_event``; a read error ends the thread and is
+    kept in ``error`` for the runner.
+    """
+
+    RECENT_WINDOW_S = 600.0
+
+    def __init__(self, imu, writer: RecordingWriter, sample_rate_hz: float, on_event: Callable[..., None],
+                 *, clock=None, time_offset_s: float = 0.0, batch_wall_s: float = 0.05, read_timeout_s: float = 1.0):
+        self.imu = imu
+        self.clock = clock
+        self.writer = writer
+        self.period_s = 1.0 / sample_rate_hz
+        self.on_event = on_event
+        self.time_offset_s = time_offset_s
+        self.batch_wall_s = batch_wall_s
+        self.read_timeout_s = read_timeout_s
+        self.error: BaseException | None = None
+        self.gaps: list[tuple[float | None, float]] = []  # (last sample before, first sample after), IMU clock s
+        self.n_samples = 0
+        self.n_gaps = 0
+        self.lost_samples = 0
+        self.latest_t: float | None = None
+        self.first_t: float | None = None
+        # The last RECENT_WINDOW_S of sample times and |gyro| (rad/s): segment boundaries are looked up here, so
+        # the window must outlast any backlog of samples still on their way (an overloaded host).
+        window = max(4096, int(self.RECENT_WINDOW_S * sample_rate_hz))
+        self._recent: collections.deque[float] = collections.deque(maxlen=window)
+        self._recent_rate: collections.deque[float] = collections.deque(maxlen=window)
+        # The least (host clock at arrival - IMU time) over the session: the clock offset plus the least transport
+        # latency. Over the whole session, not a window: a backlog (an overloaded host, a fast virtual clock) can
+        # last minutes and must not pass for an offset. A real IMU's clock drift against the host (~1e-4) then
+        # errs only towards later segment starts (an IMU clock slower than the host's), by far less than the
+        # settling times; an IMU clock faster than the host's lowers the minimum as it goes.
+        self._min_arrival_offset: float | None = None
+        self._buffer: list = []
+        self._lock = threading.Lock()
+        self._cond = threading.Condition(self._lock)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._last_counter: int | None = None
+        self._last_rate = 0.0
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="imu-recorder", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        self.flush()
+
+    def _run(self) -> None:
+        last_flush = time.monotonic()
+        try:
+            while not self._stop.is_set():
+                s = self.imu.read(self.read_timeout_s)
+                self._take(s)
+                if time.monotonic() - last_flush >= self.batch_wall_s:
+                    self.flush()
+                    last_flush = time.monotonic()
+        except BaseException as exc:  # noqa: BLE001 - handed to the runner, which decides
+            if not self._stop.is_set():
+                self.error = exc
+        finally:
+            self.flush()
+            with self._cond:
+                self._cond.notify_all()
+
+    def _take(self, s) -> None:
+        t = float(s.t) + self.time_offset_s
+        arrival = self.clock.now() if self.clock is not None else None
+        with self._cond:
+            if arrival is not None:
+                offset = arrival - t
+                if self._min_arrival_offset is None or offset < self._min_arrival_offset:
+                    self._min_arrival_offset = offset
+            prev = self.latest_t
+            if prev is not None and t <= prev:
+                self.on_event("imu_time_not_increasing", level="warning", t=t, previous_t=prev,
+                              message=f"IMU sample at t = {t} s is not after {prev} s; dropped")
+                return
+            gap_samples = 0
+            if s.counter is not None and self._last_counter is not None:
+                step = (int(s.counter) - self._last_counter) & 0xFFFF
+                gap_samples = step - 1 if step > 1 else 0
+            elif prev is not None and t - prev > 1.5 * self.period_s:
+                gap_samples = int(round((t - prev) / self.period_s)) - 1
+            if s.counter is not None:
+                self._last_counter = int(s.counter)
+            if gap_samples > 0:
+                self.n_gaps += 1
+                self.lost_samples += gap_samples
+                self.gaps.append((prev, t))
+            self._buffer.append((t, s.accel, s.gyro, s.temperature, s.counter, s.status))
+            self.latest_t = t
+            if self.first_t is None:
+                self.first_t = t
+            self._recent.append(t)
+            self._recent_rate.append(math.sqrt(sum(x * x for x in s.gyro)))
+            self.n_samples += 1
+            self._cond.notify_all()
+        if gap_samples > 0:
+            self.on_event("imu_gap", level="warning", t=t, previous_t=prev, lost_samples=gap_samples,
+                          message=f"{gap_samples} IMU sample(s) missing before t = {t:.4f} s")
+
+    def flush(self) -> None:
+        """Write every buffered sample to imu.csv (flushed)."""
+        with self._lock:
+            rows, self._buffer = self._buffer, []
+            if not rows:
+                return
+            t = np.array([r[0] for r in rows])
+            accel = np.array([r[1] for r in rows], dtype=float)
+            gyro = np.array([r[2] for r in rows], dtype=float)
+            extra = {
+                "temp": np.array([np.nan if r[3] is None else r[3] for r in rows], dtype=float),
+                "counter": np.array([-1 if r[4] is None else r[4] for r in rows], dtype=np.int64),
+                "status": np.array([-1 if r[5] is None else r[5] for r in rows], dtype=np.int64),
+            }
+            self.writer.append_imu(t, accel, gyro, **extra)
+
+    def imu_time_of(self, host_t: float) -> float:
+        """The IMU clock reading at host clock time ``host_t``: earlier than the truth by at most the least
+        transport latency seen, or later by the drift since then of an IMU clock slower than the host's (see
+        ``_min_arrival_offset``)."""
+        with self._lock:
+            if self._min_arrival_offset is None:
+                raise RunAborted("no IMU sample yet to relate the IMU clock to the host clock")
+            return host_t - self._min_arrival_offset
+
+    def wait_after(self, t_mark: float | None, timeout_wall_s: float, check: Callable[[], None]) -> float:
+        """The time of the first sample after ``t_mark`` (any sample if None), waiting for it if need be."""
+        deadline = time.monotonic() + timeout_wall_s
+        while True:
+            with self._cond:
+                if self.latest_t is not None and (t_mark is None or self.latest_t > t_mark):
+                    if t_mark is None:
+                        return self.latest_t
+                    for t in self._recent:
+                        if t > t_mark:
+                            return t
+                self._cond.wait(0.02)
+            check()
+            if time.monotonic() > deadline:
+                raise RunAborted(f"no IMU sample after t = {t_mark} s within {timeout_wall_s} s of wall time")
+
+    def mean_rate(self, t0: float, t1: float) -> float | None:
+        """Mean |gyro| (rad/s) of the recent samples with t0 <= t <= t1, or None if there are none."""
+        with self._lock:
+            values = [w for t, w in zip(self._recent, self._recent_rate) if t0 <= t <= t1]
+        return sum(values) / len(values) if values else None
+
+    def last_at_or_before(self, t_limit: float) -> float:
+        with self._lock:
+            best = None
+            for t in reversed(self._recent):
+                if t <= t_limit:
+                    best = t
+                    break
+        if best is None:
+            raise RunAborted(f"no IMU sample at or before t = {t_limit} s in the recent window")
+        return best
