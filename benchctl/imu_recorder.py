@@ -19,8 +19,9 @@ class ImuRecorder:
 
     ``time_offset_s`` is added to the IMU's sample times (non-zero only when a resumed run's new IMU session
     started its clock before the recorded data ended; the journal says so). Gaps (packet counter jumps or a
-    sample interval over 1.5 periods) are reported through ``on_event``; a read error ends the thread and is
-    kept in ``error`` for the runner.
+    sample interval over 1.5 periods) are reported through ``on_event``, and so are the driver's own events
+    (``take_events``: a sample whose time was repaired, ...); a read error ends the thread and is kept in
+    ``error`` for the runner.
     """
 
     RECENT_WINDOW_S = 600.0
@@ -71,12 +72,20 @@ class ImuRecorder:
             self._thread.join(timeout=5.0)
         self.flush()
 
+    def _driver_events(self) -> None:
+        """Journal what the driver reported (drivers.base.ImuDriver.take_events)."""
+        take = getattr(self.imu, "take_events", None)
+        for entry in take() if take is not None else ():
+            entry = dict(entry)
+            self.on_event(entry.pop("event", "imu_driver_event"), level=entry.pop("level", "info"), **entry)
+
     def _run(self) -> None:
         last_flush = time.monotonic()
         try:
             while not self._stop.is_set():
                 s = self.imu.read(self.read_timeout_s)
                 self._take(s)
+                self._driver_events()
                 if time.monotonic() - last_flush >= self.batch_wall_s:
                     self.flush()
                     last_flush = time.monotonic()
@@ -85,6 +94,7 @@ class ImuRecorder:
                 self.error = exc
         finally:
             self.flush()
+            self._driver_events()
             with self._cond:
                 self._cond.notify_all()
 

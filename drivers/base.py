@@ -7,6 +7,7 @@ bytes so that tests run the real drivers.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import logging
 import time
@@ -44,6 +45,10 @@ class Deadline:
         self._wall_end = time.monotonic() + min_wall_s
         self._hard_end = clock.now() + restarts_limit * timeout_s
         self._hard_wall_end = time.monotonic() + restarts_limit * min_wall_s
+
+    @property
+    def timeout_s(self) -> float:
+        return self._timeout_s
 
     def restart(self) -> None:
         self._end = min(self._clock.now() + self._timeout_s, self._hard_end)
@@ -116,12 +121,41 @@ class StreamStats:
     checksum_errors: int = 0
     discarded_bytes: int = 0
     clipped_samples: int = 0
+    # the time base check (drivers.timebase): samples whose time disagreed with their counter and the rate
+    time_repaired: int = 0  # time taken from the counter
+    counter_repaired: int = 0  # counter taken from the time
+    time_dropped: int = 0  # neither trusted: dropped (and counted in lost_samples)
+
+    def take_time_base(self, counts) -> None:
+        """Copy a :class:`drivers.timebase.TimeBaseCounts` into these stats."""
+        self.gaps, self.lost_samples = counts.gaps, counts.lost
+        self.time_repaired, self.counter_repaired = counts.repaired_time, counts.repaired_counter
+        self.time_dropped = counts.dropped
 
 
 class ImuDriver(ABC):
-    """A raw IMU stream. Usable as a context manager (``close`` on exit, whatever happened)."""
+    """A raw IMU stream. Usable as a context manager (``close`` on exit, whatever happened).
+
+    Besides samples a driver reports *events* worth a journal line (a sample whose time was repaired, a baud
+    rate switched): :meth:`take_events` hands them over; the runner's recorder journals them.
+    """
 
     stats: StreamStats
+
+    def take_events(self) -> list[dict]:
+        """The driver events since the last call, oldest first: ``{"event": name, "level": "info" | "warning"
+        | "error", "message": text, ...fields}``."""
+        events = self.__dict__.get("_driver_events")
+        if not events:
+            return []
+        out = list(events)
+        events.clear()
+        return out
+
+    def _event(self, name: str, level: str = "info", **fields) -> None:
+        """Queue a driver event (see :meth:`take_events`); at most 10 000 are kept (the oldest go)."""
+        events = self.__dict__.setdefault("_driver_events", collections.deque(maxlen=10_000))
+        events.append({"event": name, "level": level, **fields})
 
     @abstractmethod
     def open(self) -> None:

@@ -618,43 +618,6 @@ def decode_error(data: bytes) -> int:
     return data[0]
 
 
-# ----------------------------------------------------------------------------------------------- sample clock
-class SampleTimeline:
-    """The IMU's own time base: SampleTimeFine (10 kHz ticks, u32, wraps) unwrapped to seconds, and
-    PacketCounter (u16) discontinuities counted as gaps. Shared by the serial and the CAN drivers."""
-
-    def __init__(self):
-        self.reset_time()
-        self.reset_counter()
-
-    def reset_time(self) -> None:
-        self._last_stf: int | None = None
-        self._ticks = 0
-
-    def reset_counter(self) -> None:
-        self._last_counter: int | None = None
-
-    def time_s(self, stf: int) -> float:
-        """Seconds on the device clock for a SampleTimeFine value (first one taken as is, then unwrapped)."""
-        if self._last_stf is None:
-            self._ticks = stf
-        else:
-            self._ticks += (stf - self._last_stf) & 0xFFFFFFFF
-        self._last_stf = stf
-        return self._ticks / SAMPLE_TIME_FINE_HZ
-
-    def count(self, counter: int | None, stats) -> None:
-        """Add a packet counter's gap (if any) to ``stats.gaps`` and ``stats.lost_samples``."""
-        if counter is None:
-            return
-        if self._last_counter is not None:
-            step = (counter - self._last_counter) & 0xFFFF
-            if step != 1:
-                stats.gaps += 1
-                stats.lost_samples += (step - 1) if step else 0
-        self._last_counter = counter
-
-
 # ----------------------------------------------------------------------------------------------- builders
 def go_to_config() -> bytes:
     return build_message(Mid.GOTO_CONFIG)

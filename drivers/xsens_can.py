@@ -12,6 +12,15 @@ in ``stats``.
 
 The MTi's CAN output (rate, IDs) is configured over Xbus or MT Manager, not over CAN; ``configure(rate)``
 therefore states the expected rate, and ``start`` checks the stream against it.
+
+SampleTime's unit: the DBC and xspublic say microseconds, Xsens' own ROS CAN driver (and the firmware this
+project was first run against) 100 us ticks. ``sample_time_unit="auto"`` tells them apart from the first two
+samples: SampleTime ticks per GroupCounter step against the configured rate (10 000 / rate in 100 us ticks,
+1 000 000 / rate in microseconds; within 5 %); a stream that fits neither is refused naming both readings.
+Without a configured rate, a step under 500 ticks can only be 100 us ticks (a microsecond clock would mean more
+than 2 kHz) and a longer one is taken as microseconds (an MTi below 20 Hz on CAN would be misread: give the
+rate or the unit). ``"100us"`` or ``"us"`` states it (station option ``sample_time_unit``). The times are then
+checked against the GroupCounter and the rate (:mod:`drivers.timebase`).
 """
 
 from __future__ import annotations
@@ -24,6 +33,7 @@ import can
 import cantools
 
 from drivers import xbus
+from drivers.timebase import TimeBase
 from drivers.base import (Deadline, WallClock, DeviceInfo, Disconnected, DriverError, DriverTimeout, ImuDriver, ImuSample,
                           ProtocolError, StreamStats)
 
@@ -42,6 +52,8 @@ _MESSAGES = {
     TEMPERATURE: ("temp", ("Temperature",)),
 }
 _REQUIRED = {"time", "accel", "gyro"}
+SAMPLE_TIME_UNITS = {"100us": 10_000, "us": 1_000_000}  # SampleTime ticks per second
+UNIT_MATCH_REL = 0.05  # a measured sample step within 5 % of the expected one identifies the unit
 _ANCHORS = {"time", "counter"}
 # StatusWord signals -> (first bit in the u32, width) (protocols.md 1.7)
 STATUS_BITS = {
@@ -86,12 +98,17 @@ class XsensCanImu(ImuDriver):
     """An Xsens MTi on CAN: ``interface``/``channel``/``bitrate`` as for ``can.Bus`` (socketcan, pcan, kvaser,
     slcan, virtual, ...), or an existing ``bus`` (left open on close). ``serial``: the DUT serial to report (CAN
     frames carry no device identity). ``id_base``: added to every DBC ID, for a device configured with other
-    IDs. ``bus_kwargs``: passed to ``can.Bus`` (e.g. ``sleep_after_open`` for slcan).
+    IDs. ``bus_kwargs``: passed to ``can.Bus`` (e.g. ``sleep_after_open`` for slcan). ``sample_time_unit``:
+    ``auto`` (detected, see the module docstring), ``100us`` or ``us``. ``time_tolerance_s``: how far a
+    SampleTime step may differ from what the GroupCounter and the rate say (plus 2 % of the period).
     """
 
     def __init__(self, interface: str = "socketcan", channel: str = "can0", bitrate: int | None = None, bus=None,
                  clock=None, timeout_s: float = 1.0, *, serial: str = "", dbc_path: str = DBC_PATH,
-                 id_base: int = 0, min_wall_timeout_s: float = 0.25, bus_kwargs: dict | None = None):
+                 id_base: int = 0, min_wall_timeout_s: float = 0.25, bus_kwargs: dict | None = None,
+                 sample_time_unit: str = "auto", time_tolerance_s: float = 2e-4):
+        if sample_time_unit not in ("auto", *SAMPLE_TIME_UNITS):
+            raise ValueError(f"sample_time_unit must be auto, 100us or us, got {sample_time_unit!r}")
         self.interface, self.channel, self.bitrate = interface, channel, bitrate
         self.clock = clock or WallClock()
         self.timeout_s = float(timeout_s)
@@ -111,6 +128,10 @@ class XsensCanImu(ImuDriver):
         self.rate_hz: float | None = None
         self.incomplete_groups = 0  # groups without SampleTime, Acceleration or RateOfTurn (not samples)
         self.unanchored_frames = 0  # data frames with no SampleTime/GroupCounter before them (dropped)
+        self.sample_time_unit = sample_time_unit
+        self.time_tolerance_s = float(time_tolerance_s)
+        self.tick_hz: int | None = SAMPLE_TIME_UNITS.get(sample_time_unit)  # None until detected
+        self._timebase: TimeBase | None = None
         self._streaming = False
         self._reset_stream()
 
@@ -150,7 +171,8 @@ class XsensCanImu(ImuDriver):
 
     def device_info(self) -> DeviceInfo:
         return DeviceInfo(serial=self.serial, model="Xsens MTi (CAN)", firmware="",
-                          extra={"interface": self.interface, "channel": self.channel, "bitrate": self.bitrate})
+                          extra={"interface": self.interface, "channel": self.channel, "bitrate": self.bitrate,
+                                 "sample_time_unit": self.sample_time_unit})
 
     def configure(self, rate_hz: float) -> None:
         if not 0 < rate_hz <= 2000:
@@ -163,15 +185,10 @@ class XsensCanImu(ImuDriver):
         self._drain()
         self._reset_stream()
         self._streaming = True
-        if self.rate_hz:
-            first, second = self._next(), self._next()
-            self._queue.extendleft((second, first))
-            period = round(1e4 / self.rate_hz)
-            got = round((second.t - first.t) * 1e4 / max(1, ((second.counter or 0) - (first.counter or 0)) & 0xFFFF))
-            if abs(got - period) > 1:
-                rate = 1e4 / got if got else float("inf")
-                raise ProtocolError(f"{self.where}: the MTi streams at {rate:g} Hz, {self.rate_hz:g} Hz expected; "
-                                    f"set its CAN output rate over Xbus (SetCanOutputConfig) or MT Manager")
+        if self.rate_hz:  # unit and rate are checked before start() returns
+            deadline = Deadline(self.clock, self.timeout_s, self.min_wall_timeout_s)
+            while self._timebase is None or self._timebase.period_ticks is None:
+                self._take_frame(deadline)
 
     def stop(self) -> None:
         self._streaming = False
@@ -186,9 +203,13 @@ class XsensCanImu(ImuDriver):
     # ------------------------------------------------------------------ stream
     def _reset_stream(self) -> None:
         self._queue: collections.deque[ImuSample] = collections.deque()
+        self._raw: collections.deque[tuple] = collections.deque()  # complete groups the time base has not seen
         self._group: dict = {}
         self._expected: set = set()
-        self._timeline = xbus.SampleTimeline()
+        if self._timebase is not None:
+            self._timebase.restart()
+            if self.rate_hz:
+                self._timebase.set_rate(self.rate_hz)
         self.stats = StreamStats()
 
     def read(self, timeout_s: float | None = None) -> ImuSample:
@@ -201,22 +222,69 @@ class XsensCanImu(ImuDriver):
             raise DriverError(f"{self.where}: not streaming (call open() and start() first)")
         deadline = Deadline(self.clock, self.timeout_s if timeout_s is None else timeout_s, self.min_wall_timeout_s)
         while not self._queue:
-            try:
-                msg = self._frames.get(timeout=0.02)
-            except queue.Empty:
-                if deadline.expired():
-                    raise DriverTimeout(f"{self.where}: no complete IMU sample within "
-                                        f"{timeout_s or self.timeout_s} s (expected SampleTime, Acceleration and "
-                                        f"RateOfTurn frames): device silent, unpowered, wrong bitrate or "
-                                        f"bus off?") from None
-                continue
-            if isinstance(msg, BaseException):
-                raise Disconnected(f"{self.where}: the bus failed ({msg})")
-            self._on_frame(msg)
+            if self._timebase is not None and self._timebase.error is not None:
+                raise self._timebase.error
+            self._take_frame(deadline)
         return self._queue.popleft()
+
+    def _take_frame(self, deadline: Deadline) -> None:
+        """One frame from the bus into the current group (and decided samples into the queue)."""
+        try:
+            msg = self._frames.get(timeout=0.02)
+        except queue.Empty:
+            if deadline.expired():
+                raise DriverTimeout(f"{self.where}: no complete IMU sample within {deadline.timeout_s} s (expected "
+                                    f"SampleTime, Acceleration and RateOfTurn frames): device silent, unpowered, "
+                                    f"wrong bitrate or bus off?") from None
+            return
+        if isinstance(msg, BaseException):
+            raise Disconnected(f"{self.where}: the bus failed ({msg})")
+        self._on_frame(msg)
+        self._decide()
+
+    def _decide(self) -> None:
+        """Complete groups through the time base (once the SampleTime unit is known)."""
+        if self._timebase is None or self._timebase.period_ticks is None:
+            if len(self._raw) < 2:
+                return
+            self._detect_unit(self._raw[0], self._raw[1])
+        timebase, tick_hz = self._timebase, self.tick_hz
+        while self._raw:
+            stf, counter, *item = self._raw.popleft()
+            for (accel, gyro, temp, status), ticks, c in timebase.push(stf, counter, item):
+                self._queue.append(ImuSample(ticks / tick_hz, accel, gyro, temp, c, status))
+
+    def _detect_unit(self, first: tuple, second: tuple) -> None:
+        """SampleTime's unit and the stream's rate from two samples (see the module docstring)."""
+        steps = ((second[1] - first[1]) & 0xFFFF) if first[1] is not None and second[1] is not None else 1
+        ticks = ((second[0] - first[0]) & 0xFFFFFFFF) / max(steps, 1)
+        readings = {unit: hz / ticks if ticks else float("inf") for unit, hz in SAMPLE_TIME_UNITS.items()}
+        candidates = [self.sample_time_unit] if self.sample_time_unit != "auto" else list(SAMPLE_TIME_UNITS)
+        if self.rate_hz:
+            fits = [u for u in candidates if abs(readings[u] - self.rate_hz) <= UNIT_MATCH_REL * self.rate_hz]
+            if not fits:
+                shown = ", ".join(f"{readings[u]:g} Hz if SampleTime counts {u}" for u in candidates)
+                first_unit = candidates[0]
+                raise ProtocolError(f"{self.where}: the MTi streams at {readings[first_unit]:g} Hz, {self.rate_hz:g} Hz "
+                                    f"expected ({shown}); set its CAN output rate over Xbus (SetCanOutputConfig) or "
+                                    f"MT Manager, or state sample_time_unit")
+            unit, rate = fits[0], self.rate_hz
+        else:
+            unit = candidates[0] if len(candidates) == 1 else ("100us" if ticks < 500 else "us")
+            rate = readings[unit]
+        how = "stated" if self.sample_time_unit != "auto" else "detected"
+        self.sample_time_unit, self.tick_hz = unit, SAMPLE_TIME_UNITS[unit]
+        self._event("imu_time_unit", unit=unit, rate_hz=rate, message=(
+            f"{self.where}: SampleTime in {'microseconds' if unit == 'us' else '100 us ticks'} ({how}: {ticks:g} "
+            f"per sample, {rate:g} Hz)"))
+        self._timebase = TimeBase(self.tick_hz, time_modulus=1 << 32, counter_modulus=1 << 16,
+                                  tolerance_ticks=self.time_tolerance_s * self.tick_hz, where=self.where,
+                                  on_event=self._event)
+        self._timebase.set_rate(rate)
 
     def _deliver(self, sample: ImuSample) -> ImuSample:
         """Count a sample as the caller gets it (gaps are counted as groups complete)."""
+        self.stats.take_time_base(self._timebase.counts)
         self.stats.samples += 1
         if sample.status is not None and sample.status & xbus.STATUS_CLIPPING_MASK:
             self.stats.clipped_samples += 1
@@ -263,13 +331,7 @@ class XsensCanImu(ImuDriver):
             self.incomplete_groups += 1
             return
         self._expected = set(group)
-        stf = int(group["time"])
-        t = self._timeline.time_s(stf)
         counter = group.get("counter")
-        if counter is not None:
-            counter = int(counter)
-        self._timeline.count(counter, self.stats)
-        status = group.get("status")
         temp = group.get("temp")
-        self._queue.append(ImuSample(t, group["accel"], group["gyro"],
-                                     None if temp is None else float(temp), counter, status))
+        self._raw.append((int(group["time"]), None if counter is None else int(counter), group["accel"],
+                          group["gyro"], None if temp is None else float(temp), group.get("status")))

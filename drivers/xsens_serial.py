@@ -4,8 +4,10 @@ A device path, a pty, ``socket://host:port``, ``loop://`` all work unchanged. Ho
 after ethz ``MTDevice`` and einride ``Client``): flush, GoToConfig (skipping MTData2 that is still streaming),
 ReqDID / ReqProductCode / ReqFWRev, SetOutputConfiguration, GoToMeasurement, then MTData2.
 
-Sample time is SampleTimeFine (10 kHz ticks) unwrapped past 2^32; PacketCounter gaps are counted in
-``stats``; the status word (clipping flags) is kept on every sample. Every wait is bounded: timeouts are
+Sample time is SampleTimeFine (10 kHz ticks) unwrapped past 2^32, checked against the PacketCounter and the
+configured rate (:mod:`drivers.timebase`: a time that disagrees is repaired from the counter, or the sample
+dropped, counted in ``stats`` and reported as a driver event; too many abort with TimeBaseError); PacketCounter
+gaps are counted in ``stats``; the status word (clipping flags) is kept on every sample. Every wait is bounded: timeouts are
 measured on ``clock`` (virtual seconds in a simulated run) but never shorter than ``min_wall_timeout_s`` of
 wall time, so the host's own latency under a fast virtual clock does not pass for a silent device.
 """
@@ -20,6 +22,7 @@ import serial
 from drivers import xbus
 from drivers.base import (Deadline, WallClock, DeviceError, DeviceInfo, Disconnected, DriverError, DriverTimeout, ImuDriver, ImuSample,
                           ProtocolError, StreamStats)
+from drivers.timebase import TimeBase
 from drivers.xbus import Mid, Xdi
 
 PRECISIONS = {"f32": xbus.Precision.F32, "fp1220": xbus.Precision.FP1220, "fp1632": xbus.Precision.FP1632,
@@ -44,12 +47,14 @@ class XsensSerialImu(ImuDriver):
     accelerations, rates and temperature (``f32``, ``fp1220``, ``fp1632``, ``f64``); ``config_attempts``:
     GoToConfig is sent this many times before giving up (each waits ``timeout_s``); ``idle_flush_wall_s``: while
     waiting for a reply, after this much wall time without a byte a pending partial frame is given up (so
-    garbage claiming a long frame cannot hold back a reply on a quiet line).
+    garbage claiming a long frame cannot hold back a reply on a quiet line); ``time_tolerance_ticks``: how far
+    (100 us ticks, plus 2 % of the period) a SampleTimeFine step may differ from what the PacketCounter and the
+    rate say before the sample's time is not trusted (:mod:`drivers.timebase`).
     """
 
     def __init__(self, port: str, baudrate: int = 115200, clock=None, timeout_s: float = 1.0, *,
                  precision: str = "f32", config_attempts: int = 3, min_wall_timeout_s: float = 0.25,
-                 idle_flush_wall_s: float = 0.1):
+                 idle_flush_wall_s: float = 0.1, time_tolerance_ticks: float = 2.0):
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
         self.port = port
@@ -66,7 +71,8 @@ class XsensSerialImu(ImuDriver):
         self.rate_hz: float | None = None
         self._ser = None
         self._info: DeviceInfo | None = None
-        self._timeline = xbus.SampleTimeline()
+        self._timebase = TimeBase(xbus.SAMPLE_TIME_FINE_HZ, time_modulus=1 << 32, counter_modulus=1 << 16,
+                                  tolerance_ticks=time_tolerance_ticks, where=port, on_event=self._event)
         self._after_reply: list[xbus.Message] = []
         self._last_sent, self._last_sent_mid, self._echoes = b"", -1, 0
         self._reset_stream()
@@ -93,7 +99,7 @@ class XsensSerialImu(ImuDriver):
         self._bytes_in = 0
         self._echoes = 0  # our own frames read back (a loopback)
         self._reset_stream()
-        self._timeline.reset_time()
+        self._timebase.reset()
         try:
             ser.reset_input_buffer()
             self._go_to_config()
@@ -242,8 +248,15 @@ class XsensSerialImu(ImuDriver):
                 raise DeviceError(f"{self.port}: asked {freq} Hz for 0x{xdi:04X}, the IMU applied {applied[xdi]} Hz")
         self.rate_hz = float(rate)
 
+    def _stored_rate(self) -> float:
+        """The output rate of the device's current configuration (for a start() without configure())."""
+        ack = self._request(xbus.req_output_configuration(), Mid.OUTPUT_CONFIGURATION, "ReqOutputConfiguration")
+        rates = [f for _, f in xbus.decode_output_configuration(ack.data) if f not in (0, xbus.OUTPUT_FREQ_MAX)]
+        return float(max(rates)) if rates else float(MAX_RATE_HZ)
+
     def start(self) -> None:
         self._reset_stream()
+        self._timebase.set_rate(self.rate_hz or self._stored_rate())
         self._request(xbus.go_to_measurement(), Mid.GOTO_MEASUREMENT_ACK, "GoToMeasurement")
         after, self._after_reply = self._after_reply, []
         for msg in after:  # the first samples may come in the same read as the acknowledgement
@@ -252,6 +265,7 @@ class XsensSerialImu(ImuDriver):
     def stop(self) -> None:
         if self._ser is not None:
             self._go_to_config()
+        self._release(self._timebase.flush())
 
     def read(self, timeout_s: float | None = None) -> ImuSample:
         queue = self._queue
@@ -267,6 +281,8 @@ class XsensSerialImu(ImuDriver):
                 self.stats.discarded_bytes = self._parser.discarded_bytes - self._base_discarded
                 if queue:
                     return self._deliver(queue.popleft())
+                if self._timebase.error is not None:
+                    raise self._timebase.error
             elif deadline.expired():
                 rate = f"{self.rate_hz:g} Hz" if self.rate_hz else "the configured rate"
                 raise DriverTimeout(f"{self.port}: no IMU sample within {timeout_s or self.timeout_s} s (expected "
@@ -275,6 +291,7 @@ class XsensSerialImu(ImuDriver):
     # ------------------------------------------------------------------ stream
     def _deliver(self, sample: ImuSample) -> ImuSample:
         """Count a sample as the caller gets it (gaps are counted as frames arrive)."""
+        self.stats.take_time_base(self._timebase.counts)
         self.stats.samples += 1
         if sample.status is not None and sample.status & xbus.STATUS_CLIPPING_MASK:
             self.stats.clipped_samples += 1
@@ -282,7 +299,7 @@ class XsensSerialImu(ImuDriver):
 
     def _reset_stream(self) -> None:
         self._queue: collections.deque[ImuSample] = collections.deque()
-        self._timeline.reset_counter()
+        self._timebase.restart()
         self.stats = StreamStats()
         parser = getattr(self, "_parser", None)
         self._base_checksum_errors = parser.checksum_errors if parser else 0
@@ -297,22 +314,21 @@ class XsensSerialImu(ImuDriver):
             except xbus.XbusFormatError:
                 self.format_errors += 1
                 return
-            self._queue.append(self._sample(d))
+            try:
+                stf = d[Xdi.SAMPLE_TIME_FINE]
+                accel = d[Xdi.ACCELERATION]
+                gyro = d[Xdi.RATE_OF_TURN]
+            except KeyError as exc:
+                raise ProtocolError(f"{self.port}: MTData2 without {Xdi(exc.args[0]).name} (has "
+                                    f"{[hex(k) for k in d]}); was the output configuration changed?") from None
+            temp = d.get(Xdi.TEMPERATURE)
+            item = (accel, gyro, temp[0] if temp else None, d.get(Xdi.STATUS_WORD))
+            self._release(self._timebase.push(stf, d.get(Xdi.PACKET_COUNTER), item))
         elif msg.mid == Mid.ERROR:
             code = msg.data[0] if msg.data else -1
             raise DeviceError(f"{self.port}: the IMU reported Error {xbus.error_code_name(code)} while streaming")
 
-    def _sample(self, d: dict) -> ImuSample:
-        try:
-            stf = d[Xdi.SAMPLE_TIME_FINE]
-            accel = d[Xdi.ACCELERATION]
-            gyro = d[Xdi.RATE_OF_TURN]
-        except KeyError as exc:
-            raise ProtocolError(f"{self.port}: MTData2 without {Xdi(exc.args[0]).name} (has "
-                                f"{[hex(k) for k in d]}); was the output configuration changed?") from None
-        t = self._timeline.time_s(stf)
-        counter = d.get(Xdi.PACKET_COUNTER)
-        self._timeline.count(counter, self.stats)
-        status = d.get(Xdi.STATUS_WORD)
-        temp = d.get(Xdi.TEMPERATURE)
-        return ImuSample(t, accel, gyro, temp[0] if temp else None, counter, status)
+    def _release(self, decided) -> None:
+        """Samples the time base has decided, into the queue."""
+        for (accel, gyro, temp, status), ticks, counter in decided:
+            self._queue.append(ImuSample(ticks / xbus.SAMPLE_TIME_FINE_HZ, accel, gyro, temp, counter, status))

@@ -15,7 +15,9 @@ ever skipped unless a fault says so. ``source`` must accept non-decreasing times
 noise), so give the serial and the CAN side separate sources.
 
 Faults on request: corrupted frames and dropped frames (by sample index of the measurement period, with the
-PacketCounter values recorded for the tests), garbage bytes, a stall, a disconnect (the pty goes away; a
+PacketCounter values recorded for the tests), checksum-valid corruption of every Nth frame
+(``corrupt_valid_every``: two byte errors that cancel in the 8-bit checksum, in SampleTimeFine, PacketCounter or
+a data value), garbage bytes, a stall, a disconnect (the pty goes away; a
 reconnect makes a new one behind the same ``link_path``), clipping (sensor ranges), and a baud-rate mismatch
 (the host's termios speed is compared with the device's baud rate; a mismatch garbles both directions).
 
@@ -172,6 +174,20 @@ class _Mtdata2Encoder:
         self.payload_bytes = payload
         self.frame_bytes = self.dtype.itemsize
 
+    def byte_offsets(self, field: str) -> list[int]:
+        """Byte offsets in a frame of ``field``: ``sample_time_fine``, ``packet_counter`` or ``data`` (the float
+        values)."""
+        keys = {"sample_time_fine": (XDI_SAMPLE_TIME_FINE,), "packet_counter": (XDI_PACKET_COUNTER,),
+                "data": tuple(_FLOAT_ITEMS)}[field]
+        out = []
+        for idx, xdi, key, fmt, size in self._layout:
+            if key in keys:
+                start = self.dtype.fields[f"v{idx}"][1]
+                out += range(start, start + size)
+        if len(out) < 2:
+            raise ValueError(f"the output configuration has no {field} to corrupt")
+        return out
+
     def encode(self, counter, stf, accel, gyro, temp, status) -> np.ndarray:
         n = len(counter)
         rec = np.zeros(n, self.dtype)
@@ -218,7 +234,8 @@ class XsensSerialEmulator:
     """An MTi on a pty: the emulator holds the master side; ``path`` is the port a driver opens.
 
     ``device_id`` (u32, the serial number shown as 8 hex digits), ``product_code`` and ``firmware`` answer
-    ReqDID, ReqProductCode and ReqFWRev. ``power_on``: the state after power-up without a WakeUpAck,
+    ReqDID, ReqProductCode and ReqFWRev. ``corrupt_valid_every``, ``corrupt_valid_field``,
+    ``corrupt_valid_seed``: as :meth:`corrupt_valid_every`, from power-up. ``power_on``: the state after power-up without a WakeUpAck,
     ``"measurement"`` (a real MTi streams its stored configuration) or ``"config"``. Nothing is sent before the
     host has written its first bytes (pyserial flushes input on open). ``link_path``: a symlink kept pointing at
     the current pty (like /dev/serial/by-id), so a driver can reopen after ``disconnect()``/``reconnect()``.
@@ -228,7 +245,9 @@ class XsensSerialEmulator:
                  firmware: tuple[int, int, int] = (1, 12, 0), baudrate: int = 115200, power_on: str = "measurement",
                  output: list[tuple[int, int]] | None = None, sample_time_offset_ticks: int = 0,
                  max_rate_hz: int = 2000, link_path: str | None = None, poll_wall_s: float = 0.002,
-                 backpressure_bytes: int = 1 << 16, max_outbox_bytes: int = 8 << 20, **ranges):
+                 backpressure_bytes: int = 1 << 16, max_outbox_bytes: int = 8 << 20,
+                 corrupt_valid_every: int | None = None, corrupt_valid_field: str = "sample_time_fine",
+                 corrupt_valid_seed: int = 0, **ranges):
         if power_on not in ("measurement", "config"):
             raise ValueError(f"power_on must be 'measurement' or 'config', got {power_on!r}")
         if baudrate not in _RATE_TO_CODE:
@@ -251,6 +270,7 @@ class XsensSerialEmulator:
         self.max_outbox_bytes = max_outbox_bytes
         # what the tests look at
         self.corrupted_counters: list[int] = []
+        self.valid_corrupted_counters: list[int] = []  # true PacketCounter of each checksum-valid corrupted frame
         self.dropped_counters: list[int] = []
         self.frames_sent = 0
         self.outbox_overflow_bytes = 0
@@ -261,10 +281,13 @@ class XsensSerialEmulator:
         self._drop: set[int] = set()
         self._garbage = bytearray()
         self._stall_until: float | None = None
+        self._valid_every: int | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._master = self._slave = None
         self.path: str | None = None
+        if corrupt_valid_every:
+            self.corrupt_valid_every(corrupt_valid_every, corrupt_valid_field, corrupt_valid_seed)
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> str:
@@ -338,6 +361,26 @@ class XsensSerialEmulator:
         in Config, they apply to the next measurement period). Each request is used once."""
         with self._lock:
             self._corrupt.update(int(i) for i in indices)
+
+    VALID_CORRUPTION_FIELDS = ("sample_time_fine", "packet_counter", "data")
+
+    def corrupt_valid_every(self, n: int | None, field: str = "sample_time_fine", seed: int = 0) -> None:
+        """Corrupt every ``n``-th MTData2 frame (sample indices n-1, 2n-1, ... of each measurement period) so
+        that its checksum still passes: one byte gains d and another loses d (mod 256), so the 8-bit sum is
+        unchanged (the 1-in-256 corrupted frame no checksum catches). ``field``: ``"sample_time_fine"`` (two
+        bytes of the u32: the time is off by at least 255 ticks), ``"packet_counter"`` (both bytes of the u16)
+        or ``"data"`` (two bytes of the accelerations, rates and temperature: a wrong value no time check can
+        see). The bytes and d are drawn from ``seed``; the true PacketCounter of each such frame goes to
+        ``valid_corrupted_counters``. ``n=None`` stops it."""
+        if field not in self.VALID_CORRUPTION_FIELDS:
+            raise ValueError(f"corrupt_valid_every: field must be one of {self.VALID_CORRUPTION_FIELDS}, "
+                             f"got {field!r}")
+        if n is not None and int(n) < 1:
+            raise ValueError(f"corrupt_valid_every: n must be >= 1 (or None), got {n!r}")
+        with self._lock:
+            self._valid_every = None if n is None else int(n)
+            self._valid_field = field
+            self._valid_rng = np.random.default_rng(seed)
 
     def drop_samples(self, indices: Iterable[int]) -> None:
         """Do not send these samples (indices as for ``corrupt_samples``); the PacketCounter still advances, as
@@ -422,12 +465,25 @@ class XsensSerialEmulator:
             self._drop -= drop
             self._corrupt -= corrupt
             stalled = self._stall_until is not None and self.clock.now() < self._stall_until
+            every = self._valid_every
+            valid = [k for k in range(k0 + (-(k0 + 1)) % every, k_end, every)] if every else []
         if stalled:
             drop = set(range(k0, k_end))
-        if not drop and not corrupt:
+        if not drop and not corrupt and not valid:
             self.frames_sent += len(rec)
             return rec.tobytes()
         raw = rec.view(np.uint8).reshape(len(rec), -1).copy()
+        if valid:
+            offsets = self._encoder.byte_offsets(self._valid_field)
+            with self._lock:
+                rng = self._valid_rng
+                picks = [(rng.choice(offsets, 2, replace=False), int(rng.integers(1, 256))) for _ in valid]
+            for k, ((a, b), d) in zip(valid, picks):
+                if k in drop:
+                    continue
+                raw[k - k0, a] = (int(raw[k - k0, a]) + d) & 0xFF  # + d here, - d there: the same 8-bit sum
+                raw[k - k0, b] = (int(raw[k - k0, b]) - d) & 0xFF
+                self.valid_corrupted_counters.append(int(counter[k - k0]))
         for k in sorted(corrupt - drop):
             raw[k - k0, 8] ^= 0x5A  # inside the payload: the checksum no longer matches
             self.corrupted_counters.append(int(counter[k - k0]))
@@ -632,7 +688,8 @@ def _i16_be(values: np.ndarray, lsb: float) -> tuple[np.ndarray, np.ndarray]:
 class XsensCanEmulator:
     """An MTi streaming its CAN output on a python-can ``bus`` (written with struct/numpy, not the DBC).
 
-    Per sample, in this order: SampleTime (0x005, u32 10 kHz ticks), GroupCounter (0x006), StatusWord (0x011),
+    Per sample, in this order: SampleTime (0x005, u32: 10 kHz ticks, or microseconds with
+    ``sample_time_unit="us"``, as the DBC and xspublic have it; ``sample_time_offset_ticks`` in that unit), GroupCounter (0x006), StatusWord (0x011),
     RateOfTurn (0x032, 2^-9 rad/s), Acceleration (0x034, 2^-8 m/s^2), Temperature (0x051, 2^-8 deg C), all
     big-endian. Over CAN the device streams from power-up (its CAN output is configured over Xbus/MT Manager);
     ``rate_hz`` is that configuration. A value beyond the sensor range or the int16 range is saturated and
@@ -641,9 +698,12 @@ class XsensCanEmulator:
     """
 
     def __init__(self, source: Source, clock, bus, *, rate_hz: int = 100, sample_time_offset_ticks: int = 0,
-                 poll_wall_s: float = 0.002, **ranges):
+                 poll_wall_s: float = 0.002, sample_time_unit: str = "100us", **ranges):
         if TICKS_PER_S % int(rate_hz) or not 1 <= rate_hz <= 2000:
             raise ValueError(f"CAN output rate must divide 10000 Hz and be <= 2000 Hz, got {rate_hz}")
+        if sample_time_unit not in ("100us", "us"):
+            raise ValueError(f"sample_time_unit must be '100us' or 'us', got {sample_time_unit!r}")
+        self.sample_time_scale = 100 if sample_time_unit == "us" else 1  # SampleTime units per 100 us tick
         self.sensor = SensorModel(source, **ranges)
         self.clock, self.bus = clock, bus
         self.rate_hz = int(rate_hz)
@@ -721,7 +781,7 @@ class XsensCanEmulator:
         for axis in range(3):
             status[acc_sat[:, axis]] |= np.uint32(CLIP_ACC_BITS[axis] | STATUS_CLIPPING_DETECTED)
             status[gyr_sat[:, axis]] |= np.uint32(CLIP_GYR_BITS[axis] | STATUS_CLIPPING_DETECTED)
-        stf = (ticks + self.sample_time_offset_ticks) & 0xFFFFFFFF
+        stf = (ticks * self.sample_time_scale + self.sample_time_offset_ticks) & 0xFFFFFFFF
         with self._lock:
             stalled = self._stall_until is not None and self.clock.now() < self._stall_until
             drop = set(self._drop)
