@@ -37,7 +37,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-EARTH_RATE_RAD_S = 7.292115e-5
+from benchctl.calib.experiment import (  # noqa: F401  (stand_earth_rate, EARTH_RATE_RAD_S re-exported)
+    EARTH_RATE_RAD_S, SiteGeometry, as_experiment, site_of, stand_earth_rate,
+)
+
 _SKEW = np.array([
     [[0, 0, 0], [0, 0, -1], [0, 1, 0]],
     [[0, 0, 1], [0, 0, 0], [-1, 0, 0]],
@@ -74,15 +77,6 @@ def gauge_coordinates(K_f: np.ndarray, gauge: str) -> np.ndarray:
     return np.linalg.lstsq(B, K_f.ravel(), rcond=None)[0]
 
 
-def stand_earth_rate(latitude_deg: float, azimuth_deg: float, tilt_rad: float) -> np.ndarray:
-    """Earth rate in the stand frame s (s1 along the shaft, s2 in the vertical plane), rad/s."""
-    a, b, lat = np.radians(azimuth_deg), tilt_rad, np.radians(latitude_deg)
-    s1 = np.array([np.cos(b) * np.sin(a), np.cos(b) * np.cos(a), np.sin(b)])
-    s2 = np.array([-np.sin(b) * np.sin(a), -np.sin(b) * np.cos(a), np.cos(b)])
-    C_sn = np.vstack([s1, s2, np.cross(s1, s2)])
-    return C_sn @ (EARTH_RATE_RAD_S * np.array([0.0, np.cos(lat), np.sin(lat)]))
-
-
 # ----------------------------------------------------------------------------------------------- data
 @dataclass
 class Segment:
@@ -109,22 +103,7 @@ class Segment:
                                            ((self.y_w - self.mean_w) ** 2).sum(axis=0)])
 
 
-@dataclass
-class Site:
-    """What the model needs of the site: gravity (m/s^2) and the Earth rate in the stand frame (or off)."""
-
-    gravity: float = 9.81
-    earth_rate: bool = False
-    latitude_deg: float = 0.0
-    shaft_azimuth_deg: float = 0.0
-
-    def u_s(self, tilt_rad: float) -> np.ndarray:
-        if not self.earth_rate:
-            return np.zeros(3)
-        return stand_earth_rate(self.latitude_deg, self.shaft_azimuth_deg, tilt_rad)
-
-    def vertical_earth_rate(self) -> float:
-        return EARTH_RATE_RAD_S * np.sin(np.radians(self.latitude_deg)) if self.earth_rate else 0.0
+Site = SiteGeometry  # what the model needs of the site: gravity (m/s^2) and the Earth rate in the stand frame
 
 
 @dataclass
@@ -495,51 +474,26 @@ def _perpendicular_basis(d: np.ndarray):
 
 
 # ----------------------------------------------------------------------------------------------- recordings
-def _field(obj, name, default=None):
-    if isinstance(obj, dict):
-        return obj.get(name, default)
-    return getattr(obj, name, default)
-
-
-def site_of(recording) -> Site:
-    """The model's site from a recording's (or simulator's) site; missing fields take DESIGN.md's defaults."""
-    site = _field(recording, "site")
-    if site is None:
-        return Site()
-    gravity = _field(site, "gravity", None)
-    if gravity is None:
-        gravity = _field(site, "gravity_m_s2", 9.81)
-    return Site(gravity=float(gravity), earth_rate=bool(_field(site, "earth_rate", False)),
-                latitude_deg=float(_field(site, "latitude_deg", 0.0) or 0.0),
-                shaft_azimuth_deg=float(_field(site, "shaft_azimuth_deg", 0.0) or 0.0))
-
-
 def segments_from_recording(recording, with_data: bool = True) -> list[Segment]:
-    """Model segments from a recording (benchctl.recording.Recording, or anything with t, accel, gyro and
-    segments carrying mounting, kind, start, end, rate). Mountings are renumbered 0.. in order of appearance."""
-    t = np.asarray(recording.t, float)
-    accel, gyro = np.asarray(recording.accel, float), np.asarray(recording.gyro, float)
+    """Model segments from a recording's experiment (``experiment.as_experiment``: a Recording, or anything
+    with t, accel, gyro and segments carrying mounting, kind, start, end, rate). Mountings are renumbered 0..
+    in order of appearance."""
+    exp = as_experiment(recording)
+    exp.require_turntable("batch (mle, crlb)")
     mounting_index: dict = {}
     out = []
-    for i, seg in enumerate(recording.segments):
-        kind = _field(seg, "kind")
-        if kind not in ("stop", "spin"):
-            raise ValueError(f"segment {i}: kind must be 'stop' or 'spin', got {kind!r}")
-        if hasattr(recording, "segment_samples"):
-            sl = recording.segment_samples(seg)
-        else:
-            start, end = float(_field(seg, "start")), float(_field(seg, "end"))
-            sl = slice(int(np.searchsorted(t, start - 1e-9, "left")), int(np.searchsorted(t, end + 1e-9, "right")))
-        ts = t[sl]
+    for i, seg in enumerate(exp.segments):
+        kind = seg.kind
+        ts, y_f, y_w = exp.samples(seg)
         if ts.size < 3:
-            raise ValueError(f"segment {i} ({kind}, mounting {_field(seg, 'mounting')}): fewer than 3 samples")
-        p = mounting_index.setdefault(_field(seg, "mounting"), len(mounting_index))
-        rate = _field(seg, "rate", None)
+            raise ValueError(f"segment {i} ({kind}, mounting {seg.mounting}): fewer than 3 samples")
+        p = mounting_index.setdefault(seg.mounting, len(mounting_index))
+        rate = seg.rate
         if kind == "spin" and (rate is None or float(rate) == 0.0):
             raise ValueError(f"segment {i}: a spin needs a non-zero commanded rate (rad/s)")
         out.append(Segment(mounting=p, kind=kind, tau=ts - 0.5 * (ts[0] + ts[-1]),
                            rate_cmd=float(rate or 0.0), source_index=i,
-                           y_f=accel[sl] if with_data else None, y_w=gyro[sl] if with_data else None))
+                           y_f=y_f if with_data else None, y_w=y_w if with_data else None))
     if not out:
         raise ValueError("the recording has no steady segments to fit")
     return out

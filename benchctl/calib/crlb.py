@@ -31,6 +31,7 @@ import numpy as np
 from benchctl.calib.batch_model import (
     BatchModel, Segment, State, initial_state, noise_from_differences, segments_from_recording, site_of,
 )
+from benchctl.calib.experiment import experiment_from_procedure
 
 NULL_RTOL = 1e-10
 NULL_FRACTION = 1e-3  # share of a parameter (scaled) in the null space above which it is called unobservable
@@ -239,35 +240,29 @@ def _nominal_mounting(axis: str) -> np.ndarray:
 
 def plan_geometry(procedure, harmonics: int = 0):
     """Model segments and the nominal parameter point of a planned procedure: S = I, b = 0, nominal mounting
-    frames for the axes, the commanded rates, and table angles carried through every ramp, settle and hold
-    (each mounting starting at angle 0). Returns (segments, state)."""
-    fs = float(procedure.sample_rate_hz)
+    frames for the axes, the commanded rates, and the planned table angles of
+    ``experiment.experiment_from_procedure`` (carried through every ramp, settle and hold, each mounting
+    starting at angle 0). Returns (segments, state)."""
+    exp = experiment_from_procedure(procedure)
+    fs = exp.sample_rate_hz
     segments, C, phi, omega, theta = [], {}, {}, {}, {}
-    for p, mounting in enumerate(procedure.mountings):
-        axis = getattr(mounting, "axis", None)
+    mounting_index = {label: p for p, label in enumerate(exp.mountings)}
+    for label, p in mounting_index.items():
+        axis = exp.mounting_axes.get(label)
         if axis is None:
-            raise ValueError(f"mounting {p + 1} ({getattr(mounting, 'name', '')}): the bound needs the nominal IMU "
+            name = getattr(procedure.mountings[p], "name", "")
+            raise ValueError(f"mounting {p + 1} ({name}): the bound needs the nominal IMU "
                              "axis along the shaft (+x ... -z)")
         C[p] = _nominal_mounting(axis)
-        angle, rate, accel = 0.0, 0.0, 1.0
-        for step in mounting.steps:
-            kind = getattr(step, "kind", "spin" if hasattr(step, "rate_rad_s") else "stop")
-            target = float(step.rate_rad_s) if kind == "spin" else 0.0
-            if kind == "spin":
-                accel = float(getattr(step, "accel_rad_s2", accel))
-            if target != rate:
-                angle += 0.5 * (rate + target) * abs(target - rate) / accel  # constant-acceleration ramp
-            rate = target
-            angle += rate * float(getattr(step, "settle_s", 0.0))
-            n = int(round(float(step.duration_s) * fs))  # samples a recorder keeps of the hold
-            tau = (np.arange(n) - 0.5 * (n - 1)) / fs
-            k = len(segments)
-            segments.append(Segment(mounting=p, kind=kind, tau=tau, rate_cmd=rate, source_index=k))
-            if kind == "spin":
-                phi[k], omega[k] = angle + rate * 0.5 * (n - 1) / fs, rate
-            else:
-                theta[k] = angle
-            angle += rate * float(step.duration_s)
+    for seg in exp.segments:
+        p, n, rate, angle = mounting_index[seg.mounting], seg.n, seg.rate or 0.0, seg.table_angle
+        tau = (np.arange(n) - 0.5 * (n - 1)) / fs
+        k = len(segments)
+        segments.append(Segment(mounting=p, kind=seg.kind, tau=tau, rate_cmd=rate, source_index=k))
+        if seg.kind == "spin":
+            phi[k], omega[k] = angle + rate * 0.5 * (n - 1) / fs, rate
+        else:
+            theta[k] = angle
     if not segments:
         raise ValueError("the procedure has no steps")
     st = State(K_f=np.eye(3), c_f=np.zeros(3), K_w=np.eye(3), c_w=np.zeros(3), beta=0.0, r=np.zeros(3),

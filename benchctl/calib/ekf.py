@@ -67,7 +67,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from benchctl.calib.fft import earth_rate_nav, shaft_nav
+from benchctl.calib.experiment import as_experiment, earth_rate_nav, shaft_nav
 from benchctl.calib.model import Calibration
 
 # ----------------------------------------------------------------------------------------------- constants
@@ -179,6 +179,7 @@ def gauge_basis(gauge: str) -> np.ndarray:
 def estimate_noise(recording) -> tuple[float, float]:
     """White-noise 1-sigma per sample (accelerometer m/s^2, gyro rad/s) from the stop segments: the RMS over
     the three axes of std(first difference) / sqrt(2), which ignores a slow drift of the mean."""
+    recording = as_experiment(recording)
     df, dw = [], []
     for seg in recording.segments:
         if seg.kind != "stop":
@@ -617,6 +618,7 @@ def _mounting_reference(recording, m, sl: slice, lever_arm: bool) -> _Reference:
     """
     from benchctl.calib.fft import spin_rate
 
+    recording = as_experiment(recording)
     t, f, w = recording.t[sl], recording.accel[sl], recording.gyro[sl]
     n = len(t)
     w_reg, steady = _gyro_regressor(recording, sl)
@@ -839,6 +841,8 @@ class _Mounting:
 
 
 def _prepare(recording, lever_arm: bool) -> list[_Mounting]:
+    """Per mounting: its samples, alignment window, fixed references and measurement blocks (``recording``:
+    the experiment, ``experiment.as_experiment``)."""
     t = recording.t
     in_stop = np.zeros(len(t), bool)
     for seg in recording.segments:
@@ -954,6 +958,8 @@ def solve_ekf(recording, gauge: str = "symmetric", init: Calibration | None = No
     if passes < 1:
         raise ValueError(f"passes must be >= 1, got {passes}")
     D = gauge_basis(gauge)
+    recording = as_experiment(recording)  # the one description of the experiment (segments, site)
+    recording.require_turntable("Kalman (ekf)")
     g = float(recording.site.gravity)
     if noise is None:
         sigma_f, sigma_w = estimate_noise(recording)

@@ -25,16 +25,14 @@ import scipy.fft
 from scipy.optimize import least_squares
 
 
+from benchctl.calib.experiment import (  # noqa: F401  (shaft_nav, earth_rate_nav: re-exported for callers)
+    EARTH_RATE_RAD_S, NotObservable, as_experiment, earth_rate_nav, shaft_nav, stand_to_nav,
+)
 from benchctl.calib.model import Calibration
 
-EARTH_RATE_RAD_S = 7.292115e-5
 MIN_REVOLUTIONS = 2.0
 SIGMA_FLOOR_F = 1e-9  # m/s^2
 SIGMA_FLOOR_W = 1e-10  # rad/s  # a spin shorter than this cannot resolve its rate against the DC term
-
-
-class NotObservable(ValueError):
-    """The experiment cannot determine some parameters; the message says which and why."""
 
 
 # ----------------------------------------------------------------------------------------------- features
@@ -149,11 +147,12 @@ def _harmonic_fit(tc: np.ndarray, y: np.ndarray, w: float):
 
 
 def extract_features(recording) -> Features:
-    """Spin and stop features of every steady segment of a recording (steps 1-3)."""
+    """Spin and stop features of every steady segment of a recording or experiment (steps 1-3)."""
+    exp = as_experiment(recording)
+    exp.require_turntable("spectral (fft)")
     feats = Features()
-    for i, seg in enumerate(recording.segments):
-        sl = recording.segment_samples(seg)
-        t, f, w = recording.t[sl], recording.accel[sl], recording.gyro[sl]
+    for i, seg in enumerate(exp.segments):
+        t, f, w = exp.samples(seg)
         where = f"segment {i + 1} (mounting {seg.mounting}, {seg.kind} {seg.start:g}-{seg.end:g} s)"
         if len(t) < 10:
             raise NotObservable(f"{where}: only {len(t)} samples; a segment needs at least 10")
@@ -173,14 +172,14 @@ def extract_features(recording) -> Features:
         direction = 1 if (seg.rate is None or seg.rate >= 0) else -1
         feats.spins.append(SpinFeatures(i, seg.mounting, direction, rate, len(t), cf[0], cf[1], cf[2],
                                         cw[0], cw[1], cw[2], vf, vw))
-    _check_steady(feats, recording)
+    _check_steady(feats, exp)
     return feats
 
 
 STEADY_FACTOR = 10.0  # a stop whose residual exceeds this multiple of the other stops' noise is not at rest
 
 
-def _check_steady(feats: Features, recording) -> None:
+def _check_steady(feats: Features, exp) -> None:
     """Refuse stops whose data are not at rest (residual far above the noise of the other stops): a remount, a
     bump or a wrong boundary inside a stop would bias every parameter."""
     # Only stops are judged: a spin's residual legitimately holds the table's rate non-uniformity (a 0.01 rad
@@ -194,7 +193,7 @@ def _check_steady(feats: Features, recording) -> None:
     bad = []
     for s, rf, rw in zip(segs, res_f, res_w):
         if rf > STEADY_FACTOR * noise_f + SIGMA_FLOOR_F or rw > STEADY_FACTOR * noise_w + SIGMA_FLOOR_W:
-            seg = recording.segments[s.index]
+            seg = exp.segments[s.index]
             bad.append(f"segment {s.index + 1} (mounting {seg.mounting}, {seg.kind} {seg.start:g}-{seg.end:g} s): "
                        f"residual {rf:.3g} m/s^2, {rw:.3g} rad/s against {noise_f:.3g} m/s^2, {noise_w:.3g} rad/s "
                        "in the other stops")
@@ -318,29 +317,6 @@ def fit_gyro(spins, stops, axes, earth_along: float, earth_body_stops: list[np.n
 
 
 # ----------------------------------------------------------------------------------------------- geometry
-def shaft_nav(azimuth_deg: float, sin_beta: float = 0.0) -> np.ndarray:
-    """The shaft axis s1 in ENU: azimuth in degrees clockwise from North, elevation sin_beta (DESIGN.md 3)."""
-    a = np.radians(azimuth_deg)
-    cb = np.sqrt(1 - sin_beta**2)
-    return np.array([cb * np.sin(a), cb * np.cos(a), sin_beta])
-
-
-def _stand_to_nav(azimuth_deg: float, sin_beta: float) -> np.ndarray:
-    a = np.radians(azimuth_deg)
-    cb = np.sqrt(1 - sin_beta**2)
-    s1 = shaft_nav(azimuth_deg, sin_beta)
-    s2 = np.array([-sin_beta * np.sin(a), -sin_beta * np.cos(a), cb])
-    return np.column_stack([s1, s2, np.cross(s1, s2)])
-
-
-def earth_rate_nav(site) -> np.ndarray:
-    """The Earth rate in ENU (rad/s) at the recording's site, zero when the site does not model it."""
-    if not getattr(site, "earth_rate", False):
-        return np.zeros(3)
-    lat = np.radians(site.latitude_deg or 0.0)
-    return EARTH_RATE_RAD_S * np.array([0.0, np.cos(lat), np.sin(lat)])
-
-
 def _perp_basis(a: np.ndarray, ref: np.ndarray | None = None):
     """Two unit vectors completing a to a right-handed frame (a, m2, m3); m2 is the part of ``ref`` across a
     (pass a fixed ``ref`` so that the frame moves continuously with a)."""
@@ -451,9 +427,10 @@ def solve_fft(recording, gauge: str = "symmetric", lever_arm: bool | str = "auto
     lever_arm: True, False or "auto" (estimate it when the plan separates it from the bias and the tilt).
     refine: follow the closed form with the feature-level weighted least squares (default).
     """
-    site = recording.site
+    exp = as_experiment(recording)
+    site = exp.site
     g = float(site.gravity)
-    feats = features or extract_features(recording)
+    feats = features or extract_features(exp)
     spins, stops = feats.spins, feats.stops
     if not spins:
         raise NotObservable("no spin segments: the spectral method needs spins about three independent axes")
@@ -481,12 +458,12 @@ def solve_fft(recording, gauge: str = "symmetric", lever_arm: bool | str = "auto
         S_f = _sqrtm_sym(fit_ellipsoid(spins, g_perp))
         axes = shaft_axes(S_f, spins)
         b_f, gsb, r = fit_accel_dc(S_f, spins, stops, axes, g, lever)
-    C_ns = _stand_to_nav(azimuth, gsb / g)
+    C_ns = stand_to_nav(azimuth, gsb / g)
     earth_stops = [_body_up_and_earth(S_f, b_f, s, axes[s.mounting], C_ns, omega_n) for s in stops]
     S_w, b_w = fit_gyro(spins, stops, axes, C_ns[:, 0] @ omega_n, earth_stops)
 
     sigma_f, sigma_w = feats.noise()
-    model = _FeatureModel(feats, g, sigma_f, sigma_w, axes, lever, lambda sb: _stand_to_nav(azimuth, sb), omega_n)
+    model = _FeatureModel(feats, g, sigma_f, sigma_w, axes, lever, lambda sb: stand_to_nav(azimuth, sb), omega_n)
     phases, angles = _initial_phases(model, S_f, gsb, axes)
     x0 = np.concatenate([[S_f[0, 0], S_f[1, 1], S_f[2, 2], S_f[0, 1], S_f[0, 2], S_f[1, 2]], b_f, [gsb],
                          r if lever else [], S_w.ravel(), b_w, np.zeros(2 * len(model.mountings)), phases, angles])
