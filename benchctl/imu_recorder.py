@@ -21,6 +21,10 @@ class ImuRecorder:
     started its clock before the recorded data ended; the journal says so). Gaps (packet counter jumps or a
     sample interval over 1.5 periods) are reported through ``on_event``; a read error ends the thread and is
     kept in ``error`` for the runner.
+
+    ``pause()``: while the IMU is in a technician's hands between mountings its samples are read (the driver's
+    buffers must not fill) but neither written nor kept, so a wait of an hour costs what a wait of a minute
+    does; the clock relation and the packet counter still follow them, so ``resume()`` reports no gap.
     """
 
     RECENT_WINDOW_S = 600.0
@@ -60,6 +64,8 @@ class ImuRecorder:
         self._thread: threading.Thread | None = None
         self._last_counter: int | None = None
         self._last_rate = 0.0
+        self.paused = False
+        self.n_paused = 0  # samples read while paused (not written)
 
     def start(self) -> None:
         self._thread = threading.Thread(target=self._run, name="imu-recorder", daemon=True)
@@ -70,6 +76,18 @@ class ImuRecorder:
         if self._thread is not None:
             self._thread.join(timeout=5.0)
         self.flush()
+
+    def pause(self) -> None:
+        with self._lock:
+            self.paused = True
+        self.flush()
+
+    def resume(self) -> int:
+        """Write samples again; returns how many were read (and dropped) during the pause."""
+        with self._lock:
+            self.paused = False
+            dropped, self.n_paused = self.n_paused, 0
+        return dropped
 
     def _run(self) -> None:
         last_flush = time.monotonic()
@@ -100,6 +118,12 @@ class ImuRecorder:
             if prev is not None and t <= prev:
                 self.on_event("imu_time_not_increasing", level="warning", t=t, previous_t=prev,
                               message=f"IMU sample at t = {t} s is not after {prev} s; dropped")
+                return
+            if self.paused:  # follow the stream, write nothing (see the class docstring)
+                self.latest_t = t
+                self._last_counter = None if s.counter is None else int(s.counter)
+                self.n_paused += 1
+                self._cond.notify_all()
                 return
             gap_samples = 0
             if s.counter is not None and self._last_counter is not None:

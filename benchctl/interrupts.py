@@ -1,4 +1,8 @@
-"""Signals during a run: the first Ctrl-C asks for a safe pause, the second aborts, SIGTERM aborts at once."""
+"""Signals during a run: the first Ctrl-C asks for a safe pause, the second aborts, SIGTERM aborts at once.
+
+Signals reach only the main thread; a runner in a worker thread (``benchctl serve``) is asked for the same safe
+pause through :meth:`Interrupts.request_stop`, which any thread may call.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +12,11 @@ import threading
 
 class Terminated(BaseException):
     """SIGTERM: raised in the main thread by the signal handler so that every safe-state block runs."""
+
+
+class PromptInterrupted(BaseException):
+    """A first Ctrl-C while the runner waits for the operator's answer: raised to cut the wait short (``input()``
+    would otherwise go on reading, and the Ctrl-C would show nothing until the answer)."""
 
 
 class Interrupts:
@@ -21,6 +30,9 @@ class Interrupts:
         self._previous: dict = {}
         self._depth = 0
         self._deferred: BaseException | None = None
+        self._waiting = 0
+        self._lock = threading.Lock()
+        self.source = "Ctrl-C"  # what asked for the pause: "Ctrl-C", or the caller of request_stop
 
     def _raise(self, exc: BaseException) -> None:
         if self._depth:
@@ -29,9 +41,34 @@ class Interrupts:
             raise exc
 
     def on_sigint(self, signum=None, frame=None) -> None:
+        self.source = "Ctrl-C"
         self.sigint_count += 1
-        if self.armed and self.sigint_count - self.handled >= 2:
+        if not self.armed:
+            return
+        if self.sigint_count - self.handled >= 2:
             self._raise(KeyboardInterrupt())
+        elif self._waiting:
+            self._raise(PromptInterrupted())
+
+    def request_stop(self, source: str = "Abort") -> None:
+        """From any thread: ask for the safe pause a first Ctrl-C asks for (the runner brings the table to rest
+        at its next check and asks its operator whether to go on)."""
+        with self._lock:
+            self.source = source
+            self.sigint_count += 1
+
+    @contextlib.contextmanager
+    def waiting(self):
+        """The runner waits for an answer inside: a first Ctrl-C raises :class:`PromptInterrupted` at once."""
+        self._waiting += 1
+        try:
+            yield
+        finally:
+            self._waiting -= 1
+
+    def mark_handled(self) -> None:
+        """Every interrupt so far has been answered: the next Ctrl-C is a first one again."""
+        self.handled = self.sigint_count
 
     def on_sigterm(self, signum=None, frame=None) -> None:
         if self.armed:

@@ -50,32 +50,65 @@ class JsonReporter:
         pass
 
 
+def clock_text(seconds: float) -> str:
+    """A duration for a technician: 1:05:09, 4:07, 0:09."""
+    seconds = max(0, int(round(seconds)))
+    h, rest = divmod(seconds, 3600)
+    return f"{h}:{rest // 60:02d}:{rest % 60:02d}" if h else f"{rest // 60}:{rest % 60:02d}"
+
+
+def bench_left_s(state: dict) -> float:
+    """Bench time still to run (s): the plan's total less what is done (the current step by the clock)."""
+    return max(0.0, float(state.get("bench_total_s") or 0.0) - float(state.get("bench_done_s") or 0.0))
+
+
 class ConsoleReporter:
-    """Readable lines for events and, on a terminal, a one-line progress bar redrawn in place:
-    ``[#########.........]  45%  mounting 2 step 2/3 | rate +2.000 rad/s | 31 s left | 18342 samples``."""
+    """Readable lines for events and, on a terminal, a progress bar (rich) kept below them:
+    ``mounting 2 step 2/3  ━━━━━━━━━━━━━━━━╺━━━━━━━━━━━━━  45%  3:12 of bench time left  rate +2.000 rad/s``.
+    The bar is taken down while the operator is asked something (a prompt, after Ctrl-C), so the question
+    reads as plain lines. Not a terminal: plain lines only."""
 
-    QUIET = {"rate_reached", "table_disabled", "imu_streaming", "prompt", "answer", "segment_start", "verdict"}
-    BAR_WIDTH = 24
+    QUIET = {"rate_reached", "table_disabled", "imu_streaming", "prompt", "answer", "segment_start", "verdict",
+             "recording_paused", "recording_resumed"}
+    ASKS = {"prompt", "interrupt", "run_end", "fault", "abort", "error"}  # the bar goes down before these
 
-    def __init__(self, stream=sys.stdout, bench_total_s: float | None = None):
+    def __init__(self, stream=sys.stdout, bench_total_s: float | None = None, tty: bool | None = None,
+                 width: int | None = None):
         self.stream = stream
         self.bench_total_s = bench_total_s or 0.0
-        self.tty = bool(getattr(stream, "isatty", lambda: False)())
-        self._bar_shown = False
-        self._last = 0.0
+        self.tty = bool(getattr(stream, "isatty", lambda: False)()) if tty is None else tty
+        self._progress = None
+        self._task = None
+        self.width = width  # columns (default: the terminal's)
 
-    def _clear_bar(self) -> None:
-        if self._bar_shown:
-            self.stream.write("\r\033[K")
-            self._bar_shown = False
+    def _start_bar(self):
+        from rich.console import Console
+        from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn
+
+        console = Console(file=self.stream, highlight=False, force_terminal=True, width=self.width)
+        self._progress = Progress(TextColumn("{task.description}"), BarColumn(), TaskProgressColumn(),
+                                  TextColumn("{task.fields[left]} of bench time left"),
+                                  TextColumn("{task.fields[detail]}"), console=console, transient=True,
+                                  redirect_stdout=False, redirect_stderr=False, refresh_per_second=5)
+        self._task = self._progress.add_task("", total=self.bench_total_s or 1.0, left="", detail="")
+        self._progress.start()
+
+    def _stop_bar(self) -> None:
+        if self._progress is not None:
+            self._progress.stop()
+            self._progress = None
 
     def _write(self, text: str) -> None:
-        self._clear_bar()
-        self.stream.write(text + "\n")
-        self.stream.flush()
+        if self._progress is not None:
+            self._progress.console.print(text, markup=False, highlight=False)
+        else:
+            self.stream.write(text + "\n")
+            self.stream.flush()
 
     def event(self, entry: dict) -> None:
         name = entry.get("event")
+        if name in self.ASKS:
+            self._stop_bar()
         if name in self.QUIET:
             return
         fields = {k: v for k, v in entry.items() if k not in ("wall", "event", "level", "message")}
@@ -97,21 +130,15 @@ class ConsoleReporter:
     def progress(self, state: dict) -> None:
         if not self.tty:
             return
-        now = time.monotonic()
-        if now - self._last < 0.2:
-            return
-        self._last = now
-        total = self.bench_total_s or 1.0
-        frac = min(1.0, max(0.0, state.get("bench_done_s", 0.0) / total))
-        filled = round(frac * self.BAR_WIDTH)
+        if self._progress is None:
+            self._start_bar()
+        total = float(state.get("bench_total_s") or self.bench_total_s or 1.0)
         left = state.get("left_s")
-        line = (f"[{'#' * filled}{'.' * (self.BAR_WIDTH - filled)}] {frac * 100:3.0f}%  {state['step']} | rate "
-                f"{state['rate_rad_s']:+.3f} rad/s" + (f" | {left:.0f} s left" if left is not None else "")
-                + f" | {state['samples']} samples")
-        self.stream.write("\r\033[K" + line)
-        self.stream.flush()
-        self._bar_shown = True
+        detail = f"{state['rate_rad_s']:+.2f} rad/s" + (f", step {left:.0f} s" if left else "")
+        self._progress.update(self._task, description=state["step"], total=total,
+                              completed=min(total, float(state.get("bench_done_s") or 0.0)),
+                              left=clock_text(bench_left_s({**state, "bench_total_s": total})), detail=detail)
 
     def close(self) -> None:
-        self._clear_bar()
+        self._stop_bar()
         self.stream.flush()

@@ -27,7 +27,7 @@ import numpy as np
 from benchctl import __version__
 from benchctl.errors import EXIT_ABORTED, EXIT_FAIL, EXIT_PASS, RunAborted
 from benchctl.imu_recorder import ImuRecorder
-from benchctl.interrupts import Interrupts, Terminated
+from benchctl.interrupts import Interrupts, PromptInterrupted, Terminated
 from benchctl.operators import Operator
 from benchctl.procedure import Mounting, Procedure, SpinStep, Verdict, overall_verdict
 from benchctl.reporters import NullReporter, Reporter
@@ -97,6 +97,7 @@ class Runner:
         # slack added to every motion timeout: 10 s, and at least 2 s of wall time under a fast virtual clock
         self.slack_s = max(10.0, 2.0 * speed)
         self._bench_done_s = 0.0
+        self._step_mark = (None, 0.0, 0.0)  # (clock at the step's start, bench done then, the step's planned s)
         self._lag_warned = False
 
     # ------------------------------------------------------------------ journal
@@ -224,6 +225,7 @@ class Runner:
             self.recorder = ImuRecorder(imu, self.writer, proc.sample_rate_hz, self.event, clock=self.clock,
                                         read_timeout_s=getattr(imu, "timeout_s", 1.0))
             self._align_clock_on_resume()
+            self._pause_recording(None)  # nothing is the mountings' data until the first is confirmed
             self.recorder.start()
             first = self.recorder.wait_after(None, 10.0, self._check_recorder)
             self.event("imu_streaming", first_t=first, rate_hz=proc.sample_rate_hz)
@@ -258,14 +260,24 @@ class Runner:
         table = self.station.table
         self._stop_table()
         table.disable()
-        self.event("prompt", mounting=number, name=mounting.name, axis=mounting.axis, prompt=mounting.prompt)
+        self._pause_recording(number)
+        self.event("prompt", mounting=number, total=total, name=mounting.name, axis=mounting.axis,
+                   prompt=mounting.prompt)
         self._handle_interrupt_at_rest()
-        if not self.operator.confirm_mounting(index, total, mounting):
+        while True:
+            try:
+                with self.interrupts.waiting():
+                    confirmed = self.operator.confirm_mounting(index, total, mounting)
+                break
+            except PromptInterrupted:  # a first Ctrl-C at the prompt: answered now, then the prompt again
+                self._handle_interrupt_at_rest()
+        if not confirmed:
             self.event("answer", mounting=number, answer="abort")
             raise RunAborted(f"operator aborted at mounting {number} ({mounting.name})")
         self.event("answer", mounting=number, answer="mounted")
         self.station.remount(mounting.axis)
         table.enable()
+        self._resume_recording(number)
         while True:
             try:
                 self.event("mounting_start", mounting=number, name=mounting.name)
@@ -281,11 +293,30 @@ class Runner:
             self.writer.update_meta(progress=self._progress_meta())
         self.event("mounting_end", mounting=number, name=mounting.name)
 
+    def _pause_recording(self, number: int | None) -> None:
+        """The IMU goes into the technician's hands: its samples are not written until the mounting is
+        confirmed (they are not the mounting's data, and an hour's wait must not cost an hour of samples)."""
+        if self.recorder is not None and not self.recorder.paused:
+            self.recorder.pause()
+            self.event("recording_paused", mounting=number, t=self.recorder.latest_t,
+                       message="IMU samples are not written while the IMU is remounted")
+
+    def _resume_recording(self, number: int) -> None:
+        if self.recorder is not None and self.recorder.paused:
+            dropped = self.recorder.resume()
+            self.event("recording_resumed", mounting=number, t=self.recorder.latest_t, dropped_samples=dropped)
+
     def _steps(self, index: int, mounting: Mounting) -> None:
         number = index + 1
         accel = 1.0
+        rate_before = 0.0
         for s_index, step in enumerate(mounting.steps):
             label = f"mounting {number} step {s_index + 1}/{len(mounting.steps)}"
+            rate = step.rate_rad_s if isinstance(step, SpinStep) else 0.0
+            planned = step.duration_s + step.settle_s + abs(rate - rate_before) / (
+                step.accel_rad_s2 if isinstance(step, SpinStep) else accel)
+            rate_before = rate
+            self._step_mark = (self.clock.now(), self._bench_done_s, planned)
             if isinstance(step, SpinStep):
                 accel = step.accel_rad_s2
                 self.event("step_start", mounting=number, step=s_index + 1, kind="spin", rate_rad_s=step.rate_rad_s,
@@ -323,9 +354,12 @@ class Runner:
             raise TableFault(f"table reports a fault: {state.fault}")
         self._record_table(state)
         self._check_lag()
+        t0, done0, planned = self._step_mark  # bench time done so far, the current step's share by the clock
+        done = self._bench_done_s if t0 is None else max(
+            self._bench_done_s, done0 + min(planned, self.clock.now() - t0))
         self.reporter.progress({"step": label, "rate_rad_s": state.rate_rad_s, "target_rad_s": target,
                                 "left_s": left_s, "samples": self.recorder.n_samples if self.recorder else 0,
-                                "bench_done_s": self._bench_done_s,
+                                "bench_done_s": done,
                                 "bench_total_s": self.procedure.bench_time_s(), "t": self.clock.now()})
         return state.rate_rad_s
 
@@ -444,32 +478,41 @@ class Runner:
                          f"({problem['message']})")
 
     # ------------------------------------------------------------------ Ctrl-C
+    # Every interrupt is answered at once with what it did and what the next one does. It stays unanswered
+    # (pending) until the operator has answered the question that follows, so that a Ctrl-C while the table
+    # stops or at that question is the second one and aborts the run.
+    def _next_interrupt_hint(self) -> str:
+        return "; Ctrl-C again aborts the run" if self.interrupts.source == "Ctrl-C" else ""
+
     def _handle_interrupt_in_motion(self) -> None:
         if not self.interrupts.pending():
             return
-        self.interrupts.handled = self.interrupts.sigint_count
-        self.event("interrupt", level="warning", message="Ctrl-C: bringing the table to a safe stop")
+        source = self.interrupts.source
+        self.event("interrupt", level="warning", source=source,
+                   message=f"{source}: bringing the table to a safe stop{self._next_interrupt_hint()}")
         table = self.station.table
         rate = abs(table.state().rate_rad_s)
         table.stop(None, timeout_s=rate / 0.5 + self.slack_s)
-        self.event("table_stopped", message="safe stop after Ctrl-C")
-        self._ask_after_interrupt()
+        self.event("table_stopped", message=f"safe stop after {source}")
+        if self._ask_after_interrupt(source) == "continue":
+            raise _RestartMounting
 
     def _handle_interrupt_at_rest(self) -> None:
         if self.interrupts.pending():
-            self.interrupts.handled = self.interrupts.sigint_count
-            self.event("interrupt", level="warning", message="Ctrl-C at a prompt (table at rest)")
-            answer = self.operator.after_interrupt()
-            self.event("answer", answer=answer)
-            if answer != "continue":
-                raise RunAborted("operator aborted after Ctrl-C")
+            source = self.interrupts.source
+            self.event("interrupt", level="warning", source=source,
+                       message=f"{source} at the mounting prompt: the table is at rest and unpowered; answer "
+                               f"whether to go on{self._next_interrupt_hint()}")
+            self._ask_after_interrupt(source)
 
-    def _ask_after_interrupt(self) -> None:
-        answer = self.operator.after_interrupt()
+    def _ask_after_interrupt(self, source: str) -> str:
+        with self.interrupts.waiting():
+            answer = self.operator.after_interrupt()
+        self.interrupts.mark_handled()
         self.event("answer", answer=answer)
-        if answer == "continue":
-            raise _RestartMounting
-        raise RunAborted("operator aborted after Ctrl-C")
+        if answer != "continue":
+            raise RunAborted(f"operator aborted after {source}")
+        return answer
 
     # ------------------------------------------------------------------ solve and verdict
     def _solve(self) -> RunResult:

@@ -278,3 +278,26 @@ def test_runner_shaped_recording_converges_with_honest_sigma(seed):
     assert np.max(np.abs(z)) < 5.0
     assert 0.8 < cal.extra["nis_per_dof"] < 1.25
     assert max_error(cal, truth) < 2e-4
+
+
+def test_estimate_history_ends_at_the_result_and_narrows():
+    """The opt-in estimate history (the report's EKF figure): one row per block of the result's own pass, its
+    last row the result itself (value and 1-sigma), its sigma never widening (the parameters are constants),
+    and the truth inside the band at the end."""
+    rec, truth = simulate_procedure(PAPER_T40, seed=22)
+    history = ekf.EstimateHistory()
+    cal = solve_ekf(rec, history=history)
+    n_blocks = sum(m["blocks"] for m in cal.extra["mountings"])
+    assert history.theta.shape == history.sigma.shape == (n_blocks, 21) and len(history.t) == n_blocks
+    assert np.all(np.diff(history.t) > 0) and list(np.unique(history.mounting)) == [1, 2, 3]
+    filt = ekf._Filter(cal.S_f, cal.b_f, cal.S_w, cal.b_w, np.zeros(3), "symmetric", False, 9.81, 1.0, 1.0, Prior())
+    assert np.allclose(history.theta[-1], filt.theta(), atol=1e-12)
+    names = history.names()
+    assert names[0] == "S_f[00]" and names[9] == "S_w[00]" and len(names) == 21
+    i_bw = names.index("b_w[x]")
+    assert np.isclose(history.sigma[-1, i_bw], cal.b_w_std[0], rtol=1e-6)
+    assert np.all(np.diff(history.sigma, axis=0) <= 1e-12 * history.sigma[:-1] + 1e-15)
+    assert history.sigma[0, i_bw] > 10 * history.sigma[-1, i_bw]
+    z = (history.theta[-1, i_bw:i_bw + 3] - truth.b_w) / history.sigma[-1, i_bw:i_bw + 3]
+    assert np.all(np.abs(z) < 5)
+    assert solve_ekf(rec).vector() == pytest.approx(cal.vector(), abs=1e-15)  # opting in changes nothing

@@ -384,7 +384,7 @@ def _linearise_block(k, e, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, a_ref, S
 @njit(cache=True)
 def _run_blocks(ends, update, k_start, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, a_ref, S_f, b_f, S_w, b_w, r, L,
                 P, D, lever, g, sigma_f, sigma_w, innovation_limit, m0, nis_out, znorm_out, linear, track_var,
-                omega_n):
+                omega_n, hist_m, hist_var):
     """The filter over one mounting's blocks (end indices ``ends``, from sample k_start); updates the state
     (S_f, b_f, S_w, b_w, r, L, P) in place. m0: the error state's mean at the start (zero, except when the
     mounting is re-run about a new linearisation point). Returns (status, block): status 0 = done,
@@ -396,7 +396,10 @@ def _run_blocks(ends, update, k_start, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_r
     Kalman filter per horizontal axis with the parameters fixed, variance track_var[0] rad^2 in/out) whose
     corrections c move the linearisation point, so that m_beta loses c. Nothing the filter estimates feeds
     back into the nonlinear propagation: its wander along weakly observed directions (tilt against bias at the
-    first ramp of a mounting, O(prior) before the spin resolves it) stays linear."""
+    first ramp of a mounting, O(prior) before the spin resolves it) stays linear.
+
+    hist_m, hist_var: (blocks, n) arrays that receive the error mean and the covariance's diagonal after each
+    block (the estimate history, :class:`EstimateHistory`), or (0, n) arrays for none."""
     n = P.shape[0]
     H = np.zeros((3, n))
     Phi = np.zeros((3, 12))
@@ -464,6 +467,10 @@ def _run_blocks(ends, update, k_start, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_r
             dx = m_end
         if not np.all(np.isfinite(dx)):
             return 1, bi
+        if hist_m.shape[0] > 0:
+            for a in range(n):
+                hist_m[bi, a] = dx[a]
+                hist_var[bi, a] = P[a, a]
         if znorm_out[bi] > innovation_limit:
             return 2, bi
         # beta_3 (azimuth) is a sink: neither fed back nor kept (see _Filter.run)
@@ -756,9 +763,11 @@ class _Filter:
 
     # -- the recursion ---------------------------------------------------------------------------------------
     def run(self, t, f_raw, w_raw, ref: _Reference, ends: np.ndarray, update: np.ndarray, k_start: int,
-            innovation_limit: float, m0: np.ndarray | None = None, linear: bool = False):
+            innovation_limit: float, m0: np.ndarray | None = None, linear: bool = False,
+            keep_history: bool = False):
         """Filter one mounting's blocks (mounting-local sample indices); returns (status, block, NIS per
-        block, |innovation| per block), status as in :func:`_run_blocks`.
+        block, |innovation| per block), status as in :func:`_run_blocks`. keep_history (linear runs only): the
+        estimate and its variance after every block go to ``self.last_history`` ((blocks, n) each).
 
         The errors live in the reference's level frame. The running attitude's azimuth may differ from the
         reference's by a large angle (it is unobservable: an uncorrected vertical gyro bias turns it freely at a
@@ -773,11 +782,16 @@ class _Filter:
         if linear:  # the error mean lives across mountings (set at the alignment); the tracker restarts here
             m0 = self.m
         track_var = np.array([0.5 * (self.P[0, 0] + self.P[1, 1])])
+        rows = len(ends) if keep_history and linear else 0
+        hist_m, hist_var = np.full((rows, self.n), np.nan), np.full((rows, self.n), np.nan)
         status, block = _run_blocks(
             np.asarray(ends, np.int64), np.asarray(update, np.bool_), int(k_start), t, f_raw, w_raw, ref.f_reg,
             ref.w_reg, ref.L_ref, ref.w_ref, ref.a_ref, self.S_f, self.b_f, self.S_w, self.b_w, self.r, self.L, self.P,
             self.D, self.lever, self.g, self.sigma_f, self.sigma_w, innovation_limit,
-            np.zeros(self.n) if m0 is None else m0, nis, znorm, bool(linear), track_var, self.omega_n)
+            np.zeros(self.n) if m0 is None else m0, nis, znorm, bool(linear), track_var, self.omega_n, hist_m,
+            hist_var)
+        if rows:  # linear: the estimate is the linearisation point plus the error mean
+            self.last_history = (self.theta()[None, :] + hist_m[:, 3:], hist_var[:, 3:])
         return int(status), int(block), nis, znorm
 
     def estimate(self) -> "_Filter":
@@ -789,6 +803,41 @@ class _Filter:
     def renormalise(self) -> None:
         u, _, vt = np.linalg.svd(self.L)
         self.L = u @ vt
+
+
+# ----------------------------------------------------------------------------------------------- history
+@dataclass
+class EstimateHistory:
+    """The estimate of the result's pass after every block: what the filter knew at time t.
+
+    ``t`` (s, recording clock), ``mounting`` per block; ``theta`` and ``sigma`` (blocks x parameters) in the
+    state's order, named by :meth:`names` (S_f in the gauge's entries, b_f m/s^2, S_w, b_w rad/s [, r m]).
+    Filled only by a linearised final pass (LINEARISED_FINAL_PASS), whose estimate is the linearisation point
+    plus the error mean.
+    """
+
+    t: np.ndarray = None
+    mounting: np.ndarray = None
+    theta: np.ndarray = None
+    sigma: np.ndarray = None
+    gauge: str = "symmetric"
+
+    def clear(self) -> None:
+        self.t = self.mounting = self.theta = self.sigma = None
+
+    def add(self, mounting: int, t: np.ndarray, theta: np.ndarray, var: np.ndarray) -> None:
+        parts = {"t": np.asarray(t, float), "mounting": np.full(len(t), int(mounting)), "theta": theta,
+                 "sigma": np.sqrt(np.clip(var, 0.0, None))}
+        for key, value in parts.items():
+            old = getattr(self, key)
+            setattr(self, key, value if old is None else np.concatenate([old, value]))
+
+    def names(self) -> list[str]:
+        f = [f"S_f[{i}{j}]" for i, j in ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))]
+        names = (f + [f"b_f[{a}]" for a in "xyz"] + [f"S_w[{i}{j}]" for i in range(3) for j in range(3)]
+                 + [f"b_w[{a}]" for a in "xyz"])
+        n = 0 if self.theta is None else self.theta.shape[1]
+        return names + [f"r[{a}]" for a in "xyz"][:max(0, n - len(names))]
 
 
 # ----------------------------------------------------------------------------------------------- driver
@@ -872,7 +921,8 @@ def _prepare(recording, lever_arm: bool) -> list[_Mounting]:
 
 
 def _filter_pass(recording, mountings: list[_Mounting], filt: "_Filter", limits: Limits,
-                 iterations: int, final: bool = True, shaft_s1: np.ndarray | None = None) -> list[dict]:
+                 iterations: int, final: bool = True, shaft_s1: np.ndarray | None = None,
+                 history: "EstimateHistory | None" = None) -> list[dict]:
     """One pass of the filter over every mounting; returns per-mounting diagnostics (NIS per block...).
 
     Each mounting is filtered ``iterations`` times from the same starting covariance: the first run
@@ -880,6 +930,7 @@ def _filter_pass(recording, mountings: list[_Mounting], filt: "_Filter", limits:
     the previous run's result, with the starting estimate kept as the prior mean (the error state starts at
     start - linearisation point), as in an iterated EKF; nothing is counted twice.
     shaft_s1: the shaft s1 in ENU (Earth rate modelled): each alignment then takes its azimuth from it.
+    history: filled with the estimate after every block of a linearised pass (see :class:`EstimateHistory`).
     """
     g = filt.g
     out = []
@@ -909,7 +960,8 @@ def _filter_pass(recording, mountings: list[_Mounting], filt: "_Filter", limits:
             if linear:  # the nominal alignment's tilt error follows the parameter errors' mean
                 filt.m[0:3] = A @ filt.m[3:]
             status, block, nis, znorm = filt.run(t, f, w, mt.ref, mt.ends, mt.update, k_start,
-                                                 limits.innovation_rad * g, m0, linear=linear)
+                                                 limits.innovation_rad * g, m0, linear=linear,
+                                                 keep_history=history is not None)
             if status:
                 when = t[mt.ends[min(block, len(mt.ends) - 1)]]
                 what = "non-finite state" if status == 1 else (
@@ -917,6 +969,8 @@ def _filter_pass(recording, mountings: list[_Mounting], filt: "_Filter", limits:
                     "the linear zone)")
                 raise SolverDiverged(f"EKF diverged in mounting {mt.number} at t = {when:.2f} s: {what}" + _ADVICE)
             filt.renormalise()
+            if history is not None and linear:
+                history.add(mt.number, t[mt.ends], *filt.last_history)
             _check_parameters(copy.deepcopy(filt).estimate() if linear else filt, limits, mt.number)
         ok = np.isfinite(nis)
         t_end, nis = t[mt.ends][ok], nis[ok]
@@ -929,7 +983,7 @@ def _filter_pass(recording, mountings: list[_Mounting], filt: "_Filter", limits:
 
 def solve_ekf(recording, gauge: str = "symmetric", init: Calibration | None = None, lever_arm: bool = False,
               noise=None, prior: Prior | None = None, limits: Limits | None = None, passes: int = 2,
-              iterations: int = 1, anneal: float = 30.0) -> Calibration:
+              iterations: int = 1, anneal: float = 30.0, history: "EstimateHistory | None" = None) -> Calibration:
     """Calibrate a recording with the generalized Kalman filter; returns a Calibration (method 'ekf') with the
     filter's covariance over the parameter vector of model.py in ``gauge`` and the consistency figures in
     ``extra``.
@@ -947,10 +1001,14 @@ def solve_ekf(recording, gauge: str = "symmetric", init: Calibration | None = No
     A linearisation pass that diverges is repeated once with ANNEAL_RETRY times more noise. The result and its covariance are those of the last pass alone, so no data are counted twice.
     iterations: runs per mounting inside a feedback pass (iterated EKF: each further run linearises about the
     previous run's result, the starting estimate kept as the prior mean); the linearised last pass runs once.
+    history: an :class:`EstimateHistory` to fill with the result pass's estimate after every block (opt-in: it
+    costs two arrays of blocks x parameters; the report plots it).
     Raises :class:`SolverDiverged` (with what to try) instead of returning a diverged result.
     """
     prior = prior or Prior()
     limits = limits or Limits()
+    if history is not None:
+        history.gauge = gauge
     if passes < 1:
         raise ValueError(f"passes must be >= 1, got {passes}")
     D = gauge_basis(gauge)
@@ -994,9 +1052,11 @@ def solve_ekf(recording, gauge: str = "symmetric", init: Calibration | None = No
                 for lin in range(RELINEARISE_MAX if final and LINEARISED_FINAL_PASS else 1):
                     filt = _Filter(*start, gauge, lever_arm, g, sf, sw, prior, omega_n)
                     theta_lin = filt.theta()
+                    if history is not None:
+                        history.clear()  # the history of the result's own run only
                     try:
                         per_mounting = _filter_pass(recording, mountings, filt, limits, iterations, final=final,
-                                                    shaft_s1=shaft_s1)
+                                                    shaft_s1=shaft_s1, history=history if final else None)
                         filt.estimate()  # a linearised pass leaves its estimate in the error mean
                     except SolverDiverged as exc:
                         raise SolverDiverged(f"pass {k + 1} of {passes}: {exc}", not final) from None
