@@ -32,7 +32,11 @@ FORMAT = "benchctl-recording/1"
 REQUIRED_COLUMNS = ("t", "ax", "ay", "az", "gx", "gy", "gz")
 TABLE_COLUMNS = ("t", "angle_rad", "rate_rad_s")
 INTEGER_COLUMNS = ("counter", "status")  # optional columns read back as int64 when every value is integral
-SEGMENT_KINDS = ("stop", "spin")
+SEGMENT_KINDS = ("stop", "spin", "pose", "rotation")
+MOUNTED_KINDS = ("stop", "spin")  # the turntable protocol's kinds: these need their mounting number
+SHAFT_DIRECTIONS = ("horizontal", "vertical")
+AXIS_NAMES = {"+x": (1.0, 0.0, 0.0), "-x": (-1.0, 0.0, 0.0), "+y": (0.0, 1.0, 0.0), "-y": (0.0, -1.0, 0.0),
+              "+z": (0.0, 0.0, 1.0), "-z": (0.0, 0.0, -1.0)}
 
 
 class RecordingError(ValueError):
@@ -41,34 +45,73 @@ class RecordingError(ValueError):
 
 @dataclass(frozen=True)
 class Segment:
-    """A steady interval of one mounting on the IMU clock: the table at rest (stop) or at a rate (spin).
+    """An interval of the recording on the IMU clock (DESIGN.md sections 4 and 8).
 
-    start, end: s; rate: commanded table rate (rad/s) for a spin, None for a stop.
+    kind: ``stop`` (table at rest) or ``spin`` (table at ``rate``, rad/s) of one turntable mounting; ``pose``
+    (static, orientation unknown) or ``rotation`` (the motion between two poses, any rate profile: its samples
+    run continuously from the end of the pose before it to the start of the pose after it).
+    start, end: s. mounting: an integer group, required for stop and spin, optional (None) for pose and rotation.
+    rate: commanded table rate (rad/s) for a spin, None otherwise. angle: a rotation's known angle (rad, signed,
+    right-handed about ``axis``), None when unknown. axis: a rotation's axis in the IMU frame (unit 3-vector),
+    None when unknown.
     """
 
-    mounting: int
+    mounting: int | None
     kind: str
     start: float
     end: float
     rate: float | None = None
+    angle: float | None = None
+    axis: tuple[float, float, float] | None = None
+
+    def __post_init__(self):
+        if self.axis is not None:
+            object.__setattr__(self, "axis", axis_vector(self.axis))
 
     def to_yaml(self) -> dict:
-        out: dict[str, Any] = {"mounting": int(self.mounting), "kind": self.kind,
-                               "start": float(self.start), "end": float(self.end)}
+        out: dict[str, Any] = {}
+        if self.mounting is not None:
+            out["mounting"] = int(self.mounting)
+        out.update(kind=self.kind, start=float(self.start), end=float(self.end))
         if self.rate is not None:
             out["rate"] = float(self.rate)
+        if self.angle is not None:
+            out["angle"] = float(self.angle)
+        if self.axis is not None:
+            out["axis"] = [float(a) for a in self.axis]
         return out
+
+
+def axis_vector(axis: Any) -> tuple[float, float, float]:
+    """A rotation axis as a unit 3-vector: from ``+x ... -z`` or any non-zero finite 3-vector (normalised).
+    Raises ValueError saying what was expected."""
+    if isinstance(axis, str):
+        if axis.strip() not in AXIS_NAMES:
+            raise ValueError(f"expected one of {', '.join(AXIS_NAMES)} or a 3-vector, got {axis!r}")
+        return AXIS_NAMES[axis.strip()]
+    try:
+        ok = len(axis) == 3 and all(_is_number(a) or isinstance(a, np.number) for a in axis)
+    except TypeError:
+        ok = False
+    vec = np.asarray(axis, dtype=np.float64) if ok else None
+    norm = float(np.linalg.norm(vec)) if ok else 0.0
+    if not ok or not np.all(np.isfinite(vec)) or norm == 0.0:
+        raise ValueError(f"expected one of {', '.join(AXIS_NAMES)} or a non-zero 3-vector [x, y, z] in the IMU "
+                         f"frame, got {axis!r}")
+    return tuple(float(a) for a in vec / norm)
 
 
 @dataclass(frozen=True)
 class Site:
     """Where the bench stands: gravity (m/s^2), latitude (deg), shaft azimuth (deg clockwise from North of s1),
-    and whether solvers model the Earth rate (DESIGN.md section 3)."""
+    whether solvers model the Earth rate (DESIGN.md section 3), and whether the table's shaft is ``horizontal``
+    (the turntable protocol, default) or ``vertical`` (DESIGN.md section 8)."""
 
     gravity: float = 9.81
     latitude_deg: float | None = None
     shaft_azimuth_deg: float | None = None
     earth_rate: bool = False
+    shaft: str = "horizontal"
 
 
 @dataclass
@@ -105,8 +148,8 @@ class Recording:
 
     @property
     def mountings(self) -> list[int]:
-        """Mounting numbers in order of first appearance."""
-        return list(dict.fromkeys(s.mounting for s in self.segments))
+        """Mounting numbers in order of first appearance (poses and rotations without one are not counted)."""
+        return list(dict.fromkeys(s.mounting for s in self.segments if s.mounting is not None))
 
 
 # ============================================================================================== reader
@@ -188,8 +231,8 @@ def _site(doc: YamlDocument, meta: dict) -> Site:
     if site is None:
         return Site()
     if not isinstance(site, dict):
-        raise doc.error(("site",), f"expected a mapping (gravity, latitude_deg, shaft_azimuth_deg, earth_rate), "
-                                   f"got {site!r}")
+        raise doc.error(("site",), f"expected a mapping (gravity, latitude_deg, shaft_azimuth_deg, earth_rate, "
+                                   f"shaft), got {site!r}")
     gravity = _number(doc, site, ("site", "gravity"), positive=True, required=False, default=9.81)
     latitude = _number(doc, site, ("site", "latitude_deg"), required=False)
     if latitude is not None and not -90.0 <= latitude <= 90.0:
@@ -206,7 +249,13 @@ def _site(doc: YamlDocument, meta: dict) -> Site:
             if value is None:
                 raise doc.error(("site",), f"earth_rate is true but {key!r} is missing; expected it (deg) "
                                            "to model the Earth rate")
-    return Site(gravity=gravity, latitude_deg=latitude, shaft_azimuth_deg=azimuth, earth_rate=earth_rate)
+    shaft = site.get("shaft")
+    if shaft is None:
+        shaft = "horizontal"
+    if shaft not in SHAFT_DIRECTIONS:
+        raise doc.error(("site", "shaft"), f"expected 'horizontal' or 'vertical', got {shaft!r}")
+    return Site(gravity=gravity, latitude_deg=latitude, shaft_azimuth_deg=azimuth, earth_rate=earth_rate,
+                shaft=shaft)
 
 
 def _segments(doc: YamlDocument, raw: Any) -> list[Segment]:
@@ -218,16 +267,21 @@ def _segments(doc: YamlDocument, raw: Any) -> list[Segment]:
     for i, item in enumerate(raw):
         path = ("segments", i)
         if not isinstance(item, dict):
-            raise doc.error(path, f"expected a mapping {{mounting, kind, start, end[, rate]}}, got {item!r}")
-        for key in ("mounting", "kind", "start", "end"):
-            if key not in item:
-                raise doc.error(path, f"missing required key {key!r}")
-        mounting = item["mounting"]
-        if not isinstance(mounting, int) or isinstance(mounting, bool):
-            raise doc.error(path + ("mounting",), f"expected an integer mounting number, got {mounting!r}")
+            raise doc.error(path, f"expected a mapping {{kind, start, end[, mounting, rate, angle, axis]}}, "
+                                  f"got {item!r}")
+        if "kind" not in item:
+            raise doc.error(path, "missing required key 'kind'")
         kind = item["kind"]
         if kind not in SEGMENT_KINDS:
-            raise doc.error(path + ("kind",), f"expected 'stop' or 'spin', got {kind!r}")
+            raise doc.error(path + ("kind",), f"unknown kind {kind!r}; expected stop, spin, pose or rotation")
+        for key in (("mounting",) if kind in MOUNTED_KINDS else ()) + ("start", "end"):
+            if key not in item:
+                raise doc.error(path, f"missing required key {key!r}")
+        mounting = item.get("mounting")
+        if mounting is not None and (not isinstance(mounting, int) or isinstance(mounting, bool)):
+            raise doc.error(path + ("mounting",), f"expected an integer mounting number, got {mounting!r}")
+        if mounting is None and kind in MOUNTED_KINDS:
+            raise doc.error(path + ("mounting",), f"a {kind} needs its integer mounting number, got null")
         start = _number(doc, item, path + ("start",))
         end = _number(doc, item, path + ("end",))
         if not end > start:
@@ -240,7 +294,16 @@ def _segments(doc: YamlDocument, raw: Any) -> list[Segment]:
             rate = _number(doc, item, path + ("rate",))
         elif item.get("rate") is not None:
             rate = _number(doc, item, path + ("rate",))
-        segments.append(Segment(mounting=mounting, kind=kind, start=start, end=end, rate=rate))
+        angle = axis = None
+        if kind == "rotation":  # angle and axis belong to rotations; on other kinds they are extra keys
+            angle = _number(doc, item, path + ("angle",), required=False)
+            if item.get("axis") is not None:
+                try:
+                    axis = axis_vector(item["axis"])
+                except ValueError as exc:
+                    raise doc.error(path + ("axis",), str(exc)) from None
+        segments.append(Segment(mounting=mounting, kind=kind, start=start, end=end, rate=rate, angle=angle,
+                                axis=axis))
     order = sorted(range(len(segments)), key=lambda k: segments[k].start)
     for prev, cur in zip(order, order[1:]):
         if segments[cur].start < segments[prev].end:
@@ -387,7 +450,7 @@ class _SegmentDumper(yaml.SafeDumper):
 
 
 def _represent_dict(dumper: yaml.SafeDumper, data: dict):
-    flow = set(data) <= {"mounting", "kind", "start", "end", "rate"} and "kind" in data
+    flow = set(data) <= {"mounting", "kind", "start", "end", "rate", "angle", "axis"} and "kind" in data
     return dumper.represent_mapping("tag:yaml.org,2002:map", data.items(), flow_style=flow or None)
 
 
@@ -420,7 +483,7 @@ class RecordingWriter:
             if name in REQUIRED_COLUMNS or "," in name:
                 raise ValueError(f"extra column {name!r} clashes with the required columns or contains ','")
         meta = _plain(dict(meta))
-        self.segments: list[Segment] = [Segment(**s) for s in meta.pop("segments", []) or []]
+        self.segments: list[Segment] = [Segment(**{"mounting": None, **s}) for s in meta.pop("segments", []) or []]
         meta.pop("format", None)
         self.meta = {"format": FORMAT, **meta}
         self.last_t: float | None = None
@@ -534,17 +597,18 @@ class RecordingWriter:
 
     # ------------------------------------------------------------------ metadata
     def add_segment(self, seg: Segment) -> None:
-        """Record a completed steady interval and rewrite run.yaml."""
-        if seg.kind not in SEGMENT_KINDS:
-            raise ValueError(f"segment kind must be 'stop' or 'spin', got {seg.kind!r}")
-        if seg.kind == "spin" and seg.rate is None:
-            raise ValueError("a spin segment needs its commanded rate (rad/s)")
-        if not seg.end > seg.start:
-            raise ValueError(f"segment end {seg.end} s is not after start {seg.start} s")
-        for other in self.segments:
-            if seg.start < other.end and other.start < seg.end:
-                raise ValueError(f"segment {seg} overlaps {other}")
+        """Record a completed interval and rewrite run.yaml."""
+        _check_segment(seg, self.segments)
         self.segments.append(seg)
+        self._write_yaml()
+
+    def replace_segments(self, segments: Sequence[Segment]) -> None:
+        """Replace all segments at once (``benchctl segment``: the detector's) and rewrite run.yaml."""
+        kept: list[Segment] = []
+        for seg in segments:
+            _check_segment(seg, kept)
+            kept.append(seg)
+        self.segments = kept
         self._write_yaml()
 
     def remove_segments(self, mounting: int) -> list[Segment]:
@@ -594,6 +658,25 @@ class RecordingWriter:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _check_segment(seg: Segment, others: Sequence[Segment]) -> None:
+    """What the reader would refuse in a segment, refused before it is written."""
+    if seg.kind not in SEGMENT_KINDS:
+        raise ValueError(f"unknown segment kind {seg.kind!r}; expected stop, spin, pose or rotation")
+    if seg.kind in MOUNTED_KINDS and not isinstance(seg.mounting, int):
+        raise ValueError(f"a {seg.kind} segment needs its integer mounting number, got {seg.mounting!r}")
+    if seg.kind != "rotation" and (seg.angle is not None or seg.axis is not None):
+        raise ValueError(f"only a rotation has an angle or axis, not a {seg.kind}")
+    if seg.angle is not None and not math.isfinite(seg.angle):
+        raise ValueError(f"a rotation's angle must be finite (rad), got {seg.angle!r}")
+    if seg.kind == "spin" and seg.rate is None:
+        raise ValueError("a spin segment needs its commanded rate (rad/s)")
+    if not seg.end > seg.start:
+        raise ValueError(f"segment end {seg.end} s is not after start {seg.start} s")
+    for other in others:
+        if seg.start < other.end and other.start < seg.end:
+            raise ValueError(f"segment {seg} overlaps {other}")
 
 
 def _lock_run_dir(run_dir: Path):

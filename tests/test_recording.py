@@ -288,7 +288,8 @@ def test_segment_missing_key_and_bad_kind(run):
     with pytest.raises(RecordingError, match=r"segments\[2\]: missing required key 'mounting'"):
         read_recording(run)
     _edit_yaml(run, lambda d: d["segments"][2].update(mounting=2, kind="spinning"))
-    with pytest.raises(RecordingError, match=r"segments\[2\].kind: expected 'stop' or 'spin', got 'spinning'"):
+    with pytest.raises(RecordingError, match=r"segments\[2\].kind: unknown kind 'spinning'; expected stop, spin, "
+                                             r"pose or rotation"):
         read_recording(run)
     assert path.exists()
 
@@ -320,3 +321,82 @@ def test_one_writer_per_run_directory(tmp_path):
                               "wait for it to end or stop it first")
     first.close()
     RecordingWriter.reopen(tmp_path / "run").close()  # free again once the first writer is closed
+
+
+# ------------------------------------------------------------------ pose/rotation segments, vertical shaft (DESIGN 8)
+ANY_BENCH = [Segment(None, "pose", 0.5, 3.0), Segment(None, "rotation", 3.0, 4.5, angle=2 * np.pi, axis=(0, 0, 1)),
+             Segment(3, "pose", 4.5, 6.0), Segment(3, "rotation", 6.0, 7.0), Segment(None, "pose", 7.0, 9.0),
+             Segment(4, "stop", 10.0, 12.0), Segment(4, "spin", 13.0, 15.5, -2.0)]
+
+
+def test_pose_and_rotation_segments_and_vertical_shaft_round_trip(tmp_path):
+    t, accel, gyro = _signals()
+    meta = {"sample_rate_hz": 100.0, "site": {"gravity": 9.81744, "shaft": "vertical"}}
+    run = write_recording(tmp_path / "run", meta, t, accel, gyro, ANY_BENCH)
+    text = (run / "run.yaml").read_text()
+    assert "- {kind: pose, start: 0.5, end: 3.0}" in text  # one per line; no mounting when it has none
+    assert "- {kind: rotation, start: 3.0, end: 4.5, angle: 6.283185307179586, axis: [0.0, 0.0, 1.0]}" in text
+    rec = read_recording(run)
+    assert rec.segments == ANY_BENCH
+    assert rec.site == Site(gravity=9.81744, shaft="vertical")
+    assert rec.mountings == [3, 4]  # poses and rotations without a mounting are not a mounting
+    assert read_recording(write_recording(tmp_path / "old", {"sample_rate_hz": 100.0}, t, accel, gyro,
+                                          SEGMENTS)).site.shaft == "horizontal"
+
+
+def test_rotation_axis_by_name_or_vector_and_angle_optional(tmp_path):
+    t, accel, gyro = _signals()
+    run = write_recording(tmp_path / "run", {"sample_rate_hz": 100.0}, t, accel, gyro, [])
+    _edit_yaml(run, lambda d: d.update(segments=[
+        {"kind": "pose", "start": 0.5, "end": 2.0}, {"kind": "rotation", "start": 2.0, "end": 3.0, "axis": "-y",
+                                                     "angle": -1.5},
+        {"kind": "pose", "start": 3.0, "end": 4.0}, {"kind": "rotation", "start": 4.0, "end": 5.0, "axis": [3, 0, 4]},
+        {"kind": "pose", "start": 5.0, "end": 6.0, "angle": 7.0}]))  # angle on a pose: an extra key, ignored
+    rec = read_recording(run)
+    assert rec.segments[1] == Segment(None, "rotation", 2.0, 3.0, angle=-1.5, axis=(0.0, -1.0, 0.0))
+    assert rec.segments[3].axis == (0.6, 0.0, 0.8) and rec.segments[3].angle is None
+    assert rec.segments[4].angle is None
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda d: d["segments"][3].update(kind="wiggle"),
+     "segments[3].kind: unknown kind 'wiggle'; expected stop, spin, pose or rotation"),
+    (lambda d: d["segments"][1].update(axis="up"),
+     "segments[1].axis: expected one of +x, -x, +y, -y, +z, -z or a 3-vector, got 'up'"),
+    (lambda d: d["segments"][1].update(axis=[0, 0, 0]),
+     "segments[1].axis: expected one of +x, -x, +y, -y, +z, -z or a non-zero 3-vector [x, y, z] in the IMU frame, "
+     "got [0, 0, 0]"),
+    (lambda d: d["segments"][1].update(angle="360 deg"), "segments[1].angle: expected a finite number, got '360 deg'"),
+    (lambda d: d["segments"][2].update(mounting="a"), "segments[2].mounting: expected an integer mounting number"),
+    (lambda d: d["segments"][5].pop("mounting"), "segments[5]: missing required key 'mounting'"),
+    (lambda d: d["segments"][0].pop("end"), "segments[0]: missing required key 'end'"),
+    (lambda d: d["site"].update(shaft="tilted"), "site.shaft: expected 'horizontal' or 'vertical', got 'tilted'"),
+])
+def test_any_bench_segments_refused_with_their_place(tmp_path, edit, message):
+    t, accel, gyro = _signals()
+    run = write_recording(tmp_path / "run", {"sample_rate_hz": 100.0, "site": {"shaft": "vertical"}}, t, accel,
+                          gyro, ANY_BENCH)
+    path = _edit_yaml(run, edit)
+    with pytest.raises(RecordingError) as exc:
+        read_recording(run)
+    assert str(exc.value).startswith(f"{path}:")
+    assert message in str(exc.value)
+
+
+def test_writer_refuses_any_bench_segments_the_reader_would_refuse(tmp_path):
+    with RecordingWriter(tmp_path / "run", {"sample_rate_hz": 100.0}) as writer:
+        with pytest.raises(ValueError, match="unknown segment kind 'wiggle'"):
+            writer.add_segment(Segment(None, "wiggle", 0.0, 1.0))
+        with pytest.raises(ValueError, match="a stop segment needs its integer mounting number"):
+            writer.add_segment(Segment(None, "stop", 0.0, 1.0))
+        with pytest.raises(ValueError, match="only a rotation has an angle or axis, not a pose"):
+            writer.add_segment(Segment(None, "pose", 0.0, 1.0, angle=1.0))
+        with pytest.raises(ValueError, match="non-zero 3-vector"):
+            Segment(None, "rotation", 0.0, 1.0, axis=(0, 0, 0))
+        writer.replace_segments(ANY_BENCH[:3])
+        with pytest.raises(ValueError, match="overlaps"):
+            writer.replace_segments([ANY_BENCH[0], Segment(None, "rotation", 2.0, 4.0)])
+        assert writer.segments == ANY_BENCH[:3]  # a refused replacement leaves the segments as they were
+    reopened = RecordingWriter.reopen(tmp_path / "run")
+    assert reopened.segments == ANY_BENCH[:3]
+    reopened.close()
