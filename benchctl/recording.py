@@ -153,8 +153,9 @@ class Recording:
 
 
 # ============================================================================================== reader
-def read_recording(path: str | os.PathLike) -> Recording:
-    """Load a run directory (or the path of its ``run.yaml``), validating it fully."""
+def read_recording(path: str | os.PathLike, *, segments_required: bool = True) -> Recording:
+    """Load a run directory (or the path of its ``run.yaml``), validating it fully. ``segments_required=False``
+    reads a recording that has no ``segments`` key yet (``benchctl segment`` finds them)."""
     path = Path(path)
     run_dir = path.parent if path.name == "run.yaml" else path
     yaml_path = run_dir / "run.yaml"
@@ -168,9 +169,9 @@ def read_recording(path: str | os.PathLike) -> Recording:
     _check_format(doc, meta)
     rate = _number(doc, meta, ("sample_rate_hz",), positive=True)
     site = _site(doc, meta)
-    if "segments" not in meta:
+    if "segments" not in meta and segments_required:
         raise doc.error((), "missing required key 'segments' (a list of {mounting, kind, start, end[, rate]})")
-    segments = _segments(doc, meta["segments"])
+    segments = _segments(doc, meta.get("segments"))
 
     imu_path = run_dir / "imu.csv"
     if not imu_path.is_file():

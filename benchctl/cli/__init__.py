@@ -22,6 +22,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "crlb": ("benchctl.cli.crlb", "Cramer-Rao lower bound of J1-J3 for a procedure or a recording"),
     "imu": ("benchctl.cli.imu", "talk to an IMU by hand: info, record"),
     "table": ("benchctl.cli.table", "drive the turntable by hand: status, spin, stop"),
+    "import": ("benchctl.cli.import_data", "import another tool's IMU data (imucal, imu_tk, CSV, ROS bag) as a run"),
+    "segment": ("benchctl.cli.segment", "find the poses and rotations of a run without segments (static detector)"),
 }
 
 
