@@ -23,6 +23,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "imu": ("benchctl.cli.imu", "talk to an IMU by hand: info, record"),
     "table": ("benchctl.cli.table", "drive the turntable by hand: status, spin, stop"),
     "import": ("benchctl.cli.import_data", "import another tool's IMU data (imucal, imu_tk, CSV, ROS bag) as a run"),
+    "export": ("benchctl.cli.export", "a calibration in another tool's format: imucal, kalibr, C header, JSON"),
+    "apply": ("benchctl.cli.apply", "calibrated samples: a calibration applied to a CSV of raw samples"),
     "segment": ("benchctl.cli.segment", "find the poses and rotations of a run without segments (static detector)"),
 }
 
