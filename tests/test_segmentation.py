@@ -81,3 +81,39 @@ def test_refusals_say_why():
         detect_segments(t, drifting, w, rest_s=5.0)
     with pytest.raises(SegmentationError, match="no threshold in 2-10 gives 12 poses"):
         detect_segments(t, f, w, sweep=True)
+
+
+# ------------------------------------------------------------------------------------------ benchctl segment RUN
+def test_segment_command_writes_the_poses_into_run_yaml(tmp_path, capsys):
+    import yaml
+
+    from benchctl.cli import main
+    from benchctl.recording import read_recording, write_recording
+
+    t, f, w, static = multi_position(seed=9, n_poses=4)
+    run = write_recording(tmp_path / "run", {"sample_rate_hz": 100.0}, t, f, w, [])
+    path = run / "run.yaml"
+    meta = yaml.safe_load(path.read_text())
+    del meta["segments"]  # another bench's recording that has no segments at all
+    path.write_text(yaml.safe_dump(meta))
+
+    assert main(["segment", str(run), "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "found 5 poses and 4 rotations" in out and "dry run: nothing written" in out
+    assert "segments" not in yaml.safe_load(path.read_text())
+
+    assert main(["segment", str(run)]) == 0
+    out = capsys.readouterr().out
+    assert f"wrote 9 segments into {path}" in out and "initial rest 0.00-" in out
+    assert out.count(" pose ") == 5 and out.count(" rotation ") == 4
+    rec = read_recording(run)
+    assert [s.kind for s in rec.segments] == ["pose", "rotation"] * 4 + ["pose"]
+    assert rec.meta["segmentation"]["threshold"] == 5.0 and rec.meta["segmentation"]["poses"] == 5
+    assert rec.t.size == t.size  # the samples untouched
+
+    assert main(["segment", str(run)]) == 2
+    assert "already has 9 segments; --replace to replace them" in capsys.readouterr().err
+    assert main(["segment", str(run), "--replace", "--sweep"]) == 2  # 5 poses are too few for the sweep
+    assert "no threshold in 2-10 gives 12 poses; give --threshold" in capsys.readouterr().err
+    assert main(["segment", str(run), "--replace", "--threshold", "8"]) == 0
+    assert read_recording(run).meta["segmentation"]["threshold"] == 8.0
