@@ -90,8 +90,12 @@ class ConsoleReporter:
                     f"{fields['end']:.2f} s (IMU clock), {fields['samples']} samples so far")
         elif name == "mounting_start":
             text = f"mounting {fields['mounting']} ({fields['name']})"
+        elif name == "run_verdict":
+            text = "; ".join(f"{d['position']} {d['serial']}: {d['verdict'] or d['status']}" for d in fields["duts"])
         elif text is None:
-            text = ", ".join(f"{k}={v}" for k, v in fields.items())
+            text = ", ".join(f"{k}={v}" for k, v in fields.items() if k not in ("dut", "position"))
+        if "position" in entry and name != "run_verdict":  # an event of one DUT of several
+            prefix = f"[{entry['position']} {entry.get('dut') or '?'}] {prefix}"
         self._write(f"{prefix}{name}: {text}")
 
     def progress(self, state: dict) -> None:
@@ -108,6 +112,9 @@ class ConsoleReporter:
         line = (f"[{'#' * filled}{'.' * (self.BAR_WIDTH - filled)}] {frac * 100:3.0f}%  {state['step']} | rate "
                 f"{state['rate_rad_s']:+.3f} rad/s" + (f" | {left:.0f} s left" if left is not None else "")
                 + f" | {state['samples']} samples")
+        if state.get("duts"):  # several DUTs: how many still record
+            duts = state["duts"]
+            line += f" | {sum(d['status'] == 'recording' for d in duts)}/{len(duts)} DUTs recording"
         self.stream.write("\r\033[K" + line)
         self.stream.flush()
         self._bar_shown = True

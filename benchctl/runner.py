@@ -10,7 +10,16 @@ Whatever ends the run (the end, a fault, Ctrl-C, SIGTERM) the table ends stopped
 (``drivers.base.table_safe_state``), the journal gets its last line and run.yaml says ``status: aborted`` or
 ``complete``. An aborted run resumes from its last complete mounting (:func:`resume_info`).
 
-Exit codes for line scripts: 0 pass (or marginal), 1 fail, 2 aborted or error.
+Several IMUs on one fixture (a station with ``imus:``, or ``simulated: {imus: N}``) are recorded at once through
+the same table motion: one :class:`DutChannel` each, with its own recorder thread, counters, clock relation,
+segment boundaries (on its own IMU clock) and faults. An IMU that fails ends only its own DUT as aborted (unless
+the station says ``on_imu_fault: abort-run``); the others go on. Each DUT is a complete recording in
+``RUN/<serial>/`` (:mod:`benchctl.run_layout`), solved and judged on its own; resume is per DUT (the mountings a
+DUT lacks are run again, only the DUTs that lack them record segments). A single IMU keeps the single layout
+(``RUN/`` is its recording).
+
+Exit codes for line scripts: 0 pass (or marginal), 1 fail, 2 aborted or error; with several DUTs the worst of
+them (any aborted: 2, else any FAIL: 1).
 """
 
 from __future__ import annotations
@@ -32,6 +41,7 @@ from benchctl.operators import Operator
 from benchctl.procedure import Mounting, Procedure, SpinStep, Verdict, overall_verdict
 from benchctl.reporters import NullReporter, Reporter
 from benchctl.recording import RecordingWriter, Segment, read_recording, utc_now_iso
+from benchctl.run_layout import RUN_FORMAT, RunIndexWriter, read_run_index
 from drivers.base import DriverError, TableFault, table_safe_state
 
 log = logging.getLogger(__name__)
@@ -45,7 +55,10 @@ class _RestartMounting(Exception):
 
 @dataclass
 class RunResult:
-    """What a run came to: exit code, verdict (PASS/MARGINAL/FAIL or None), status, verdicts, paths."""
+    """What a run came to: exit code, verdict (PASS/MARGINAL/FAIL or None), status, verdicts, paths.
+
+    A several-DUT run: ``duts`` holds one RunResult per DUT (``position``, ``serial``, its recording as
+    ``run_dir``); the run's own exit code is the worst of theirs."""
 
     exit_code: int
     status: str
@@ -54,22 +67,58 @@ class RunResult:
     run_dir: Path | None = None
     calibration: Any = None
     message: str = ""
+    position: str = ""
+    serial: str | None = None
+    duts: list["RunResult"] = field(default_factory=list)
 
 
 # ============================================================================================== runner
 @dataclass
 class ResumeState:
-    """Where a resumed run goes on: the mountings already complete (0-based)."""
+    """Where a resumed run goes on: the mountings already complete (0-based); for a several-DUT run, per fixture
+    position: {completed: [...], status, serial, dir} (:func:`resume_info`)."""
 
     completed: list[int]
+    duts: dict[str, dict] | None = None
+
+
+class _DutDropped(Exception):
+    """The DUT being waited for was aborted meanwhile (its own IMU fault)."""
+
+
+@dataclass(eq=False)
+class DutChannel:
+    """One IMU on the fixture and its recording: ``status`` pending (not yet identified), recording, complete,
+    aborted, or done (completed by an earlier session of a resumed run, not recorded again)."""
+
+    index: int
+    position: str
+    imu: Any
+    run_dir: Path | None = None
+    serial: str | None = None
+    writer: RecordingWriter | None = None
+    recorder: ImuRecorder | None = None
+    completed: list[int] = field(default_factory=list)
+    status: str = "pending"
+    message: str = ""
+    lag_warned: bool = False
+    verdict: str | None = None
+
+    @property
+    def active(self) -> bool:
+        return self.status == "recording"
+
+    @property
+    def name(self) -> str:
+        return self.serial or self.position
 
 
 class Runner:
     """Runs ``procedure`` on an open ``station`` into ``run_dir``.
 
     ``operator`` answers prompts; ``reporter`` shows events and progress; ``interrupts`` carries the signal
-    state (the CLI installs its handlers); ``dut``: serial to record instead of the IMU's device id;
-    ``store_path``: results database (SQLite) the verdict and result are added to, or None.
+    state (the CLI installs its handlers); ``dut``: serial to record instead of the IMU's device id (one IMU
+    only); ``store_path``: results database (SQLite) the verdict and result are added to, or None.
     """
 
     def __init__(self, procedure: Procedure, station, run_dir: str | Path, *, operator: Operator,
@@ -88,25 +137,43 @@ class Runner:
         self.resume = resume
         self.solve_at_end = solve
         self.clock = station.clock
-        self.writer: RecordingWriter | None = None
-        self.recorder: ImuRecorder | None = None
+        config = station.config
+        self.multi = bool(getattr(config, "multi", False))
+        self.abort_run_on_imu_fault = getattr(config, "on_imu_fault", "abort-dut") == "abort-run"
+        self.writer: RecordingWriter | RunIndexWriter | None = None
+        self.channels = [DutChannel(i, slot.position, slot.driver) for i, slot in enumerate(station.imus)]
+        if not self.multi:
+            self.channels[0].run_dir = self.run_dir
+            self.channels[0].completed = list(resume.completed) if resume else []
         self._event_lock = threading.Lock()
-        self._completed: list[int] = list(resume.completed) if resume else []
         speed = float(getattr(self.clock, "speed", 1.0))
         self.poll_s = max(0.05, 0.005 * speed)  # virtual s between table polls (~5 ms of wall time)
         # slack added to every motion timeout: 10 s, and at least 2 s of wall time under a fast virtual clock
         self.slack_s = max(10.0, 2.0 * speed)
         self._bench_done_s = 0.0
-        self._lag_warned = False
+
+    @property
+    def recorder(self) -> ImuRecorder | None:
+        """The (first) IMU's recorder: what a single-IMU run has."""
+        return self.channels[0].recorder
+
+    def _active(self) -> list[DutChannel]:
+        return [ch for ch in self.channels if ch.active]
 
     # ------------------------------------------------------------------ journal
-    def event(self, event_name: str, /, level: str = "info", **fields) -> None:
-        """One journal line (and the same to the reporter)."""
+    def event(self, event_name: str, /, level: str = "info", ch: DutChannel | None = None, **fields) -> None:
+        """One journal line (and the same to the reporter). With several DUTs an event of one of them carries
+        ``dut`` (its serial) and ``position``, and also goes to that DUT's own journal (``ch``: that DUT)."""
+        dut = ch
+        if self.multi and dut is not None:
+            fields = {"dut": dut.serial, "position": dut.position, **fields}
         with self.interrupts.critical(), self._event_lock:
             if self.writer is not None and not self.writer.closed:
                 entry = self.writer.journal(event_name, level=level, **fields)
             else:
                 entry = {"wall": utc_now_iso(), "event": event_name, "level": level, **fields}
+            if self.multi and dut is not None and dut.writer is not None and not dut.writer.closed:
+                dut.writer.journal(event_name, level=level, **fields)
         self.reporter.event(entry)
 
     # ------------------------------------------------------------------ metadata
@@ -127,25 +194,71 @@ class Runner:
             "progress": {"completed_mountings": [], "total_mountings": len(proc.mountings)},
         }
 
-    # ------------------------------------------------------------------ main
-    def run(self) -> RunResult:
-        try:
+    def _duts_meta(self) -> list[dict]:
+        """The ``duts`` list of a several-DUT run's run.yaml."""
+        return [{"position": ch.position, "serial": ch.serial,
+                 "dir": ch.run_dir.name if ch.run_dir is not None else None,
+                 "status": "complete" if ch.status == "done" else ch.status,
+                 "completed_mountings": [i + 1 for i in sorted(ch.completed)], "verdict": ch.verdict,
+                 **({"reason": ch.message} if ch.message else {})} for ch in self.channels]
+
+    def _open_writer(self) -> None:
+        if not self.multi:
             if self.resume is None:
                 self.writer = RecordingWriter(self.run_dir, self._initial_meta(), EXTRA_COLUMNS)
             else:
                 self.writer = RecordingWriter.reopen(self.run_dir)
                 self.writer.update_meta(status="running")
-                # An incomplete mounting is repeated from its start: its partial segments go (its samples stay).
-                for index in range(len(self.procedure.mountings)):
-                    if index not in self._completed:
-                        self.writer.remove_segments(index + 1)
-        except (OSError, ValueError) as exc:
+                self._drop_incomplete_mountings(self.channels[0], self.writer)
+            self.channels[0].writer = self.writer
+            return
+        if self.resume is None:
+            meta = self._initial_meta()
+            meta.pop("sample_rate_hz")
+            self.writer = RunIndexWriter(self.run_dir, {**meta, "duts": self._duts_meta()})
+            return
+        self.writer = RunIndexWriter.reopen(self.run_dir)
+        recorded = {str(d["position"]): d for d in self.writer.meta.get("duts") or []}
+        known = set(recorded)
+        for ch in self.channels:
+            entry = recorded.get(ch.position)
+            if entry is None:
+                raise RunAborted(f"{self.run_dir}/run.yaml: no DUT at fixture position {ch.position!r} (the run "
+                                 f"has {', '.join(sorted(known))}); resume on the station that started it")
+            state = (self.resume.duts or {}).get(ch.position, {})
+            ch.serial = entry.get("serial")
+            ch.verdict = entry.get("verdict")
+            if entry.get("dir"):
+                ch.run_dir = self.run_dir / entry["dir"]
+            ch.completed = list(state.get("completed", []))
+            if entry.get("status") == "complete":
+                ch.status = "done"
+        self.writer.update_meta(status="running")
+
+    def _drop_incomplete_mountings(self, ch: DutChannel, writer: RecordingWriter) -> None:
+        """An incomplete mounting is repeated from its start: its partial segments go (its samples stay)."""
+        for index in range(len(self.procedure.mountings)):
+            if index not in ch.completed:
+                writer.remove_segments(index + 1)
+
+    def _progress_meta(self, ch: DutChannel | None = None) -> dict:
+        completed = (ch or self.channels[0]).completed
+        return {"completed_mountings": [i + 1 for i in sorted(completed)],
+                "total_mountings": len(self.procedure.mountings)}
+
+    # ------------------------------------------------------------------ main
+    def run(self) -> RunResult:
+        try:
+            self._open_writer()
+        except (OSError, ValueError, RunAborted) as exc:
             return RunResult(EXIT_ABORTED, "error", run_dir=self.run_dir, message=str(exc))
         status, message = "aborted", ""
         try:
+            completed = self.channels[0].completed if not self.multi else {
+                ch.position: [i + 1 for i in sorted(ch.completed)] for ch in self.channels}
             self.event("run_resume" if self.resume else "run_start", procedure=self.procedure.name,
                        station=self.station.config.id, run=str(self.run_dir),
-                       completed_mountings=self._completed)
+                       completed_mountings=completed)
             self._execute()
             status = "complete"
         except KeyboardInterrupt:
@@ -166,92 +279,209 @@ class Runner:
             log.exception("runner failed")
         finally:
             self.interrupts.armed = False
-            if self.recorder is not None:
-                self.recorder.stop()
-            try:
-                self.station.imu.stop()
-            except BaseException:  # noqa: BLE001 - the IMU may be gone; the recording is what matters
-                pass
-            self.writer.update_meta(status=status, progress=self._progress_meta(),
-                                    **({"abort_reason": message} if message else {}))
-            self.event("run_end", status=status, samples=self.recorder.n_samples if self.recorder else 0,
-                       **({"reason": message} if message else {}))
-        if status != "complete":
+            self._finish_channels(status, message)
+            if self.multi and status == "complete" and any(ch.status == "aborted" for ch in self.channels):
+                status, message = "aborted", "; ".join(f"{ch.name}: {ch.message}" for ch in self.channels
+                                                       if ch.status == "aborted")
+            samples = sum(ch.recorder.n_samples for ch in self.channels if ch.recorder)
+            if self.multi:
+                self.writer.update_meta(status=status, duts=self._duts_meta(),
+                                        **({"abort_reason": message} if message else {}))
+            else:
+                self.writer.update_meta(status=status, progress=self._progress_meta(),
+                                        **({"abort_reason": message} if message else {}))
+            self.event("run_end", status=status, samples=samples, **({"reason": message} if message else {}))
+        if not self.multi:
+            ch = self.channels[0]
+            if status != "complete":
+                self.writer.close()
+                return RunResult(EXIT_ABORTED, status, run_dir=self.run_dir, message=message)
+            result = self._solve(ch) if self.solve_at_end else RunResult(EXIT_PASS, status, run_dir=self.run_dir)
             self.writer.close()
-            return RunResult(EXIT_ABORTED, status, run_dir=self.run_dir, message=message)
-        result = self._solve() if self.solve_at_end else RunResult(EXIT_PASS, status, run_dir=self.run_dir)
+            return result
+        return self._multi_result(status, message)
+
+    def _finish_channels(self, status: str, message: str) -> None:
+        """Stop every recorder and IMU; mark each DUT that was still recording complete or aborted."""
+        for ch in self.channels:
+            if ch.recorder is not None:
+                ch.recorder.stop()
+            if ch.status in ("recording", "aborted", "complete"):
+                try:
+                    ch.imu.stop()
+                except BaseException:  # noqa: BLE001 - the IMU may be gone; the recording is what matters
+                    pass
+            if ch.status == "recording":
+                ch.status = "complete" if status == "complete" else "aborted"
+                if ch.status == "aborted":
+                    ch.message = message
+            elif ch.status == "pending" and status != "complete":
+                ch.status, ch.message = "aborted", message or "not identified"
+            if self.multi and ch.writer is not None and not ch.writer.closed and ch.status in ("complete",
+                                                                                              "aborted"):
+                ch.writer.update_meta(status=ch.status, progress=self._progress_meta(ch),
+                                      **({"abort_reason": ch.message} if ch.status == "aborted" else {}))
+
+    def _multi_result(self, status: str, message: str) -> RunResult:
+        """Solve and judge each DUT that completed in this session; the run's result is the worst of them."""
+        results = []
+        for ch in self.channels:
+            if ch.status == "complete" and self.solve_at_end:
+                res = self._solve(ch)
+                ch.verdict = res.verdict
+            elif ch.status == "complete":
+                res = RunResult(EXIT_PASS, "complete", run_dir=ch.run_dir)
+            elif ch.status == "done":
+                res = RunResult(EXIT_FAIL if ch.verdict == "FAIL" else EXIT_PASS if ch.verdict else EXIT_ABORTED,
+                                "complete", ch.verdict, run_dir=ch.run_dir, message="completed in an earlier session")
+            else:
+                res = RunResult(EXIT_ABORTED, "aborted", run_dir=ch.run_dir, message=ch.message)
+            res.position, res.serial = ch.position, ch.serial
+            results.append(res)
+            if ch.writer is not None:
+                ch.writer.close()
+        self.writer.update_meta(duts=self._duts_meta())
+        self.event("run_verdict", duts=[{"position": r.position, "serial": r.serial, "status": r.status,
+                                         "verdict": r.verdict, "exit_code": r.exit_code} for r in results])
         self.writer.close()
-        return result
+        codes = [r.exit_code for r in results]
+        code = EXIT_ABORTED if status != "complete" or EXIT_ABORTED in codes else max(codes)
+        verdicts = [r.verdict for r in results]
+        verdict = None if None in verdicts else "FAIL" if "FAIL" in verdicts else (
+            "MARGINAL" if "MARGINAL" in verdicts else "PASS")
+        return RunResult(code, status, verdict, run_dir=self.run_dir, message=message, duts=results)
 
     def _fault(self, kind: str, message: str) -> None:
         self.interrupts.armed = False  # the bookkeeping below must not be cut short by another signal
         self.event(kind, level="error", message=message,
                    resumable=True, hint=f"benchctl run --resume {self.run_dir}")
 
-    def _progress_meta(self) -> dict:
-        return {"completed_mountings": [i + 1 for i in sorted(self._completed)],
-                "total_mountings": len(self.procedure.mountings)}
-
-    def _write_truth(self, serial: str) -> None:
+    def _write_truth(self, ch: DutChannel) -> None:
         """RUN/sim-truth.yaml (calibration format, symmetric gauge) on the simulated station."""
-        truth = self.station.truth()
-        if truth is not None and not (self.run_dir / "sim-truth.yaml").exists():
-            truth.source["run"] = str(self.run_dir)
-            truth.imu = {"serial": serial}
-            truth.write(self.run_dir / "sim-truth.yaml")
+        truth = self.station.truth(ch.index)
+        if truth is not None and not (ch.run_dir / "sim-truth.yaml").exists():
+            truth.source["run"] = str(ch.run_dir)
+            truth.imu = {"serial": ch.serial}
+            truth.write(ch.run_dir / "sim-truth.yaml")
 
-    def _execute(self) -> None:
-        station, proc = self.station, self.procedure
-        imu, table = station.imu, station.table
-        imu.open()
-        info = imu.device_info()
-        serial = self.dut or info.serial
-        recorded = (self.writer.meta.get("imu") or {}).get("device_serial")
+    # ------------------------------------------------------------------ IMU faults
+    def _imu_failed(self, ch: DutChannel, message: str) -> None:
+        """One IMU cannot go on: the run aborts with one IMU (or ``on_imu_fault: abort-run``); otherwise only its
+        DUT ends aborted, and the run aborts when no DUT is left."""
+        if not self.multi or self.abort_run_on_imu_fault:
+            raise RunAborted(message if not self.multi else f"{ch.name}: {message}")
+        ch.status, ch.message = "aborted", message
+        if ch.recorder is not None:
+            ch.recorder.stop()
+        try:
+            ch.imu.stop()
+        except BaseException:  # noqa: BLE001 - the IMU may be gone
+            pass
+        self.event("dut_aborted", level="error", ch=ch, message=f"{ch.name} ({ch.position}): {message}",
+                   resumable=True, hint=f"benchctl run --resume {self.run_dir}")
+        if ch.writer is not None:
+            with self.interrupts.critical():
+                ch.writer.update_meta(status="aborted", abort_reason=message, progress=self._progress_meta(ch))
+        with self.interrupts.critical():
+            self.writer.update_meta(duts=self._duts_meta())
+        if not self._active():
+            raise RunAborted(f"every DUT aborted (last: {ch.name}: {message})")
+
+    # ------------------------------------------------------------------ start
+    def _identify(self, ch: DutChannel) -> None:
+        """Open one IMU, name its DUT and open its recording."""
+        proc = self.procedure
+        ch.imu.open()
+        info = ch.imu.device_info()
+        serial = (self.dut if not self.multi else None) or ch.serial or info.serial
+        if self.multi:
+            if ch.run_dir is None:
+                taken = {c.run_dir.name for c in self.channels if c.run_dir is not None}
+                name = serial if serial not in taken else f"{serial}-{ch.position}"
+                ch.run_dir = self.run_dir / name
+            if self.resume is not None and (ch.run_dir / "imu.csv").exists():
+                ch.writer = RecordingWriter.reopen(ch.run_dir)
+                ch.writer.update_meta(status="running")
+                self._drop_incomplete_mountings(ch, ch.writer)
+            else:
+                meta = self._initial_meta()
+                meta["run"] = {"position": ch.position, "index": "../run.yaml"}
+                ch.writer = RecordingWriter(ch.run_dir, meta, EXTRA_COLUMNS)
+        recorded = (ch.writer.meta.get("imu") or {}).get("device_serial")
         if self.resume is not None and recorded and recorded != info.serial:
             raise RunAborted(f"the connected IMU reports serial {info.serial}, the run was started with "
                              f"{recorded}; connect the same unit to resume")
+        ch.serial = serial
         with self.interrupts.critical():
-            self.writer.update_meta(imu={"serial": serial, "device_serial": info.serial, "model": info.model,
-                                         "firmware": info.firmware})
-        self.event("imu_identified", serial=info.serial, model=info.model, firmware=info.firmware,
-                   dut=serial)
-        self._write_truth(serial)
-        imu.configure(proc.sample_rate_hz)
+            ch.writer.update_meta(imu={"serial": serial, "device_serial": info.serial, "model": info.model,
+                                       "firmware": info.firmware, **({"position": ch.position} if self.multi else {})})
+            if self.multi:
+                self.writer.update_meta(duts=self._duts_meta())
+        self.event("imu_identified", ch=ch, serial=info.serial, model=info.model, firmware=info.firmware,
+                   **({} if self.multi else {"dut": serial}))
+        self._write_truth(ch)
+        ch.imu.configure(proc.sample_rate_hz)
+        ch.status = "recording"
+
+    def _execute(self) -> None:
+        station, proc = self.station, self.procedure
+        table = station.table
+        for ch in self.channels:
+            if ch.status != "pending":
+                continue
+            try:
+                self._identify(ch)
+            except (DriverError, OSError, RunAborted) as exc:
+                if not self.multi:
+                    raise
+                if ch.writer is not None:
+                    ch.writer.close()
+                    ch.writer = None
+                self._imu_failed(ch, str(exc) if isinstance(exc, RunAborted) else f"{type(exc).__name__}: {exc}")
         table.connect()
         with table_safe_state(table, log_fn=lambda text: self.event("safe_stop", level="warning", message=text)):
             table.enable()
-            imu.start()
-            self.recorder = ImuRecorder(imu, self.writer, proc.sample_rate_hz, self.event, clock=self.clock,
-                                        read_timeout_s=getattr(imu, "timeout_s", 1.0))
-            self._align_clock_on_resume()
-            self.recorder.start()
-            first = self.recorder.wait_after(None, 10.0, self._check_recorder)
-            self.event("imu_streaming", first_t=first, rate_hz=proc.sample_rate_hz)
-            for index, mounting in enumerate(proc.mountings):
-                if index in self._completed:
+            for ch in self._active():
+                ch.imu.start()
+                ch.recorder = ImuRecorder(ch.imu, ch.writer, proc.sample_rate_hz,
+                                          lambda name, _ch=ch, **f: self.event(name, ch=_ch, **f),
+                                          clock=self.clock, read_timeout_s=getattr(ch.imu, "timeout_s", 1.0))
+                self._align_clock_on_resume(ch)
+                ch.recorder.start()
+            for ch in self._active():
+                try:
+                    first = ch.recorder.wait_after(None, 10.0, lambda: self._check_recorders(ch))
+                except _DutDropped:
                     continue
-                self._mounting(index, mounting)
+                except RunAborted as exc:
+                    self._imu_failed(ch, str(exc))
+                    continue
+                self.event("imu_streaming", ch=ch, first_t=first, rate_hz=proc.sample_rate_hz)
+            for index, mounting in enumerate(proc.mountings):
+                participants = [ch for ch in self._active() if index not in ch.completed]
+                if participants:
+                    self._mounting(index, mounting, participants)
             self._stop_table()
             self.event("table_stopped", message="all mountings done")
         self.event("table_disabled")
 
-    def _align_clock_on_resume(self) -> None:
+    def _align_clock_on_resume(self, ch: DutChannel) -> None:
         """A resumed run's IMU session may restart its sample clock: offset it past the recorded data."""
-        last = self.writer.last_t
+        last = ch.writer.last_t
         if last is None:
             return
-        s = self.station.imu.read(5.0)
+        s = ch.imu.read(5.0)
         offset = 0.0
         if s.t <= last:
             offset = last - s.t + 1.0  # 1 s gap between the sessions, on the IMU clock
-            self.event("imu_time_offset", offset_s=offset,
+            self.event("imu_time_offset", ch=ch, offset_s=offset,
                        message=f"new IMU session started its clock at {s.t} s, before the recorded data ends "
                                f"({last} s); its samples are shifted by {offset} s")
-        self.recorder.time_offset_s = offset
-        self.recorder._take(s)
+        ch.recorder.time_offset_s = offset
+        ch.recorder._take(s)
 
     # ------------------------------------------------------------------ one mounting
-    def _mounting(self, index: int, mounting: Mounting) -> None:
+    def _mounting(self, index: int, mounting: Mounting, participants: list[DutChannel]) -> None:
         total = len(self.procedure.mountings)
         number = index + 1
         # Hands go on the table now: the motor is unpowered (idle) until the operator confirms.
@@ -269,19 +499,26 @@ class Runner:
         while True:
             try:
                 self.event("mounting_start", mounting=number, name=mounting.name)
-                self._steps(index, mounting)
+                self._steps(index, mounting, participants)
                 break
             except _RestartMounting:
+                dropped = 0
                 with self.interrupts.critical():
-                    dropped = self.writer.remove_segments(number)
-                self.event("mounting_restart", mounting=number, dropped_segments=len(dropped))
+                    for ch in participants:
+                        dropped += len(ch.writer.remove_segments(number))
+                self.event("mounting_restart", mounting=number, dropped_segments=dropped)
         self._stop_table()
-        self._completed.append(index)
-        with self.interrupts.critical():
-            self.writer.update_meta(progress=self._progress_meta())
+        for ch in participants:
+            if ch.active:
+                ch.completed.append(index)
+                with self.interrupts.critical():
+                    ch.writer.update_meta(progress=self._progress_meta(ch))
+        if self.multi:
+            with self.interrupts.critical():
+                self.writer.update_meta(duts=self._duts_meta())
         self.event("mounting_end", mounting=number, name=mounting.name)
 
-    def _steps(self, index: int, mounting: Mounting) -> None:
+    def _steps(self, index: int, mounting: Mounting, participants: list[DutChannel]) -> None:
         number = index + 1
         accel = 1.0
         for s_index, step in enumerate(mounting.steps):
@@ -297,64 +534,86 @@ class Runner:
                 self._stop_table(accel)
                 target = 0.0
             self._wait_virtual(step.settle_s, label + " settling", target)
-            start = self._hold(step.duration_s, target, label)
-            end = self.recorder.last_at_or_before(start + step.duration_s)
-            seg = Segment(mounting=number, kind=step.kind, start=start, end=end,
-                          rate=step.rate_rad_s if isinstance(step, SpinStep) else None)
-            with self.interrupts.critical():
-                self.recorder.flush()  # the segment must lie within the data on disk
-                self.writer.add_segment(seg)
-            self.event("step_end", mounting=number, step=s_index + 1, kind=step.kind, start=start, end=end,
-                       samples=self.recorder.n_samples)
+            starts = self._hold(step.duration_s, target, label, participants)
+            for ch, start in starts.items():
+                end = ch.recorder.last_at_or_before(start + step.duration_s)
+                seg = Segment(mounting=number, kind=step.kind, start=start, end=end,
+                              rate=step.rate_rad_s if isinstance(step, SpinStep) else None)
+                with self.interrupts.critical():
+                    ch.recorder.flush()  # the segment must lie within the data on disk
+                    ch.writer.add_segment(seg)
+                self.event("step_end", ch=ch, mounting=number, step=s_index + 1, kind=step.kind, start=start,
+                           end=end, samples=ch.recorder.n_samples)
             self._bench_done_s += step.duration_s + step.settle_s
 
     # ------------------------------------------------------------------ motion and waiting
-    def _check_recorder(self) -> None:
-        if self.recorder is not None and self.recorder.error is not None:
-            exc = self.recorder.error
-            raise RunAborted(f"IMU: {type(exc).__name__}: {exc}")
+    def _check_recorders(self, waiting_for: DutChannel | None = None) -> None:
+        """A recorder that stopped with an error fails its IMU (:meth:`_imu_failed`); raises _DutDropped when
+        the DUT being waited for is no longer recording."""
+        for ch in self._active():
+            if ch.recorder is not None and ch.recorder.error is not None:
+                exc = ch.recorder.error
+                self._imu_failed(ch, f"IMU: {type(exc).__name__}: {exc}")
+        if waiting_for is not None and not waiting_for.active:
+            raise _DutDropped
 
-    def _poll(self, label: str, target: float | None, left_s: float | None = None) -> float:
+    def _progress_state(self, label: str, rate: float, target: float | None, left_s: float | None) -> dict:
+        state = {"step": label, "rate_rad_s": rate, "target_rad_s": target, "left_s": left_s,
+                 "samples": sum(ch.recorder.n_samples for ch in self.channels if ch.recorder),
+                 "bench_done_s": self._bench_done_s, "bench_total_s": self.procedure.bench_time_s(),
+                 "t": self.clock.now()}
+        if self.multi:
+            state["duts"] = [{"position": ch.position, "serial": ch.serial, "status": ch.status,
+                              "samples": ch.recorder.n_samples if ch.recorder else 0,
+                              "lost_samples": ch.recorder.lost_samples if ch.recorder else 0}
+                             for ch in self.channels]
+        return state
+
+    def _poll(self, label: str, target: float | None, left_s: float | None = None,
+              waiting_for: DutChannel | None = None) -> float:
         """One supervision tick: interrupts, IMU health, table state; returns the table rate (rad/s)."""
         self._handle_interrupt_in_motion()
-        self._check_recorder()
+        self._check_recorders(waiting_for)
         state = self.station.table.state()  # raises TableFault when the drive faulted
         if state.fault:
             raise TableFault(f"table reports a fault: {state.fault}")
         self._record_table(state)
         self._check_lag()
-        self.reporter.progress({"step": label, "rate_rad_s": state.rate_rad_s, "target_rad_s": target,
-                                "left_s": left_s, "samples": self.recorder.n_samples if self.recorder else 0,
-                                "bench_done_s": self._bench_done_s,
-                                "bench_total_s": self.procedure.bench_time_s(), "t": self.clock.now()})
+        self.reporter.progress(self._progress_state(label, state.rate_rad_s, target, left_s))
         return state.rate_rad_s
 
     def _record_table(self, state) -> None:
-        """Append the table feedback to table.csv, its time put on the IMU clock (the recording's time base)."""
-        rec = self.recorder
-        if rec is None or rec.latest_t is None:
-            return
-        t = rec.imu_time_of(state.t)
-        last = self.writer.last_table_t
-        if last is None or t > last:
+        """Append the table feedback to table.csv, its time put on the IMU clock (the recording's time base);
+        with several DUTs to each DUT's table.csv on its own IMU clock, and to RUN/table.csv on the host clock."""
+        if self.multi:
             with self.interrupts.critical():
-                self.writer.append_table(t, state.angle_rad, state.rate_rad_s)
+                self.writer.append_table(state.t, state.angle_rad, state.rate_rad_s)
+        for ch in self._active():
+            rec = ch.recorder
+            if rec is None or rec.latest_t is None:
+                continue
+            t = rec.imu_time_of(state.t)
+            last = ch.writer.last_table_t
+            if last is None or t > last:
+                with self.interrupts.critical():
+                    ch.writer.append_table(t, state.angle_rad, state.rate_rad_s)
 
     LAG_WARNING_S = 10.0
 
     def _check_lag(self) -> None:
-        """Warn once when IMU samples arrive more than LAG_WARNING_S of IMU clock late: the host cannot keep up
-        (on the simulated station: the virtual clock runs too fast for this machine)."""
-        rec = self.recorder
-        if rec is None or rec.latest_t is None or self._lag_warned:
-            return
-        lag = rec.imu_time_of(self.clock.now()) - rec.latest_t
-        if lag > self.LAG_WARNING_S:
-            self._lag_warned = True
-            speed = getattr(self.clock, "speed", 1.0)
-            hint = f"; try a lower --speed than {speed:g}" if speed > 1 else ""
-            self.event("imu_lag", level="warning", lag_s=lag,
-                       message=f"IMU samples arrive {lag:.1f} s late: this host is not keeping up{hint}")
+        """Warn once per IMU when its samples arrive more than LAG_WARNING_S of IMU clock late: the host cannot
+        keep up (on the simulated station: the virtual clock runs too fast for this machine)."""
+        for ch in self._active():
+            rec = ch.recorder
+            if rec is None or rec.latest_t is None or ch.lag_warned:
+                continue
+            lag = rec.imu_time_of(self.clock.now()) - rec.latest_t
+            if lag > self.LAG_WARNING_S:
+                ch.lag_warned = True
+                speed = getattr(self.clock, "speed", 1.0)
+                hint = f"; try a lower --speed than {speed:g}" if speed > 1 else ""
+                self.event("imu_lag", level="warning", ch=ch, lag_s=lag,
+                           message=f"IMU samples arrive {lag:.1f} s late: this host is not keeping up{hint}")
 
     def _tolerance(self, rate: float) -> float:
         return max(0.01, 2e-3 * abs(rate))
@@ -397,51 +656,99 @@ class Runner:
 
     MAX_SEGMENT_RETRIES = 3
 
-    def _hold(self, duration: float, target: float, label: str) -> float:
-        """Record ``duration`` s of IMU clock from the first sample measured after now; returns the segment's
-        start. A segment is recorded again (up to MAX_SEGMENT_RETRIES times, then the run aborts) when IMU
-        samples go missing inside it (solvers may assume a uniform grid), when the table rate feedback leaves
-        the tolerance, or when the IMU itself did not see steady motion (:func:`unsteady_segment`)."""
+    def _hold(self, duration: float, target: float, label: str,
+              participants: list[DutChannel]) -> dict[DutChannel, float]:
+        """Record ``duration`` s of each participant's IMU clock from its first sample measured after now; returns
+        each DUT's segment start. A segment is recorded again (up to MAX_SEGMENT_RETRIES times) when the table
+        rate feedback leaves the tolerance (for every DUT: the motion is shared), or, for the DUTs concerned only,
+        when IMU samples go missing inside it (solvers may assume a uniform grid) or the IMU itself did not see
+        steady motion (:func:`unsteady_segment`). Past the retries the run aborts for a table problem; a DUT's
+        own problem aborts that DUT (:meth:`_imu_failed`)."""
         tol = 5 * self._tolerance(target)
-        problem: dict = {}
+        done: dict[DutChannel, float] = {}
+        pending = list(participants)
+        problems: dict[DutChannel, dict] = {}
+        common: dict = {}
         for attempt in range(self.MAX_SEGMENT_RETRIES + 1):
+            pending = [ch for ch in pending if ch.active]
+            if not pending:
+                break
             # The segment starts with the first sample *measured* after now (the settling time is over), not the
             # first to arrive: under a fast virtual clock samples arrive seconds of virtual time late.
-            t_now = self.recorder.imu_time_of(self.clock.now())
-            start = self.recorder.wait_after(t_now, 10.0, lambda: self._poll(label, target))
-            self.event("segment_start", start=start, attempt=attempt + 1, target_rad_s=target)
-            n_gaps = len(self.recorder.gaps)
-            end = start + duration
+            t_host = self.clock.now()
+            starts: dict[DutChannel, float] = {}
+            for ch in pending:
+                try:
+                    t_now = ch.recorder.imu_time_of(t_host)
+                    starts[ch] = ch.recorder.wait_after(t_now, 10.0, lambda _ch=ch: self._poll(label, target,
+                                                                                               waiting_for=_ch))
+                except _DutDropped:
+                    continue
+                except RunAborted as exc:
+                    self._imu_failed(ch, str(exc))
+                    continue
+                self.event("segment_start", ch=ch, start=starts[ch], attempt=attempt + 1, target_rad_s=target)
+            n_gaps = {ch: len(ch.recorder.gaps) for ch in starts}
             edge = min(0.5, duration / 4)  # s of IMU clock at each end of the segment for the steadiness check
-            rate_at_start = None
+            rate_at_start: dict[DutChannel, float | None] = {}
+            finished: dict[DutChannel, dict | None] = {}
+            common = {}
             while True:
-                new_gaps = [g for g in self.recorder.gaps[n_gaps:] if g[1] <= end]
-                if new_gaps:
-                    problem = dict(gap=list(new_gaps[0]), message=f"{label}: IMU samples missing inside the "
-                                                                  "segment; recording it again")
+                left = None
+                for ch, start in starts.items():
+                    if ch in finished:
+                        continue
+                    if not ch.active:
+                        finished[ch] = {"message": "aborted"}
+                        continue
+                    rec, end = ch.recorder, start + duration
+                    new_gaps = [g for g in rec.gaps[n_gaps[ch]:] if g[1] <= end]
+                    if new_gaps:
+                        finished[ch] = dict(gap=list(new_gaps[0]), message=f"{label}: IMU samples missing inside "
+                                                                           "the segment; recording it again")
+                        continue
+                    latest = rec.latest_t
+                    if rate_at_start.get(ch) is None and latest is not None and latest >= start + edge:
+                        rate_at_start[ch] = rec.mean_rate(start, start + edge)
+                    if latest is not None and latest >= end:
+                        finished[ch] = unsteady_segment(target, rate_at_start.get(ch), rec.mean_rate(end - edge, end),
+                                                        label)
+                        continue
+                    if latest is not None:
+                        left = end - latest if left is None else max(left, end - latest)
+                if len(finished) == len(starts):
                     break
-                latest = self.recorder.latest_t
-                if rate_at_start is None and latest is not None and latest >= start + edge:
-                    rate_at_start = self.recorder.mean_rate(start, start + edge)
-                if latest is not None and latest >= end:
-                    rate_at_end = self.recorder.mean_rate(end - edge, end)
-                    problem = unsteady_segment(target, rate_at_start, rate_at_end, label)
-                    if problem is None:
-                        return start
-                    break
-                measured = self._poll(label, target, None if latest is None else end - latest)
+                measured = self._poll(label, target, left)
                 if abs(measured - target) > tol:
-                    problem = dict(target_rad_s=target, measured_rad_s=measured,
-                                   message=f"{label}: table rate {measured:.4f} rad/s, commanded {target} rad/s "
-                                           f"(tolerance {tol:.3g} rad/s); recording it again")
-                    self.event("rate_deviation", level="warning", **problem)
+                    common = dict(target_rad_s=target, measured_rad_s=measured,
+                                  message=f"{label}: table rate {measured:.4f} rad/s, commanded {target} rad/s "
+                                          f"(tolerance {tol:.3g} rad/s); recording it again")
+                    self.event("rate_deviation", level="warning", **common)
                     self._wait_virtual(1.0, label + " settling again", target)
                     break
                 self.clock.sleep(self.poll_s)
-            if attempt < self.MAX_SEGMENT_RETRIES:
-                self.event("segment_retry", level="warning", start=start, attempt=attempt + 1, **problem)
-        raise RunAborted(f"{label}: no clean segment in {self.MAX_SEGMENT_RETRIES + 1} attempts "
-                         f"({problem['message']})")
+            if not common:
+                for ch, problem in finished.items():
+                    if problem is None:
+                        done[ch] = starts[ch]
+                    elif ch.active:
+                        problems[ch] = problem
+            pending = [ch for ch in pending if ch not in done and ch.active]
+            if pending and attempt < self.MAX_SEGMENT_RETRIES:
+                if common:
+                    self.event("segment_retry", level="warning", start=min(starts.values(), default=None),
+                               attempt=attempt + 1, **common)
+                else:
+                    for ch in pending:
+                        self.event("segment_retry", level="warning", ch=ch, start=starts.get(ch),
+                                   attempt=attempt + 1, **problems[ch])
+        if common and pending:
+            raise RunAborted(f"{label}: no clean segment in {self.MAX_SEGMENT_RETRIES + 1} attempts "
+                             f"({common['message']})")
+        for ch in pending:
+            self._imu_failed(ch, f"{label}: no clean segment in {self.MAX_SEGMENT_RETRIES + 1} attempts "
+                                 f"({problems[ch]['message']})")
+        return done
 
     # ------------------------------------------------------------------ Ctrl-C
     def _handle_interrupt_in_motion(self) -> None:
@@ -472,62 +779,64 @@ class Runner:
         raise RunAborted("operator aborted after Ctrl-C")
 
     # ------------------------------------------------------------------ solve and verdict
-    def _solve(self) -> RunResult:
+    def _solve(self, ch: DutChannel) -> RunResult:
+        """Solve one DUT's recording, judge it, write its report and store it."""
         from benchctl.solve import solve_recording
 
         proc = self.procedure
         try:
-            recording = read_recording(self.run_dir)
+            recording = read_recording(ch.run_dir)
             cal = solve_recording(recording, method=proc.methods[0], gauge=proc.gauge)
-            path = self.run_dir / "calibration.yaml"
+            path = ch.run_dir / "calibration.yaml"
             cal.write(path)
-            self.event("solved", method=proc.methods[0], file=str(path), residuals=dict(cal.residuals))
+            self.event("solved", ch=ch, method=proc.methods[0], file=str(path), residuals=dict(cal.residuals))
         except Exception as exc:  # noqa: BLE001 - any solver failure is reported, the recording stays
             message = f"solving failed: {type(exc).__name__}: {exc}"
-            self.event("solve_error", level="error", message=message, hint=f"benchctl solve {self.run_dir}")
-            self.writer.update_meta(result={"verdict": None, "error": message})
-            return RunResult(EXIT_ABORTED, "complete", run_dir=self.run_dir, message=message)
+            self.event("solve_error", ch=ch, level="error", message=message, hint=f"benchctl solve {ch.run_dir}")
+            ch.writer.update_meta(result={"verdict": None, "error": message})
+            return RunResult(EXIT_ABORTED, "complete", run_dir=ch.run_dir, message=message)
         # The other methods are for comparison: one that fails (an EKF that diverges) is reported, not fatal.
         comparisons = []
         for method in proc.methods[1:]:
             try:
                 other = solve_recording(recording, method=method, gauge=proc.gauge)
-                path = self.run_dir / f"calibration-{method}.yaml"
+                path = ch.run_dir / f"calibration-{method}.yaml"
                 other.write(path)
                 comparisons.append(other)
-                self.event("solved", method=method, file=str(path), residuals=dict(other.residuals))
+                self.event("solved", ch=ch, method=method, file=str(path), residuals=dict(other.residuals))
             except Exception as exc:  # noqa: BLE001
-                self.event("solve_error", level="warning", method=method,
+                self.event("solve_error", ch=ch, level="warning", method=method,
                            message=f"{method} (comparison only) failed: {type(exc).__name__}: {exc}")
         verdicts = proc.limits.evaluate(cal)
         verdict = overall_verdict(verdicts)
-        self.writer.update_meta(result={"verdict": verdict, "method": proc.methods[0],
-                                        "checks": [{"name": v.name, "value": v.value, "limit": v.limit,
-                                                    "verdict": v.verdict} for v in verdicts]})
+        ch.writer.update_meta(result={"verdict": verdict, "method": proc.methods[0],
+                                      "checks": [{"name": v.name, "value": v.value, "limit": v.limit,
+                                                  "verdict": v.verdict} for v in verdicts]})
         try:
             from benchctl.calib.model import Calibration
             from benchctl.report import write_report
             from benchctl.solve import trace_record
 
-            truth_path = self.run_dir / "sim-truth.yaml"
+            truth_path = ch.run_dir / "sim-truth.yaml"
             truth = Calibration.read(truth_path) if truth_path.exists() else None
-            report = write_report(self.run_dir / "report.html", cal, verdicts, verdict, recording,
+            report = write_report(ch.run_dir / "report.html", cal, verdicts, verdict, recording,
                                   trace_record(recording), comparisons, truth)
-            self.event("report", file=str(report))
+            self.event("report", ch=ch, file=str(report))
         except Exception as exc:  # noqa: BLE001 - the result stands without its HTML page
-            self.event("report_error", level="warning", message=f"report.html not written: {exc}")
+            self.event("report_error", ch=ch, level="warning", message=f"report.html not written: {exc}")
         if self.store_path is not None:
             try:
                 from benchctl.store import ResultStore
 
                 with ResultStore(self.store_path) as store:
-                    self.event("stored", database=str(self.store_path),
-                               id=store.add(cal, verdict, str(self.run_dir)))
+                    self.event("stored", ch=ch, database=str(self.store_path),
+                               id=store.add(cal, verdict, str(ch.run_dir)))
             except Exception as exc:  # noqa: BLE001 - the run directory holds the result regardless
-                self.event("store_error", level="warning", message=f"result not stored in {self.store_path}: {exc}")
-        self.event("verdict", verdict=verdict, checks=[list(v) for v in verdicts])
+                self.event("store_error", ch=ch, level="warning",
+                           message=f"result not stored in {self.store_path}: {exc}")
+        self.event("verdict", ch=ch, verdict=verdict, checks=[list(v) for v in verdicts])
         return RunResult(EXIT_FAIL if verdict == "FAIL" else EXIT_PASS, "complete", verdict, verdicts,
-                         self.run_dir, cal)
+                         ch.run_dir, cal)
 
 
 def unsteady_segment(target: float, rate_at_start: float | None, rate_at_end: float | None,
@@ -562,6 +871,30 @@ def resume_info(run_dir: str | Path) -> dict:
         raise RunAborted(f"{path}: not a run made by benchctl run (no 'procedure' entry)")
     if meta.get("status") == "complete":
         raise RunAborted(f"{run_dir}: the run is complete; nothing to resume (solve it with benchctl solve)")
+    if meta.get("format") == RUN_FORMAT:
+        return _multi_resume_info(run_dir)
     completed = [int(m) - 1 for m in (meta.get("progress") or {}).get("completed_mountings", [])]
     return {"meta": meta, "completed": completed}
+
+
+def _multi_resume_info(run_dir: Path) -> dict:
+    """Per fixture position: the mountings its own recording completed (0-based), from ``RUN/<serial>/run.yaml``
+    (the DUT's recording is what counts, not the index)."""
+    import yaml
+
+    from benchctl.recording import RecordingError
+
+    try:
+        meta = read_run_index(run_dir)
+    except RecordingError as exc:
+        raise RunAborted(str(exc)) from None
+    duts = {}
+    for entry in meta["duts"]:
+        completed: list[int] = []
+        if entry.get("dir") and (run_dir / entry["dir"] / "run.yaml").exists():
+            dut_meta = yaml.safe_load((run_dir / entry["dir"] / "run.yaml").read_text(encoding="utf-8")) or {}
+            completed = [int(m) - 1 for m in (dut_meta.get("progress") or {}).get("completed_mountings", [])]
+        duts[str(entry["position"])] = {"completed": completed, "status": entry.get("status"),
+                                        "serial": entry.get("serial"), "dir": entry.get("dir")}
+    return {"meta": meta, "completed": [], "duts": duts}
 

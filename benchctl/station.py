@@ -18,6 +18,17 @@ options are refused with the list of known ones. The simulated station instead s
 and runs the emulated MTi (Xbus on a pty) and the emulated ODrive (CAN Simple on a python-can virtual bus)
 behind the *real* drivers, all on one :class:`benchctl.clock.VirtualClock` (``realtime``: the wall clock).
 With no station file, :func:`simulated_station_config` gives that station.
+
+Several IMUs on one fixture (a production table) are listed instead of ``imu``, each with the position it sits
+in on the fixture (the run records each into ``RUN/<serial>/``, DESIGN.md section 8)::
+
+    imus:
+      - {position: A, driver: xsens-serial, port: /dev/ttyUSB0}
+      - {position: B, driver: xsens-can, channel: can1}
+    on_imu_fault: abort-dut          # abort-dut (default): only that DUT ends aborted; abort-run: the whole run
+
+and the simulated station takes ``simulated: {imus: N}`` (1 to 8 emulated MTis, each on its own pty, with
+independent true errors and fixture errors, all on the one simulated shaft).
 """
 
 from __future__ import annotations
@@ -36,9 +47,12 @@ from benchctl.yamlpos import YamlDocument
 FORMAT = "benchctl-station/1"
 SITE_KEYS = ("gravity", "latitude_deg", "shaft_azimuth_deg", "earth_rate")
 SIM_KEYS = ("speed", "seed", "grade", "tilt_deg", "fixture_deg", "sigma_f", "sigma_w", "wobble_rad",
-            "device_id")
+            "device_id", "imus")
 SIM_DEFAULTS: dict[str, Any] = {"speed": 50.0, "seed": 1, "grade": "mems", "tilt_deg": 0.0, "fixture_deg": 2.0,
-                                "sigma_f": 1e-3, "sigma_w": 1e-3, "wobble_rad": 0.0, "device_id": None}
+                                "sigma_f": 1e-3, "sigma_w": 1e-3, "wobble_rad": 0.0, "device_id": None,
+                                "imus": None}
+MAX_SIM_IMUS = 8
+IMU_FAULT_POLICIES = ("abort-dut", "abort-run")
 # Options a station file may not set: the station itself provides them.
 _RESERVED_OPTIONS = {"clock", "bus", "self"}
 # Firmware endpoint id of axis0.controller.config.vel_ramp_rate used by the simulated ODrive: with it the
@@ -70,20 +84,48 @@ class StationConfig:
     simulated: dict | None
     path: Path | None = None
     sha256: str = ""
+    imus: tuple["ImuSlot", ...] = ()  # several IMUs on the fixture (``imus:``); empty for a single ``imu:``
+    on_imu_fault: str = "abort-dut"
+
+    @property
+    def multi(self) -> bool:
+        """Several-DUT layout (``RUN/<serial>/``): the file lists ``imus:`` or says ``simulated: {imus: N}``."""
+        return bool(self.imus) or bool(self.simulated and self.simulated.get("imus"))
+
+    def positions(self) -> list[str]:
+        """Fixture position names, in order (one unnamed position for a single IMU)."""
+        if self.imus:
+            return [slot.position for slot in self.imus]
+        if self.simulated and self.simulated.get("imus"):
+            return [f"P{i + 1}" for i in range(int(self.simulated["imus"]))]
+        return [""]
 
     def describe(self) -> dict:
         """The ``station`` entry of run.yaml."""
         out: dict[str, Any] = {"id": self.id}
+        if self.multi:
+            out["on_imu_fault"] = self.on_imu_fault
         if self.path is not None:
             out["file"] = str(Path(self.path).resolve())  # absolute: a resume may start elsewhere
             out["sha256"] = self.sha256
         if self.simulated is not None:
             # the real drivers, talking to emulated devices (MTi on a pty, ODrive on a virtual CAN bus)
             out.update(imu="xsens-serial", table="odrive-can", simulated=dict(self.simulated))
+        elif self.imus:
+            out.update(imus=[{"position": slot.position, "driver": slot.spec.name, **slot.spec.options}
+                             for slot in self.imus], table=self.table.name, table_options=dict(self.table.options))
         else:
             out.update(imu=self.imu.name, table=self.table.name,
                        imu_options=dict(self.imu.options), table_options=dict(self.table.options))
         return out
+
+
+@dataclass(frozen=True)
+class ImuSlot:
+    """One IMU of a several-IMU fixture: its position name and its driver."""
+
+    position: str
+    spec: DriverSpec
 
 
 def simulated_station_config(**overrides) -> StationConfig:
@@ -107,7 +149,7 @@ def load_station(path: str | os.PathLike) -> StationConfig:
         raise StationError(f"{path}: cannot read the station file ({exc.strerror})") from None
     doc = YamlDocument(raw.decode("utf-8", errors="replace"), str(path), StationError)
     data = doc.data
-    allowed = ("format", "id", "description", "site", "imu", "table", "simulated")
+    allowed = ("format", "id", "description", "site", "imu", "imus", "on_imu_fault", "table", "simulated")
     if not isinstance(data, dict):
         raise doc.error((), f"expected a mapping with keys {', '.join(allowed)}, got {type(data).__name__}")
     for key in data:
@@ -123,9 +165,12 @@ def load_station(path: str | os.PathLike) -> StationConfig:
         raise doc.error(("id",), f"expected a station id (text), got {station_id!r}")
     site = _site(doc, data.get("site"))
     sha = hashlib.sha256(raw).hexdigest()
+    on_imu_fault = data.get("on_imu_fault", "abort-dut")
+    if on_imu_fault not in IMU_FAULT_POLICIES:
+        raise doc.error(("on_imu_fault",), f"expected one of {', '.join(IMU_FAULT_POLICIES)}, got {on_imu_fault!r}")
 
     if "simulated" in data:
-        for key in ("imu", "table"):
+        for key in ("imu", "imus", "table"):
             if key in data:
                 raise doc.error((key,), "a simulated station has no real drivers; expected either 'simulated' "
                                         "or 'imu' and 'table'")
@@ -144,22 +189,48 @@ def load_station(path: str | os.PathLike) -> StationConfig:
             elif key in ("seed", "device_id"):
                 if not isinstance(value, int) or isinstance(value, bool) or value < 0:
                     raise doc.error(("simulated", key), f"expected an integer >= 0, got {value!r}")
+            elif key == "imus":
+                if not isinstance(value, int) or isinstance(value, bool) or not 1 <= value <= MAX_SIM_IMUS:
+                    raise doc.error(("simulated", key), f"expected the number of emulated IMUs, 1 to "
+                                                        f"{MAX_SIM_IMUS}, got {value!r}")
             elif not _is_number(value) or not math.isfinite(value) or (key == "speed" and value <= 0) or (
                     key != "tilt_deg" and value < 0):
                 what = "a speed-up factor > 0" if key == "speed" else "a number" if key == "tilt_deg" else "a number >= 0"
                 raise doc.error(("simulated", key), f"expected {what}, got {value!r}")
         return StationConfig(id=str(station_id), imu=None, table=None, site=site,
-                             simulated={**SIM_DEFAULTS, **sim}, path=path, sha256=sha)
+                             simulated={**SIM_DEFAULTS, **sim}, path=path, sha256=sha, on_imu_fault=on_imu_fault)
 
     from drivers import IMU_DRIVERS, TABLE_DRIVERS, load_imu_driver, load_table_driver
 
-    specs = {}
-    for key, registry, loader in (("imu", IMU_DRIVERS, load_imu_driver), ("table", TABLE_DRIVERS, load_table_driver)):
-        if key not in data:
-            raise doc.error((), f"missing required key {key!r} (or 'simulated' for the simulated station)")
-        specs[key] = _driver_spec(doc, key, data[key], registry, loader)
-    return StationConfig(id=str(station_id), imu=specs["imu"], table=specs["table"], site=site, simulated=None,
-                         path=path, sha256=sha)
+    if "imu" in data and "imus" in data:
+        raise doc.error(("imus",), "give either 'imu' (one IMU) or 'imus' (a list, one per fixture position)")
+    slots: list[ImuSlot] = []
+    if "imus" in data:
+        raw_imus = data["imus"]
+        if not isinstance(raw_imus, list) or not raw_imus:
+            raise doc.error(("imus",), f"expected a list of {{position, driver, options...}}, got {raw_imus!r}")
+        for i, item in enumerate(raw_imus):
+            if not isinstance(item, dict) or "position" not in item:
+                raise doc.error(("imus", i), "expected a mapping with 'position' (its place on the fixture), "
+                                             f"'driver' and the driver's options, got {item!r}")
+            position = item["position"]
+            if not isinstance(position, (str, int)) or isinstance(position, bool) or not str(position).strip() \
+                    or "/" in str(position):
+                raise doc.error(("imus", i, "position"), f"expected a position name (text, no '/'), got "
+                                                         f"{position!r}")
+            if str(position) in [slot.position for slot in slots]:
+                raise doc.error(("imus", i, "position"), f"position {position!r} is listed twice")
+            spec = _driver_spec(doc, ("imus", i), {k: v for k, v in item.items() if k != "position"},
+                                IMU_DRIVERS, load_imu_driver, what="imu")
+            slots.append(ImuSlot(str(position), spec))
+    elif "imu" not in data:
+        raise doc.error((), "missing required key 'imu' (or 'imus', or 'simulated' for the simulated station)")
+    if "table" not in data:
+        raise doc.error((), "missing required key 'table' (or 'simulated' for the simulated station)")
+    imu = _driver_spec(doc, "imu", data["imu"], IMU_DRIVERS, load_imu_driver) if "imu" in data else None
+    table = _driver_spec(doc, "table", data["table"], TABLE_DRIVERS, load_table_driver)
+    return StationConfig(id=str(station_id), imu=imu, table=table, site=site, simulated=None,
+                         path=path, sha256=sha, imus=tuple(slots), on_imu_fault=on_imu_fault)
 
 
 def _site(doc: YamlDocument, raw: Any) -> dict:
@@ -184,30 +255,33 @@ def _site(doc: YamlDocument, raw: Any) -> dict:
     return out
 
 
-def _driver_spec(doc: YamlDocument, key: str, raw: Any, registry: dict, loader) -> DriverSpec:
+def _driver_spec(doc: YamlDocument, key, raw: Any, registry: dict, loader, what: str | None = None) -> DriverSpec:
+    """``key``: the key (or key path, a tuple) of the driver's mapping; ``what``: imu or table (default: key)."""
+    what = what or key
+    path = key if isinstance(key, tuple) else (key,)
     if not isinstance(raw, dict):
-        raise doc.error((key,), f"expected a mapping with 'driver' and its options, got {raw!r}")
+        raise doc.error(path, f"expected a mapping with 'driver' and its options, got {raw!r}")
     if "driver" not in raw:
-        raise doc.error((key,), f"missing required key 'driver' (one of {', '.join(sorted(registry))})")
+        raise doc.error(path, f"missing required key 'driver' (one of {', '.join(sorted(registry))})")
     name = raw["driver"]
     if name not in registry:
-        raise doc.error((key, "driver"), f"unknown {key} driver {name!r}; expected one of {', '.join(sorted(registry))}")
+        raise doc.error(path + ("driver",), f"unknown {what} driver {name!r}; expected one of {', '.join(sorted(registry))}")
     options = {k: v for k, v in raw.items() if k != "driver"}
     try:
         cls = loader(name)
     except ImportError as exc:
-        raise doc.error((key, "driver"), f"driver {name!r} is not available in this installation ({exc})") from None
+        raise doc.error(path + ("driver",), f"driver {name!r} is not available in this installation ({exc})") from None
     params = {p.name: p for p in inspect.signature(cls.__init__).parameters.values()
               if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
     known = sorted(set(params) - _RESERVED_OPTIONS)
     for option, p in params.items():
         if option not in _RESERVED_OPTIONS and p.default is inspect.Parameter.empty and option not in options:
-            raise doc.error((key,), f"missing required option {option!r} for driver {name}")
+            raise doc.error(path, f"missing required option {option!r} for driver {name}")
     for option, value in options.items():
         if option in _RESERVED_OPTIONS:
-            raise doc.error((key, option), f"option {option!r} is set by the station, not the file")
+            raise doc.error(path + (option,), f"option {option!r} is set by the station, not the file")
         if option not in params:
-            raise doc.error((key, option), f"unknown option {option!r} for driver {name}; expected one of "
+            raise doc.error(path + (option,), f"unknown option {option!r} for driver {name}; expected one of "
                                            f"{', '.join(known)}")
         default = params[option].default
         if default is not inspect.Parameter.empty and default is not None:
@@ -220,28 +294,41 @@ def _driver_spec(doc: YamlDocument, key: str, raw: Any, registry: dict, loader) 
             else:
                 ok = True
             if not ok:
-                raise doc.error((key, option), f"expected {type(default).__name__} like the driver's default "
+                raise doc.error(path + (option,), f"expected {type(default).__name__} like the driver's default "
                                                f"{default!r}, got {value!r}")
     return DriverSpec(name=name, options=options)
 
 
 # ============================================================================================== live station
+@dataclass
+class StationImu:
+    """One IMU of a live station: its fixture position, its driver and, when simulated, its emulator and world."""
+
+    position: str
+    driver: Any
+    emulator: Any = None
+    world: Any = None
+
+
 class Station:
     """Drivers (and, when simulated, the emulated devices and the world) ready to run a procedure.
 
-    Use as a context manager: ``open()`` starts the emulators (simulated) and the drivers' ports; ``close()``
-    releases everything, whatever happened. The runner brings the table to a safe state itself.
+    ``imus``: every IMU on the fixture (one for a single-IMU station; ``imu`` is the first). Use as a context
+    manager: ``open()`` starts the emulators (simulated) and the drivers' ports; ``close()`` releases everything,
+    whatever happened. The runner brings the table to a safe state itself.
     """
 
-    def __init__(self, config: StationConfig, clock, imu, table, *, world=None, closers=(), site: dict):
+    def __init__(self, config: StationConfig, clock, imu, table, *, world=None, closers=(), site: dict,
+                 imus: list[StationImu] | None = None):
         self.config = config
         self.clock = clock
-        self.imu = imu
+        self.imus = imus if imus is not None else [StationImu("", imu, None, world)]
+        self.imu = self.imus[0].driver
         self.table = table
-        self.world = world
+        self.world = world if world is not None else self.imus[0].world
         self.site = site
         self._closers = list(closers)
-        self.imu_emulator = None
+        self.imu_emulator = self.imus[0].emulator
         self.drive_emulator = None
 
     @property
@@ -249,24 +336,28 @@ class Station:
         return self.world is not None
 
     def remount(self, axis: str | None) -> None:
-        """The simulated operator fixes the IMU with ``axis`` along the shaft; a real station does nothing (the
-        technician did it before confirming)."""
+        """The simulated operator fixes every IMU with ``axis`` along the shaft (each with its own fixture error);
+        a real station does nothing (the technician did it before confirming)."""
         if self.world is not None:
             if axis is None:
                 raise ValueError("the simulated operator needs the mounting's nominal axis (+x ... -z)")
-            self.world.remount(axis)
+            for slot in self.imus:
+                slot.world.remount(axis)
 
-    def truth(self):
-        """The simulated world's true calibration (symmetric gauge), or None for a real station."""
-        if self.world is None:
+    def truth(self, index: int = 0):
+        """The true calibration (symmetric gauge) of the simulated IMU ``index``, or None for a real station."""
+        world = self.imus[index].world
+        if world is None:
             return None
         from benchctl.calib.model import truth_calibration
 
-        e = self.world.errors
+        e = world.errors
         lever = e.lever_arm_m if float(abs(e.lever_arm_m).sum()) else None
-        truth = truth_calibration(e.S_f, e.b_f, e.S_w, e.b_w, lever_arm_m=lever,
-                                  source={"simulation": dict(self.config.simulated)})
-        truth.extra = {"tilt_rad": float(self.world.site.tilt_rad), "sigma_f": float(e.sigma_f),
+        source = {"simulation": dict(self.config.simulated)}
+        if self.config.multi:
+            source["position"] = self.imus[index].position
+        truth = truth_calibration(e.S_f, e.b_f, e.S_w, e.b_w, lever_arm_m=lever, source=source)
+        truth.extra = {"tilt_rad": float(world.site.tilt_rad), "sigma_f": float(e.sigma_f),
                        "sigma_w": float(e.sigma_w)}
         return truth
 
@@ -303,9 +394,23 @@ def build_station(config: StationConfig, procedure_site: dict, *, realtime: bool
         from drivers import load_imu_driver, load_table_driver
 
         clock = RealClock()
-        imu = load_imu_driver(config.imu.name)(**config.imu.options)
-        table = load_table_driver(config.table.name)(**config.table.options)
-        return Station(config, clock, imu, table, closers=[imu.close, table.close], site=site)
+        closers = []
+        try:
+            slots = []
+            for slot in config.imus or (ImuSlot("", config.imu),):
+                driver = load_imu_driver(slot.spec.name)(**slot.spec.options)
+                closers.append(driver.close)
+                slots.append(StationImu(slot.position, driver))
+            table = load_table_driver(config.table.name)(**config.table.options)
+            closers.append(table.close)
+        except BaseException:
+            for closer in reversed(closers):
+                try:
+                    closer()
+                except Exception:  # noqa: BLE001
+                    pass
+            raise
+        return Station(config, clock, slots[0].driver, table, closers=closers, site=site, imus=slots)
     sim = config.simulated
     clock = RealClock() if realtime else VirtualClock(speed=float(sim["speed"]))
     return _build_simulated(config, clock, site, sample_rate_hz)
@@ -329,6 +434,15 @@ def _build_simulated(config: StationConfig, clock, site: dict, sample_rate_hz: f
                                   wobble_rad=float(sim["wobble_rad"]), sigma_f=float(sim["sigma_f"]),
                                   sigma_w=float(sim["sigma_w"]))
     world.fixture_sigma_deg = float(sim["fixture_deg"])
+    # More IMUs on the one shaft: each its own true errors, fixture errors and noise (its own generator).
+    worlds = [world]
+    for i in range(1, int(sim.get("imus") or 1)):
+        rng = np.random.default_rng([int(sim["seed"]), i])
+        errors = physics.SensorErrors.random(rng, sim["grade"], sigma_f=float(sim["sigma_f"]),
+                                             sigma_w=float(sim["sigma_w"]))
+        worlds.append(physics.World(world_site, errors, rng, shaft=world.shaft,
+                                    fixture_sigma_deg=float(sim["fixture_deg"])))
+    positions = config.positions()
     closers = []
     # Periods in virtual seconds, long enough that at the clock's speed every thread still gets ~10 ms of wall
     # time per period (a GIL-bound process cannot keep 1 ms deadlines), short enough to supervise a spin.
@@ -353,12 +467,16 @@ def _build_simulated(config: StationConfig, clock, site: dict, sample_rate_hz: f
         device_id = sim.get("device_id")
         if device_id is None:
             device_id = 0x03700000 + int(sim["seed"]) % 0x10000
-        emulator = serial_emulator_on_tempdir(world.imu_raw, clock, device_id=int(device_id))
-        port = emulator.start()
-        closers.append(emulator.close)
-        imu = XsensSerialImu(port=emulator.link_path or port, clock=clock, timeout_s=timeout,
-                             min_wall_timeout_s=2.0)
-        closers.append(imu.close)
+        slots = []
+        for i, (position, w) in enumerate(zip(positions, worlds)):
+            # several IMUs: serials 0x0371ssss, 0x0372ssss, ... (one apart in the digit after 037)
+            emulator = serial_emulator_on_tempdir(w.imu_raw, clock, device_id=int(device_id) + (i << 16))
+            port = emulator.start()
+            closers.append(emulator.close)
+            imu = XsensSerialImu(port=emulator.link_path or port, clock=clock, timeout_s=timeout,
+                                 min_wall_timeout_s=2.0)
+            closers.append(imu.close)
+            slots.append(StationImu(position, imu, emulator, w))
     except BaseException:
         for closer in reversed(closers):
             try:
@@ -366,6 +484,6 @@ def _build_simulated(config: StationConfig, clock, site: dict, sample_rate_hz: f
             except Exception:  # noqa: BLE001
                 pass
         raise
-    station = Station(config, clock, imu, table, world=world, closers=closers, site=site)
-    station.imu_emulator, station.drive_emulator = emulator, drive
+    station = Station(config, clock, slots[0].driver, table, world=world, closers=closers, site=site, imus=slots)
+    station.drive_emulator = drive
     return station

@@ -73,9 +73,9 @@ def test_station_site_overrides_the_procedure_site(tmp_path):
     (lambda t: t.replace("latitude_deg: 55.7", "latitude: 55.7"), 3,
      "site.latitude: unknown key 'latitude'; expected one of gravity, latitude_deg, shaft_azimuth_deg, earth_rate"),
     (lambda t: t.replace("table: {", "tables: {"), 5,
-     "tables: unknown key 'tables'; expected one of format, id, description, site, imu, table, simulated"),
+     "tables: unknown key 'tables'; expected one of format, id, description, site, imu, imus, on_imu_fault, table, simulated"),
     (lambda t: t.replace("imu: {driver: xsens-serial, port: /dev/ttyUSB0, baudrate: 921600}\n", ""), 1,
-     "missing required key 'imu' (or 'simulated' for the simulated station)"),
+     "missing required key 'imu' (or 'imus', or 'simulated' for the simulated station)"),
     (lambda t: t + "simulated: {speed: 50}\n", 4,
      "imu: a simulated station has no real drivers; expected either 'simulated' or 'imu' and 'table'"),
     (lambda t: t.replace("imu: {driver: xsens-serial,", "imu: {driver: xsens-serial, clock: wall,"), 4,
@@ -91,7 +91,7 @@ def test_malformed_station_file(tmp_path, edit, line, message):
     ("{grade: consumer}", "simulated.grade: expected one of mems, tactical, got 'consumer'"),
     ("{seed: -1}", "simulated.seed: expected an integer >= 0, got -1"),
     ("{sped: 50}", "simulated.sped: unknown key 'sped'; expected one of speed, seed, grade, tilt_deg, fixture_deg, "
-                   "sigma_f, sigma_w, wobble_rad, device_id"),
+                   "sigma_f, sigma_w, wobble_rad, device_id, imus"),
 ])
 def test_malformed_simulated_station(tmp_path, sim, message):
     path, msg = _error(tmp_path, f"format: benchctl-station/1\nid: sim\nsimulated: {sim}\n")

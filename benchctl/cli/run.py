@@ -34,6 +34,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--speed", type=float, default=None, metavar="X",
                    help="simulated station: virtual clock speed-up (default 50; lower it on a slow machine)")
     p.add_argument("--seed", type=int, default=None, help="simulated station: seed of the simulated IMU")
+    p.add_argument("--imus", type=int, default=None, metavar="N",
+                   help="simulated station: N emulated IMUs on the fixture (1-8; each DUT in RUN/<serial>/)")
     p.add_argument("--no-solve", action="store_true", help="record only; solve later with benchctl solve")
     p.add_argument("--store", metavar="DB", help="results database (SQLite) to add the result to (default: "
                    "results.sqlite beside the run directory; 'none' to skip)")
@@ -52,6 +54,9 @@ def _default_run_dir(procedure_name: str) -> Path:
 
 
 def _print_result(result: RunResult, station, out) -> None:
+    if result.duts:
+        _print_duts(result, out)
+        return
     if result.calibration is None:
         return
     cal = result.calibration
@@ -67,6 +72,27 @@ def _print_result(result: RunResult, station, out) -> None:
 
         print("\n" + truth_comparison(cal, Calibration.read(truth_path)), file=out)
     print(f"\nRESULT: {result.verdict}  ({result.run_dir / 'calibration.yaml'})", file=out)
+
+
+def _print_duts(result: RunResult, out) -> None:
+    """One line per DUT of a several-IMU run: position, serial, status, verdict, its directory."""
+    print("", file=out)
+    print(f"{'position':<10} {'serial':<12} {'status':<9} {'verdict':<9} recording", file=out)
+    for dut in result.duts:
+        print(f"{dut.position:<10} {dut.serial or '?':<12} {dut.status:<9} {dut.verdict or '-':<9} {dut.run_dir or '-'}"
+              + (f"  ({dut.message})" if dut.message and dut.status != "complete" else ""), file=out)
+    print(f"\nRESULT: {result.verdict or result.status.upper()}  ({len(result.duts)} DUTs, {result.run_dir})",
+          file=out)
+
+
+def _json_result(result: RunResult) -> dict:
+    out = {"event": "result", "exit_code": result.exit_code, "status": result.status, "verdict": result.verdict,
+           "run": str(result.run_dir), "message": result.message}
+    if result.duts:
+        out["duts"] = [{"position": d.position, "serial": d.serial, "status": d.status, "verdict": d.verdict,
+                        "exit_code": d.exit_code, "run": str(d.run_dir) if d.run_dir else None,
+                        "message": d.message} for d in result.duts]
+    return out
 
 
 def run(args: argparse.Namespace) -> int:
@@ -90,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
             if procedure.sha256 != meta["procedure"].get("sha256"):
                 raise RunAborted(f"{proc_file} changed since the run started (sha256 {procedure.sha256[:12]}..., "
                                  f"recorded {str(meta['procedure'].get('sha256'))[:12]}...); restore it to resume")
-            resume = ResumeState(completed=info["completed"])
+            resume = ResumeState(completed=info["completed"], duts=info.get("duts"))
             run_dir = Path(args.resume)
             station_meta = meta.get("station") or {}
             if station_meta.get("file"):
@@ -103,16 +129,22 @@ def run(args: argparse.Namespace) -> int:
         else:
             procedure = load_procedure(args.procedure)
             run_dir = Path(args.out) if args.out else _default_run_dir(procedure.name)
-            overrides = {k: v for k, v in (("speed", args.speed), ("seed", args.seed)) if v is not None}
+            overrides = {k: v for k, v in (("speed", args.speed), ("seed", args.seed), ("imus", args.imus))
+                         if v is not None}
+            if args.imus is not None and not 1 <= args.imus <= 8:
+                raise ValueError(f"--imus: expected 1 to 8 emulated IMUs, got {args.imus}")
             if args.station:
                 config = load_station(args.station)
                 if overrides:
                     if config.simulated is None:
-                        raise ValueError(f"--speed and --seed are for a simulated station; {args.station} names "
+                        raise ValueError(f"--speed, --seed and --imus are for a simulated station; {args.station} names "
                                          "real drivers")
                     config = dataclasses.replace(config, simulated={**config.simulated, **overrides})
             else:
                 config = simulated_station_config(**overrides)
+        if args.dut and config.multi:
+            raise ValueError(f"--dut names one IMU; station {config.id!r} has {len(config.positions())} "
+                             "(each DUT is named by the serial its IMU reports)")
         if args.answers:
             operator = load_answers(args.answers)
         elif args.yes:
@@ -123,7 +155,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"benchctl run: {exc}", file=err)
         return EXIT_ABORTED
 
-    reporter = JsonReporter() if args.json else ConsoleReporter(sys.stdout, procedure.bench_time_s())
+    reporter = JsonReporter(sys.stdout) if args.json else ConsoleReporter(sys.stdout, procedure.bench_time_s())
     interrupts = Interrupts()
     interrupts.install()
     try:
@@ -136,8 +168,9 @@ def run(args: argparse.Namespace) -> int:
         with station:
             if not args.json:
                 where = "simulated station" if station.simulated else f"station {config.id}"
+                duts = f", {len(station.imus)} IMUs" if config.multi else ""
                 print(f"{procedure.name}: {len(procedure.mountings)} mountings, about "
-                      f"{procedure.bench_time_s() / 60:.1f} min of bench time, on the {where}; run directory "
+                      f"{procedure.bench_time_s() / 60:.1f} min of bench time, on the {where}{duts}; run directory "
                       f"{run_dir}", flush=True)
             runner = Runner(procedure, station, run_dir, operator=operator, reporter=reporter, interrupts=interrupts,
                             operator_name=args.operator or meta.get("operator", ""),
@@ -150,8 +183,7 @@ def run(args: argparse.Namespace) -> int:
         reporter.close()
         interrupts.restore()
     if args.json:
-        print(json.dumps({"event": "result", "exit_code": result.exit_code, "status": result.status,
-                          "verdict": result.verdict, "run": str(result.run_dir), "message": result.message}))
+        print(json.dumps(_json_result(result)))
     else:
         if result.status != "complete" or result.exit_code == EXIT_ABORTED:
             print(f"\nRUN {result.status.upper()}: {result.message}", file=err)

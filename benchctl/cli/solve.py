@@ -13,7 +13,8 @@ from benchctl.solve import METHODS, SolveError, solve_recording, trace_record
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
-    p.add_argument("run", help="run directory (benchctl-recording/1)")
+    p.add_argument("run", help="run directory (benchctl-recording/1, or a several-DUT run: each RUN/<serial>/ is "
+                               "solved)")
     p.add_argument("--method", choices=METHODS, default="auto",
                    help="solver (default: auto = FFT, then maximum likelihood from it)")
     p.add_argument("--gauge", choices=GAUGES, default="symmetric", help="frame convention of the result")
@@ -40,10 +41,34 @@ def _noise_pair(text: str) -> tuple[float, float]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from benchctl.run_layout import dut_dirs, is_multi_run
+
+    if not is_multi_run(args.run):
+        return _solve_one(args, Path(args.run))
+    if args.out:
+        print(f"benchctl solve: {args.run} holds several DUTs; --out names one file (each DUT's result goes into "
+              "its own directory)", file=sys.stderr)
+        return 2
+    try:
+        duts = dut_dirs(args.run)
+    except RecordingError as exc:
+        print(f"benchctl solve: {exc}", file=sys.stderr)
+        return 2
+    if not duts:
+        print(f"benchctl solve: {args.run}: no DUT has a recording yet", file=sys.stderr)
+        return 2
+    codes = []
+    for position, path in duts:
+        print(f"== {position}: {path}")
+        codes.append(_solve_one(args, path))
+    return max(codes)
+
+
+def _solve_one(args: argparse.Namespace, run_dir: Path) -> int:
     from benchctl.calib.fft import NotObservable
 
     try:
-        recording = read_recording(args.run)
+        recording = read_recording(run_dir)
     except (RecordingError, OSError) as exc:
         print(f"benchctl solve: {exc}", file=sys.stderr)
         return 2
@@ -56,19 +81,19 @@ def run(args: argparse.Namespace) -> int:
     except (NotObservable, SolveError, RuntimeError, ValueError) as exc:
         print(f"benchctl solve: {args.method}: {exc}", file=sys.stderr)
         return 2
-    out = Path(args.out) if args.out else Path(args.run) / "calibration.yaml"
+    out = Path(args.out) if args.out else run_dir / "calibration.yaml"
     if not args.out and out.exists():
         # the run already has its result (the runner's, with the verdict in run.yaml): a re-solve goes beside
         # it under the runner's name for comparisons instead of replacing it
         out = out.with_name(f"calibration-{args.method}.yaml")
-        print(f"benchctl solve: {args.run} already has calibration.yaml; writing {out.name} beside it "
+        print(f"benchctl solve: {run_dir} already has calibration.yaml; writing {out.name} beside it "
               "(--out to choose)", file=sys.stderr)
     cal.write(out)
     report_path = out.with_name("report.html") if out.name == "calibration.yaml" else out.with_suffix(".html")
-    truth_path = Path(args.run) / "sim-truth.yaml"
+    truth_path = run_dir / "sim-truth.yaml"
     truth = Calibration.read(truth_path) if truth_path.exists() else None
     report = write_report(report_path, cal, recording=recording, trace=trace_record(recording), truth=truth)
-    print(f"IMU {cal.imu.get('serial', '?')}, run {args.run}")
+    print(f"IMU {cal.imu.get('serial', '?')}, run {run_dir}")
     print(cal.summary())
     if truth is not None:  # a simulated run: how far the result is from the truth, in its own sigma
         from benchctl.calib.model import truth_comparison
@@ -79,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
         from benchctl.store import ResultStore
 
         with ResultStore(args.store) as store:
-            print(f"stored as result {store.add(cal, run_dir=str(args.run))} in {args.store}")
+            print(f"stored as result {store.add(cal, run_dir=str(run_dir))} in {args.store}")
     return 0
 
 
