@@ -25,7 +25,8 @@ N_IMUS = 4
 
 
 def _run_multi(procedure, run_dir, *, hook=None, resume=None, **sim):
-    config = simulated_station_config(seed=5, imus=N_IMUS, **sim)
+    # 4 emulated MTis in one process: a lower virtual speed than the default 50 keeps them fed on a loaded host
+    config = simulated_station_config(seed=5, imus=N_IMUS, speed=25, **sim)
     station = build_station(config, procedure.site, sample_rate_hz=procedure.sample_rate_hz)
     hook = hook or Hook()
     hook.station = station
@@ -53,7 +54,8 @@ def test_four_imus_one_disconnected_aborts_only_its_dut_then_resume_finishes_it(
     assert hook.fired and snapshot.idle and snapshot.rate_rad_s == 0.0
     assert result.status == "aborted" and result.exit_code == EXIT_ABORTED
     assert [d.position for d in result.duts] == ["P1", "P2", "P3", "P4"]
-    assert [d.status for d in result.duts] == ["complete", "complete", "aborted", "complete"]
+    assert [d.status for d in result.duts] == ["complete", "complete", "aborted", "complete"], \
+        [(d.position, d.message) for d in result.duts]
     assert "IMU" in result.duts[2].message
     # each DUT its own complete recording in RUN/<serial>/, the run's index, journal and table at the top
     assert is_multi_run(run)
