@@ -123,8 +123,12 @@ class ConsoleReporter:
                     f"{fields['end']:.2f} s (IMU clock), {fields['samples']} samples so far")
         elif name == "mounting_start":
             text = f"mounting {fields['mounting']} ({fields['name']})"
+        elif name == "run_verdict":
+            text = "; ".join(f"{d['position']} {d['serial']}: {d['verdict'] or d['status']}" for d in fields["duts"])
         elif text is None:
-            text = ", ".join(f"{k}={v}" for k, v in fields.items())
+            text = ", ".join(f"{k}={v}" for k, v in fields.items() if k not in ("dut", "position"))
+        if "position" in entry and name != "run_verdict":  # an event of one DUT of several
+            prefix = f"[{entry['position']} {entry.get('dut') or '?'}] {prefix}"
         self._write(f"{prefix}{name}: {text}")
 
     def progress(self, state: dict) -> None:
@@ -135,6 +139,9 @@ class ConsoleReporter:
         total = float(state.get("bench_total_s") or self.bench_total_s or 1.0)
         left = state.get("left_s")
         detail = f"{state['rate_rad_s']:+.2f} rad/s" + (f", step {left:.0f} s" if left else "")
+        if state.get("duts"):  # several DUTs: how many still record
+            duts = state["duts"]
+            detail += f", {sum(d['status'] == 'recording' for d in duts)}/{len(duts)} DUTs recording"
         self._progress.update(self._task, description=state["step"], total=total,
                               completed=min(total, float(state.get("bench_done_s") or 0.0)),
                               left=clock_text(bench_left_s({**state, "bench_total_s": total})), detail=detail)
