@@ -1,14 +1,19 @@
 """Solving a recording into a calibration: the method pipeline that ``benchctl solve`` and the runner share.
 
 Methods: ``fft`` (spectral, closed form), ``ekf`` (generalized Kalman filter), ``mle`` (maximum likelihood,
-started from the FFT solution unless ``--init`` says otherwise) and ``auto`` (FFT, then maximum likelihood).
+started from the FFT solution unless ``--init`` says otherwise), ``multipos`` (static poses and the motions
+between them, any bench) and ``auto``: FFT, then maximum likelihood, when the recording is the turntable protocol
+(stops and spins of at least two revolutions about a horizontal shaft); ``multipos`` otherwise
+(:func:`turntable_misfit` says why), and the result says which it used (``extra.pipeline``).
 """
 
 from __future__ import annotations
 
+import numpy as np
+
 from benchctl.calib.model import Calibration
 
-METHODS = ("auto", "fft", "ekf", "mle")
+METHODS = ("auto", "fft", "ekf", "mle", "multipos")
 
 
 class SolveError(RuntimeError):
@@ -23,7 +28,13 @@ def solve_recording(recording, method: str = "auto", gauge: str = "symmetric", i
 
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    if method == "fft":
+    misfit = turntable_misfit(recording) if method == "auto" else None
+    if method == "multipos" or misfit:
+        from benchctl.calib.multipos import solve_multipos
+
+        cal = solve_multipos(recording, gauge=gauge)
+        cal.extra["pipeline"] = f"multipos ({misfit})" if misfit else "multipos"
+    elif method == "fft":
         cal = solve_fft(recording, gauge=gauge, lever_arm=lever_arm)
     elif method == "ekf":
         from benchctl.calib.ekf import solve_ekf
@@ -56,6 +67,29 @@ def solve_recording(recording, method: str = "auto", gauge: str = "symmetric", i
         if key in recording.meta:
             cal.source[key] = recording.meta[key]
     return cal
+
+
+def turntable_misfit(recording) -> str | None:
+    """Why a recording is not the turntable protocol of the spectral solver (None when it is): pose or rotation
+    segments, a vertical shaft, no spins, or a spin shorter than the two revolutions the spectral rate needs."""
+    from benchctl.calib.experiment import as_experiment
+    from benchctl.calib.fft import MIN_REVOLUTIONS
+
+    exp = as_experiment(recording)
+    other = sorted({s.kind for s in exp.segments} - {"stop", "spin"})
+    if other:
+        return f"{' and '.join(other)} segments"
+    if exp.site.shaft != "horizontal":
+        return f"{exp.site.shaft} shaft"
+    spins = [s for s in exp.segments if s.kind == "spin"]
+    if not spins:
+        return "no spins"
+    for s in spins:
+        t = exp.t[s.samples]
+        turns = abs(s.rate or 0.0) * (t[-1] - t[0]) / (2 * np.pi) if len(t) > 1 else 0.0
+        if turns < MIN_REVOLUTIONS:
+            return f"{s.describe()}: {turns:.2f} revolutions, fewer than {MIN_REVOLUTIONS:g}"
+    return None
 
 
 def trace_record(recording) -> dict:

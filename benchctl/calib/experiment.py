@@ -311,3 +311,106 @@ def experiment_from_procedure(procedure) -> Experiment:
             clock += float(step.duration_s)
     return Experiment(segments=segments, site=site_of(procedure), sample_rate_hz=fs,
                       path=getattr(procedure, "path", None) or "<procedure>", mounting_axes=axes, planned=True)
+
+
+# ----------------------------------------------------------------------------------------------- multi-position view
+@dataclass(frozen=True)
+class Motion:
+    """The motion from one static interval to the next (multi-position view, :func:`poses_and_motions`).
+
+    samples: the gyro samples to integrate, from the last sample of the pose ``before`` to the first of the
+    pose ``after`` (indices into the poses list; None where the motion does not start or end at a pose).
+    angle: its known angle (rad, right-handed about ``axis``; from the segment or the table feedback), None
+    when unknown. axis: the nominal axis in the IMU frame when the segment gives it. fixed_axis: the IMU turns
+    about an axis fixed in it (a turntable's shaft; a rotation given an angle or an axis). about_vertical: that
+    axis is the local vertical (a vertical shaft). mounting: the turntable mounting, when it has one. segment:
+    the rotation or spin it comes from (for a turntable: the spin between two stops, or None for a stop-to-stop
+    move without a steady spin)."""
+
+    samples: slice
+    before: int | None
+    after: int | None
+    angle: float | None = None
+    axis: np.ndarray | None = None
+    fixed_axis: bool = False
+    about_vertical: bool = False
+    mounting: int | None = None
+    segment: ExperimentSegment | None = None
+
+    def describe(self, exp: "Experiment") -> str:
+        t0, t1 = exp.t[self.samples.start], exp.t[self.samples.stop - 1]
+        what = self.segment.describe() if self.segment is not None else "motion"
+        return f"{what}, integrated over {t0:g}-{t1:g} s"
+
+
+def _continuous(exp: Experiment, lo: int, hi: int) -> bool:
+    """Whether samples lo..hi (inclusive) have no gap longer than 1.5 sample intervals."""
+    if hi <= lo:
+        return False
+    return bool(np.max(np.diff(exp.t[lo:hi + 1])) <= 1.5 / exp.sample_rate_hz)
+
+
+def poses_and_motions(exp: Experiment) -> tuple[list[ExperimentSegment], list[Motion]]:
+    """The experiment as static poses and the motions between them (the multi-position view).
+
+    Poses: every ``pose`` and ``stop`` segment, in time order. Motions: every ``rotation`` segment, linked to
+    the pose that ends where it starts and the pose that starts where it ends (samples continuous across);
+    and, for turntable mountings, the move from each stop to the next stop of the same mounting (ramps and
+    spin included, continuous samples) or a spin that does not lie between two stops. On a vertical shaft
+    every motion turns about the vertical; a turntable's motion is about its fixed shaft. The angle is the
+    segment's, else the table feedback's over the motion when the recording has it."""
+    if exp.planned:
+        raise ValueError("poses_and_motions needs recorded samples, not a plan")
+    order = sorted(exp.segments, key=lambda s: (s.start, s.index))
+    poses = [s for s in order if s.kind in ("pose", "stop") and s.n > 0]
+    pose_at = {s.index: i for i, s in enumerate(poses)}
+    vertical = exp.site.shaft == "vertical"
+    motions: list[Motion] = []
+
+    def table_angle(lo: int, hi: int) -> float | None:
+        a = exp.table_angle_at(exp.t[[lo, hi]])
+        return None if a is None else float(a[1] - a[0])
+
+    def neighbour(pos: int, step: int, seg_lo: int, seg_hi: int):
+        """The pose adjacent to order[pos] on one side whose samples join it without a gap."""
+        j = pos + step
+        if not 0 <= j < len(order) or order[j].kind not in ("pose", "stop") or order[j].n == 0:
+            return None
+        p = order[j]
+        lo, hi = (p.samples.stop - 1, seg_lo) if step < 0 else (seg_hi, p.samples.start)
+        # adjacent: the pose ends where the motion starts (or starts where it ends), within a sample interval
+        if hi - lo <= 1 and (hi == lo or _continuous(exp, lo, hi)):
+            return pose_at[p.index]
+        return None
+
+    used_spins = set()
+    # turntable: stop to next stop of the same mounting
+    for m in exp.mountings:
+        stops = [s for s in poses if s.mounting == m and s.kind == "stop"]
+        for a, b in zip(stops, stops[1:]):
+            lo, hi = a.samples.stop - 1, b.samples.start
+            if not _continuous(exp, lo, hi):
+                continue
+            spins = [s for s in exp.segments if s.kind == "spin" and s.mounting == m and a.end <= s.start
+                     and s.end <= b.start]
+            used_spins.update(s.index for s in spins)
+            motions.append(Motion(slice(lo, hi + 1), pose_at[a.index], pose_at[b.index], table_angle(lo, hi),
+                                  None, True, vertical, m, spins[0] if len(spins) == 1 else None))
+    for pos, seg in enumerate(order):
+        if seg.n < 2 or seg.kind == "spin" and seg.index in used_spins:
+            continue
+        if seg.kind not in ("rotation", "spin"):
+            continue
+        lo, hi = seg.samples.start, seg.samples.stop - 1
+        before, after = neighbour(pos, -1, lo, hi), neighbour(pos, +1, lo, hi)
+        if before is not None:
+            lo = poses[before].samples.stop - 1
+        if after is not None:
+            hi = poses[after].samples.start
+        angle = seg.angle if seg.angle is not None else table_angle(lo, hi)
+        turntable = seg.kind == "spin"
+        fixed = turntable or vertical or seg.angle is not None or seg.axis is not None
+        motions.append(Motion(slice(lo, hi + 1), before, after, angle, seg.axis, fixed, vertical, seg.mounting,
+                              seg))
+    motions.sort(key=lambda mo: mo.samples.start)
+    return poses, motions

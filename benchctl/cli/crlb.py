@@ -43,10 +43,21 @@ def run(args: argparse.Namespace) -> int:
         if source.is_dir() or source.name == "run.yaml":
             from benchctl.recording import read_recording
 
+            from benchctl.solve import turntable_misfit
+
             recording = read_recording(source)
-            result = crlb_for_recording(recording, sigma_f=args.sigma_f, sigma_w=args.sigma_w,
-                                        lever_arm=args.lever_arm, harmonics=args.harmonics)
-            what = f"run {source}"
+            misfit = turntable_misfit(recording)
+            if misfit:  # poses and motions: the bound of the multi-position model at its estimate
+                from benchctl.calib.multipos_crlb import bound
+
+                sigma = None if args.sigma_f is None and args.sigma_w is None else (
+                    args.sigma_f or float("nan"), args.sigma_w or float("nan"))
+                result = bound(recording, sigma=_fill_sigma(recording, sigma))
+                what = f"run {source} (multi-position model: {misfit})"
+            else:
+                result = crlb_for_recording(recording, sigma_f=args.sigma_f, sigma_w=args.sigma_w,
+                                            lever_arm=args.lever_arm, harmonics=args.harmonics)
+                what = f"run {source}"
         else:
             from benchctl.procedure import load_procedure
 
@@ -63,6 +74,20 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(render(result, what))
     return 0 if result.ok else 1
+
+
+def _fill_sigma(recording, sigma):
+    """(sigma_f, sigma_w) with a missing one from the poses' scatter; None when neither is given."""
+    if sigma is None:
+        return None
+    import numpy as np
+
+    from benchctl.calib.experiment import as_experiment, poses_and_motions
+    from benchctl.calib.multipos import _pose_noise
+
+    exp = as_experiment(recording)
+    sf, sw = _pose_noise(exp, poses_and_motions(exp)[0])
+    return (sf if np.isnan(sigma[0]) else sigma[0], sw if np.isnan(sigma[1]) else sigma[1])
 
 
 def render(result, what: str) -> str:

@@ -13,7 +13,15 @@ from sim import physics
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
-    p.add_argument("procedure", help="procedure file (YAML)")
+    p.add_argument("procedure", nargs="?", help="procedure file (YAML); or --plan")
+    p.add_argument("--plan", choices=("multipos", "ferraris", "vertical-table"),
+                   help="simulate a plan without a horizontal turntable instead of a procedure: multipos (a rest, then "
+                   "--poses static poses reached by hand-like rotations), ferraris (six poses, three 360 deg "
+                   "rotations about the vertical, sectioned as imucal does), vertical-table (stops and 1.25-turn "
+                   "spins about the vertical, with the table's angle feedback)")
+    p.add_argument("--poses", type=int, default=30, help="--plan multipos: number of poses")
+    p.add_argument("--units", choices=("si", "counts"), default="si",
+                   help="--plan: raw outputs in SI or in integer-like counts about an offset")
     p.add_argument("--seed", type=int, default=1, help="random seed (truth, fixture errors, noise)")
     p.add_argument("--out", required=True, help="run directory to write")
     p.add_argument("--truth", help="where to write the truth (calibration file; default RUN/sim-truth.yaml)")
@@ -32,6 +40,11 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if (args.plan is None) == (args.procedure is None):
+        print("benchctl simulate: give a procedure file or --plan (one of them)", file=sys.stderr)
+        return 2
+    if args.plan:
+        return _run_plan(args)
     try:
         procedure = load_procedure(args.procedure)
         recording, truth = simulate_procedure(
@@ -50,5 +63,34 @@ def run(args: argparse.Namespace) -> int:
     n_spin = sum(s.kind == "spin" for s in recording.segments)
     print(f"wrote {out}: {len(recording.t)} samples at {recording.sample_rate_hz:g} Hz, "
           f"{len(recording.segments)} segments ({n_spin} spins), {len(procedure.mountings)} mountings")
+    print(f"truth: {truth_path}")
+    return 0
+
+
+def _run_plan(args: argparse.Namespace) -> int:
+    """--plan: a plan of sim/multipos.py into a recording (table.csv too when the plan has a table)."""
+    from benchctl.recording import RecordingWriter
+    from benchctl.simulate_plans import simulate_plan
+
+    try:
+        recording, truth = simulate_plan(args.plan, seed=args.seed, grade=args.grade, sigma_f=args.sigma_f,
+                                         sigma_w=args.sigma_w, earth_rate=args.earth_rate, n_poses=args.poses,
+                                         units=args.units)
+    except ValueError as exc:
+        print(f"benchctl simulate: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    with RecordingWriter(out, recording.meta) as writer:
+        writer.append_imu(recording.t, recording.accel, recording.gyro)
+        if recording.table is not None:
+            writer.append_table(recording.table[:, 0], recording.table[:, 1], recording.table[:, 2])
+        for seg in recording.segments:
+            writer.add_segment(seg)
+    truth_path = Path(args.truth) if args.truth else out / "sim-truth.yaml"
+    truth.source["run"] = str(out)
+    truth.write(truth_path)
+    kinds = ", ".join(f"{sum(s.kind == k for s in recording.segments)} {k}s" for k in
+                      sorted({s.kind for s in recording.segments}))
+    print(f"wrote {out}: {len(recording.t)} samples at {recording.sample_rate_hz:g} Hz, {kinds} ({args.plan} plan)")
     print(f"truth: {truth_path}")
     return 0

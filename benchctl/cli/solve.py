@@ -16,7 +16,9 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("run", help="run directory (benchctl-recording/1, or a several-DUT run: each RUN/<serial>/ is "
                                "solved)")
     p.add_argument("--method", choices=METHODS, default="auto",
-                   help="solver (default: auto = FFT, then maximum likelihood from it)")
+                   help="solver (default: auto = FFT, then maximum likelihood from it, on a turntable recording; "
+                   "multipos, the multi-position solver, on any other: poses and rotations, a vertical shaft, "
+                   "short spins)")
     p.add_argument("--gauge", choices=GAUGES, default="symmetric", help="frame convention of the result")
     p.add_argument("--init", choices=("auto", "nominal", "fft"), default="auto",
                    help="starting point of the iterative solvers (ekf default: nominal; mle: fft)")
@@ -94,7 +96,11 @@ def _solve_one(args: argparse.Namespace, run_dir: Path) -> int:
     truth = Calibration.read(truth_path) if truth_path.exists() else None
     report = write_report(report_path, cal, recording=recording, trace=trace_record(recording), truth=truth)
     print(f"IMU {cal.imu.get('serial', '?')}, run {run_dir}")
+    if cal.extra.get("pipeline"):
+        print(f"solved with {cal.extra['pipeline']}")
     print(cal.summary())
+    if cal.method == "multipos":
+        _print_multipos(cal, recording)
     if truth is not None:  # a simulated run: how far the result is from the truth, in its own sigma
         from benchctl.calib.model import truth_comparison
 
@@ -108,3 +114,14 @@ def _solve_one(args: argparse.Namespace, run_dir: Path) -> int:
     return 0
 
 
+def _print_multipos(cal, recording) -> None:
+    """What the multi-position solver decided (frame, gyros, g-sensitivity, motions left out) and the consistency
+    scores on the recording's own poses and motions."""
+    from benchctl.calib.consistency import consistency_scores, format_scores
+
+    if not cal.extra.get("gyroscope_calibrated", True):
+        print("ACCELEROMETER ONLY: the motions of this recording do not determine the gyros; the gyroscope "
+              "section of the file is the identity and is not a calibration")
+    for note in cal.extra.get("notes", []):
+        print(f"note: {note}")
+    print(format_scores(consistency_scores(recording, cal)))
