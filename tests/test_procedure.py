@@ -158,7 +158,7 @@ def test_missing_sample_rate(tmp_path):
 
 def test_unknown_method(tmp_path):
     path, msg = _error(tmp_path, BASE + "solve: {methods: [fft, kalman]}\n")
-    assert msg == f"{path}:15: solve.methods[1]: unknown method 'kalman'; expected one of auto, fft, ekf, mle"
+    assert msg == f"{path}:15: solve.methods[1]: unknown method 'kalman'; expected one of auto, fft, ekf, mle, multipos"
 
 
 def test_bias_limit_in_wrong_unit(tmp_path):
