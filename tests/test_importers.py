@@ -9,12 +9,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 from multipos_data import multi_position  # same directory (pytest puts it on sys.path)
 
 from benchctl.cli import main
 from benchctl.errors import InputError
-from benchctl.importers import DetectOptions, write_run
 from benchctl.importers.generic_csv import read_csv_samples
 from benchctl.importers.imu_tk import read_imu_tk
 from benchctl.importers.imucal import read_imucal
@@ -36,7 +34,7 @@ def _cli(capsys, *argv):
 # ------------------------------------------------------------------------------------------- imucal
 def test_imucal_example_session_imports_with_its_sections_and_the_detected_poses(tmp_path, capsys):
     code, out, err = _cli(capsys, "import", "imucal", str(SESSION), "--sections", str(SECTIONS), "--rate", "102.4",
-                          "--out", str(tmp_path / "run"))
+                          "--detect", "--out", str(tmp_path / "run"))
     assert code == 0, err
     assert "units: accelerometer m/s^2, gyroscope rad/s" in out and "deg/s -> rad/s (x pi/180)" in out
     rec = read_recording(tmp_path / "run")
@@ -64,11 +62,17 @@ def test_imucal_example_session_imports_with_its_sections_and_the_detected_poses
     assert all(a != b for a, b in zip(kinds, kinds[1:]))
 
 
-def test_imucal_sections_only(tmp_path):
-    data = read_imucal(SESSION, SECTIONS, 102.4, detect=None)
-    assert [s.kind for s in data.segments] == ["pose"] * 6 + ["rotation"] * 3
-    write_run(data, tmp_path / "run")
-    assert len(read_recording(tmp_path / "run").segments) == 9
+def test_imucal_sections_only_by_default(tmp_path, capsys):
+    code, out, err = _cli(capsys, "import", "imucal", str(SESSION), "--sections", str(SECTIONS), "--rate", "102.4",
+                          "--out", str(tmp_path / "run"))
+    assert code == 0, err
+    assert "segments: 6 poses, 3 rotations (3 with a known angle), from the source" in out
+    rec = read_recording(tmp_path / "run")
+    assert [s.kind for s in rec.segments] == ["pose"] * 6 + ["rotation"] * 3 and "segmentation" not in rec.meta
+    for name, section in rec.meta["import"]["sections"].items():
+        seg = rec.segments[section["segment"]]
+        assert (seg.start, seg.end) == (section["start_sample"] / 102.4, (section["end_sample"] - 1) / 102.4)
+    assert read_imucal(SESSION, SECTIONS, 102.4).segments == rec.segments
 
 
 def _section_list(tmp_path, edit):
@@ -212,7 +216,7 @@ def test_any_logger_csv_located_errors(tmp_path, capsys):
 
 
 def test_import_refuses_a_directory_that_holds_a_recording(tmp_path, capsys):
-    args = ("import", "imucal", str(SESSION), "--sections", str(SECTIONS), "--rate", "102.4", "--no-detect",
+    args = ("import", "imucal", str(SESSION), "--sections", str(SECTIONS), "--rate", "102.4",
             "--out", str(tmp_path / "run"))
     assert _cli(capsys, *args)[0] == 0
     code, _, err = _cli(capsys, *args)

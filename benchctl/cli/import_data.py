@@ -26,7 +26,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     s.add_argument("--units", metavar="acc=U,gyro=U", help="the session's units (default acc=m/s^2,gyro=deg/s)")
     s.add_argument("--angle-deg", type=float, default=-360.0, help="the turn of x_rot, y_rot, z_rot about their "
                    "axis, deg (imucal's expected_angle; default -360: clockwise seen from above)")
-    s.add_argument("--no-detect", action="store_true", help="the section list's segments only (no detected poses)")
+    s.add_argument("--detect", action="store_true", help="also the detector's poses outside the listed sections, "
+                   "the listed turns widened from the pose before to the pose after (default: the list's segments)")
 
     s = sub.add_parser("imu-tk", help="imu_tk's accelerometer and gyro files (raw counts)",
                        description="imu_tk's two ASCII files (time s and three raw counts per line); the counts are "
@@ -65,7 +66,7 @@ def _read(args: argparse.Namespace):
         from benchctl.importers.imucal import read_imucal
 
         return read_imucal(args.session, args.sections, args.rate, units=args.units, angle_deg=args.angle_deg,
-                           detect=None if args.no_detect else detect, gravity=args.gravity)
+                           detect=detect if args.detect else None, gravity=args.gravity)
     if args.source == "imu-tk":
         from benchctl.importers.imu_tk import read_imu_tk
 

@@ -11,10 +11,13 @@ accelerometer m/s^2; ``--units`` says otherwise). The section list (imucal's ``s
   about +x, +y or +z.
 
 Every section is checked against the data (the named axis carries gravity; the rotation turns about the named
-axis the expected way), so a section list of another session is refused by name. With the detector (default),
-the static intervals outside the listed sections become poses too, each listed rotation is widened to run from
-the end of the pose before it to the start of the pose after it (rest adds no angle), and the motions between
-the other poses become rotations of unknown angle.
+axis the expected way), so a section list of another session is refused by name. By default the segments are
+the list's, as imucal defines the experiment. With the detector (``--detect``), the static intervals outside the
+listed sections become poses too, each listed rotation is widened to run from the end of the pose before it to
+the start of the pose after it (rest adds no angle), and the motions between the other poses become rotations
+of unknown angle. (In imucal's example session those extra poses read up to 0.009 m/s^2 differently from the
+listed poses of the same orientation, under imucal's calibration as under benchctl's: the accelerometer drifts
+over the session, and a fit of all the poses gives up some of the listed poses' fit for the others'.)
 """
 
 from __future__ import annotations
@@ -87,8 +90,8 @@ def read_section_list(path: str | Path) -> dict[str, tuple[int, int]]:
 def read_imucal(session: str | Path, sections_path: str | Path, rate_hz: float, *, units: str | None = None,
                 angle_deg: float = EXPECTED_ANGLE_DEG, detect: DetectOptions | None = None,
                 gravity: float = 9.81) -> ImportedData:
-    """imucal's session CSV and section list -> ImportedData (segments from the list, and the detector's
-    poses around them unless ``detect`` is None)."""
+    """imucal's session CSV and section list -> ImportedData (segments from the list; with ``detect``, the
+    detector's poses around them as well)."""
     if not rate_hz > 0:
         raise InputError(f"--rate: expected the sample rate in Hz (> 0), got {rate_hz!r}")
     unit = parse_units(units, DEFAULT_UNITS)
