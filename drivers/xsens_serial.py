@@ -2,7 +2,17 @@
 
 A device path, a pty, ``socket://host:port``, ``loop://`` all work unchanged. Host sequence (protocols.md 1.2,
 after ethz ``MTDevice`` and einride ``Client``): flush, GoToConfig (skipping MTData2 that is still streaming),
-ReqDID / ReqProductCode / ReqFWRev, SetOutputConfiguration, GoToMeasurement, then MTData2.
+ReqDID / ReqProductCode / ReqFWRev, [SetBaudrate, Reset, reopen], SetOutputConfiguration, GoToMeasurement,
+then MTData2.
+
+Baud rate: with ``baudrate=None`` (the default) the driver finds the device's rate at open (the factory 115 200
+first, then every Xbus rate from the fastest down; the first rate at which a valid frame comes back). At
+``configure(rate)`` it needs ``rate x frame bytes x 10`` baud (8N1); when the port's rate cannot carry that, it
+switches to the lowest Xbus rate that can (up to ``max_baudrate``): SetBaudrate, Reset, reopen the port at the
+new rate, answer the device's WakeUp (or bring it back to Config), and confirm with ReqBaudrate. A device that
+does not answer at the new rate is looked for at the old one: found there, the driver says so (an
+``imu_baudrate_fallback`` event, and the error that the rate cannot be carried); found at neither, DriverTimeout.
+The MTi stores the new rate (it answers there after a power cycle too): the next open finds it.
 
 Sample time is SampleTimeFine (10 kHz ticks) unwrapped past 2^32, checked against the PacketCounter and the
 configured rate (:mod:`drivers.timebase`: a time that disagrees is repaired from the counter, or the sample
@@ -29,6 +39,11 @@ PRECISIONS = {"f32": xbus.Precision.F32, "fp1220": xbus.Precision.FP1220, "fp163
               "f64": xbus.Precision.F64}
 MAX_RATE_HZ = 2000  # MTi-600 series IMU data (SampleTimeFine resolution is 10 kHz)
 UART_BITS_PER_BYTE = 10  # 8N1
+# Xbus baud rates (protocols.md 1.3) in the order they are tried when looking for the device: the factory
+# default first, then from the fastest down
+STANDARD_BAUDRATES = sorted(xbus.BAUD_RATE_TO_CODE)
+PROBE_ORDER = [115200] + [b for b in reversed(STANDARD_BAUDRATES) if b != 115200]
+RESET_WAKEUP_WAIT_S = 0.6  # after a Reset the MTi sends WakeUp and waits 0.5 s for the WakeUpAck
 # A reply may queue behind streamed data still in the buffers; while frames keep coming the wait for it is
 # restarted, up to this many times the timeout in all.
 BACKLOG_WAIT_LIMIT = 20.0
@@ -41,7 +56,7 @@ class PortBusy(DriverError):
 
 
 class XsensSerialImu(ImuDriver):
-    """An Xsens MTi on ``port`` at ``baudrate`` (8N1).
+    """An Xsens MTi on ``port`` at ``baudrate`` (8N1; None: found at open, see the module docstring).
 
     ``timeout_s``: bound of every wait for the device (s on ``clock``); ``precision``: number format asked for
     accelerations, rates and temperature (``f32``, ``fp1220``, ``fp1632``, ``f64``); ``config_attempts``:
@@ -49,16 +64,26 @@ class XsensSerialImu(ImuDriver):
     waiting for a reply, after this much wall time without a byte a pending partial frame is given up (so
     garbage claiming a long frame cannot hold back a reply on a quiet line); ``time_tolerance_ticks``: how far
     (100 us ticks, plus 2 % of the period) a SampleTimeFine step may differ from what the PacketCounter and the
-    rate say before the sample's time is not trusted (:mod:`drivers.timebase`).
+    rate say before the sample's time is not trusted (:mod:`drivers.timebase`); ``switch_baudrate``: whether
+    ``configure`` may change the device's baud rate; ``max_baudrate``: the fastest rate it may choose (the host
+    adapter's limit); ``reopen_timeout_s``: how long the port may be gone after a Reset (a USB device
+    re-enumerates), s of wall time.
     """
 
-    def __init__(self, port: str, baudrate: int = 115200, clock=None, timeout_s: float = 1.0, *,
+    def __init__(self, port: str, baudrate: int | None = None, clock=None, timeout_s: float = 1.0, *,
                  precision: str = "f32", config_attempts: int = 3, min_wall_timeout_s: float = 0.25,
-                 idle_flush_wall_s: float = 0.1, time_tolerance_ticks: float = 2.0):
+                 idle_flush_wall_s: float = 0.1, time_tolerance_ticks: float = 2.0, switch_baudrate: bool = True,
+                 max_baudrate: int = 2_000_000, reopen_timeout_s: float = 5.0):
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
+        if baudrate is not None and int(baudrate) <= 0:
+            raise ValueError(f"baudrate must be > 0 (or None: found at open), got {baudrate!r}")
         self.port = port
-        self.baudrate = int(baudrate)
+        self.given_baudrate = None if baudrate is None else int(baudrate)
+        self.baudrate = self.given_baudrate or 115200  # the port's current rate
+        self.switch_baudrate = bool(switch_baudrate)
+        self.max_baudrate = int(max_baudrate)
+        self.reopen_timeout_s = float(reopen_timeout_s)
         self.clock = clock or WallClock()
         self.timeout_s = float(timeout_s)
         self.precision = PRECISIONS[precision]
@@ -78,12 +103,10 @@ class XsensSerialImu(ImuDriver):
         self._reset_stream()
 
     # ------------------------------------------------------------------ port
-    def open(self) -> None:
-        if self._ser is not None:
-            return
+    def _open_port(self, baudrate: int):
         try:
-            ser = serial.serial_for_url(self.port, baudrate=self.baudrate, timeout=0.02, write_timeout=1.0,
-                                        exclusive=True)
+            return serial.serial_for_url(self.port, baudrate=baudrate, timeout=0.02, write_timeout=1.0,
+                                         exclusive=True)
         except serial.SerialException as exc:
             text = str(exc)
             if "exclusively lock" in text or "Resource temporarily unavailable" in text:
@@ -92,7 +115,12 @@ class XsensSerialImu(ImuDriver):
                                f"the right port?") from None
         except (ValueError, OSError) as exc:
             raise Disconnected(f"{self.port}: cannot open the port ({exc})") from None
-        self._ser = ser
+
+    def open(self) -> None:
+        if self._ser is not None:
+            return
+        self.baudrate = self.given_baudrate or 115200
+        self._ser = self._open_port(self.baudrate)
         self._parser = xbus.XbusParser(bids={xbus.BID_MASTER}, check_mtdata2=True)
         self._decode = xbus.Mtdata2Decoder()
         self._info = None
@@ -101,11 +129,113 @@ class XsensSerialImu(ImuDriver):
         self._reset_stream()
         self._timebase.reset()
         try:
-            ser.reset_input_buffer()
+            self._ser.reset_input_buffer()
+            if self.given_baudrate is None:
+                self._find_baudrate()
             self._go_to_config()
         except BaseException:
             self.close()
             raise
+
+    def _set_port_baudrate(self, baudrate: int) -> None:
+        """The port's rate (the device's is unchanged); what came at the old rate is dropped."""
+        try:
+            self._ser.baudrate = baudrate
+            self._ser.reset_input_buffer()
+        except (serial.SerialException, ValueError, OSError) as exc:
+            raise Disconnected(f"{self.port}: cannot set the port to {baudrate} baud ({exc})") from None
+        self._parser.reset()
+        self.baudrate = baudrate
+
+    def _find_baudrate(self) -> None:
+        """The rate at which the device answers (module docstring); DriverTimeout naming the rates tried. The
+        factory rate gets the full wait, the others a quarter of it each."""
+        tried = []
+        for rate in [b for b in PROBE_ORDER if b <= max(self.max_baudrate, 115200)]:
+            self._set_port_baudrate(rate)
+            tried.append(rate)
+            share = 1.0 if len(tried) == 1 else 0.25
+            deadline = Deadline(self.clock, share * self.timeout_s, share * self.min_wall_timeout_s)
+            self._write(xbus.go_to_config())
+            while not deadline.expired():
+                msgs = self._read_messages(idle_flush=True)
+                echoes = sum(1 for m in msgs if m.mid == self._last_sent_mid and m.to_bytes() == self._last_sent)
+                self._echoes += echoes
+                if len(msgs) > echoes:
+                    if rate != 115200:
+                        self._event("imu_baudrate_found", baudrate=rate,
+                                    message=f"{self.port}: the IMU answers at {rate} baud")
+                    self._after_reply = []
+                    return
+                if echoes:  # our own frame came back: a loopback, at any rate
+                    break
+            if self._echoes:
+                break
+        self._set_port_baudrate(PROBE_ORDER[0])
+        raise DriverTimeout(f"{self.port}: no Xbus frame at any baud rate tried ({', '.join(map(str, tried))}; "
+                            f"{self._wire_summary()}): {self._silence_hint()}")
+
+    def _reopen(self, baudrate: int) -> None:
+        """Close the port and open it again at ``baudrate``; after a Reset a USB device may be gone for a while
+        (it re-enumerates), so the open is retried for up to ``reopen_timeout_s`` of wall time."""
+        ser, self._ser = self._ser, None
+        try:
+            ser.close()
+        except (serial.SerialException, OSError):
+            pass
+        end = time.monotonic() + self.reopen_timeout_s
+        while True:
+            try:
+                self._ser = self._open_port(baudrate)
+                break
+            except Disconnected:
+                if time.monotonic() > end:
+                    raise
+                time.sleep(0.05)
+        self._parser.reset()
+        self.baudrate = baudrate
+
+    def _wake_to_config(self) -> bool:
+        """After a Reset: answer the device's WakeUp (it then stays in Config), or bring it to Config if the
+        WakeUp was missed (it then streams its stored configuration). False when nothing answers."""
+        wake = Deadline(self.clock, RESET_WAKEUP_WAIT_S, min(self.min_wall_timeout_s, RESET_WAKEUP_WAIT_S))
+        if self._await(Mid.WAKEUP, "Reset (WakeUp)", wake) is not None:
+            self._write(xbus.wakeup_ack())
+        try:
+            self._go_to_config()
+        except DriverTimeout:
+            return False
+        return True
+
+    def _switch_baudrate(self, target: int, why: str) -> None:
+        """SetBaudrate, Reset, reopen at ``target``, confirm; at the old rate again if the device is not at the
+        new one (module docstring)."""
+        old = self.baudrate
+        self._request(xbus.set_baudrate(target), Mid.SET_BAUDRATE_ACK, f"SetBaudrate({target})")
+        self._write(xbus.reset())
+        self._await(Mid.RESET_ACK, "Reset", self._deadline(min(self.timeout_s, RESET_WAKEUP_WAIT_S)))
+        self._reopen(target)
+        if self._wake_to_config():
+            code = self._request(xbus.req_baudrate(), Mid.SET_BAUDRATE_ACK, "ReqBaudrate").data
+            reported = xbus.BAUD_CODE_TO_RATE.get(code[0]) if code else None
+            if reported != target:
+                raise ProtocolError(f"{self.port}: the IMU answers at {target} baud but reports "
+                                    f"{reported or code.hex()} as its rate")
+            self._info = None if self._info is None else DeviceInfo(
+                self._info.serial, self._info.model, self._info.firmware, {**self._info.extra, "baudrate": target})
+            self._event("imu_baudrate", baudrate=target, previous_baudrate=old,
+                        message=f"{self.port}: baud rate switched from {old} to {target} for {why}")
+            return
+        self._reopen(old)
+        if self._wake_to_config():
+            text = (f"{self.port}: asked the IMU to switch to {target} baud for {why}; it did not answer at {target}"
+                    f" and still answers at {old} baud (firmware without that rate, or an adapter that cannot run "
+                    f"it)")
+            self._event("imu_baudrate_fallback", level="warning", baudrate=old, wanted_baudrate=target,
+                        message=text)
+            raise DriverError(text)
+        raise DriverTimeout(f"{self.port}: after SetBaudrate({target}) and Reset the IMU answers neither at {target} "
+                            f"nor at {old} baud ({self._wire_summary()}); power-cycle it (it keeps its baud rate)")
 
     def close(self) -> None:
         ser, self._ser = self._ser, None
@@ -227,15 +357,27 @@ class XsensSerialImu(ImuDriver):
         payload = (3 + 2) + (3 + 4) + 2 * (3 + 3 * width) + (3 + width) + (3 + 4)
         return (4 if payload <= xbus.MAX_STANDARD_LENGTH else 6) + payload + 1
 
+    def needed_baudrate(self, rate_hz: int) -> int:
+        """Baud (8N1) that ``rate_hz`` frames of this configuration need."""
+        return rate_hz * self.frame_bytes() * UART_BITS_PER_BYTE
+
     def configure(self, rate_hz: float) -> None:
         rate = int(round(rate_hz))
         if abs(rate - rate_hz) > 1e-9 or not 1 <= rate <= MAX_RATE_HZ:
             raise ValueError(f"{self.port}: output rate must be a whole number of Hz in 1..{MAX_RATE_HZ}, "
                              f"got {rate_hz}")
-        needed = rate * self.frame_bytes() * UART_BITS_PER_BYTE
+        needed = self.needed_baudrate(rate)
         if needed > self.baudrate:
-            raise DriverError(f"{self.port}: {rate} Hz of {self.frame_bytes()}-byte frames needs {needed} baud, the "
-                              f"port runs at {self.baudrate}; choose a higher baud rate or a lower rate")
+            what = f"{rate} Hz of {self.frame_bytes()}-byte frames needs {needed} baud, the port runs at {self.baudrate}"
+            carrying = [b for b in STANDARD_BAUDRATES if needed <= b <= self.max_baudrate]
+            if not self.switch_baudrate:
+                raise DriverError(f"{self.port}: {what}; choose a higher baud rate or a lower rate (or let the driver "
+                                  f"switch: switch_baudrate)")
+            if not carrying:
+                raise DriverError(f"{self.port}: {what}, and no Xbus baud rate up to max_baudrate ({self.max_baudrate})"
+                                  f" carries it; choose a lower rate")
+            self._require_open()
+            self._switch_baudrate(carrying[0], f"{rate} Hz ({needed} baud needed)")
         items = self.output_items(rate)
         ack = self._request(xbus.set_output_configuration(items), Mid.OUTPUT_CONFIGURATION,
                             "SetOutputConfiguration")

@@ -234,11 +234,21 @@ class XsensSerialEmulator:
     """An MTi on a pty: the emulator holds the master side; ``path`` is the port a driver opens.
 
     ``device_id`` (u32, the serial number shown as 8 hex digits), ``product_code`` and ``firmware`` answer
-    ReqDID, ReqProductCode and ReqFWRev. ``corrupt_valid_every``, ``corrupt_valid_field``,
-    ``corrupt_valid_seed``: as :meth:`corrupt_valid_every`, from power-up. ``power_on``: the state after power-up without a WakeUpAck,
+    ReqDID, ReqProductCode and ReqFWRev. ``power_on``: the state after power-up without a WakeUpAck,
     ``"measurement"`` (a real MTi streams its stored configuration) or ``"config"``. Nothing is sent before the
     host has written its first bytes (pyserial flushes input on open). ``link_path``: a symlink kept pointing at
     the current pty (like /dev/serial/by-id), so a driver can reopen after ``disconnect()``/``reconnect()``.
+
+    Baud rate, as on a real MTi: ``baudrate`` is the device's UART rate (explicit state: a pty has none; the
+    host's termios speed is compared with it and a mismatch garbles both directions). SetBaudrate (0x18) is
+    acknowledged at the current rate and stored; it takes effect at the next Reset or power-up. Reset (0x40)
+    is acknowledged at the old rate, then the device boots for ``boot_s`` (clock s; it hears nothing), sends
+    WakeUp at the new rate and stays in Config only if a WakeUpAck comes within 0.5 s. ``max_baudrate``: the
+    fastest rate the device takes (faster: Error BaudrateInvalid); ``ignores_baudrate_change``: a fault, the
+    device acknowledges SetBaudrate but comes back from the reset at its old rate.
+
+    ``corrupt_valid_every``, ``corrupt_valid_field``, ``corrupt_valid_seed``: as :meth:`corrupt_valid_every`,
+    from power-up (checksum-valid corrupted frames: the reliability fault matrix uses ``corrupt_valid_every=500``).
     """
 
     def __init__(self, source: Source, clock, *, device_id: int = 0x03700001, product_code: str = "MTi-630-SIM",
@@ -247,7 +257,8 @@ class XsensSerialEmulator:
                  max_rate_hz: int = 2000, link_path: str | None = None, poll_wall_s: float = 0.002,
                  backpressure_bytes: int = 1 << 16, max_outbox_bytes: int = 8 << 20,
                  corrupt_valid_every: int | None = None, corrupt_valid_field: str = "sample_time_fine",
-                 corrupt_valid_seed: int = 0, **ranges):
+                 corrupt_valid_seed: int = 0, max_baudrate: int = 4_000_000, ignores_baudrate_change: bool = False,
+                 boot_s: float = 0.05, **ranges):
         if power_on not in ("measurement", "config"):
             raise ValueError(f"power_on must be 'measurement' or 'config', got {power_on!r}")
         if baudrate not in _RATE_TO_CODE:
@@ -259,6 +270,10 @@ class XsensSerialEmulator:
         self.firmware = firmware
         self.baudrate = baudrate
         self._pending_baudrate: int | None = None
+        self.max_baudrate = int(max_baudrate)
+        self.ignores_baudrate_change = bool(ignores_baudrate_change)
+        self.boot_s = float(boot_s)
+        self.baudrate_history: list[int] = [baudrate]  # the rate after each reset or power-up
         self.power_on = power_on
         self.output = list(output or DEFAULT_OUTPUT)
         self.sample_time_offset_ticks = int(sample_time_offset_ticks)
@@ -275,6 +290,7 @@ class XsensSerialEmulator:
         self.frames_sent = 0
         self.outbox_overflow_bytes = 0
         self.commands_seen: list[int] = []
+        self.frames_received: list[bytes] = []  # every valid host frame, as it came (golden-frame tests)
         # fault requests (sample indices within the current measurement period)
         self._lock = threading.RLock()  # reconnect() powers up under it
         self._corrupt: set[int] = set()
@@ -345,10 +361,20 @@ class XsensSerialEmulator:
                     pass
         self._master = self._slave = None
 
+    def _apply_stored_baudrate(self) -> None:
+        """A reset or power-up: the stored SetBaudrate takes effect (unless the fault says otherwise)."""
+        if self._pending_baudrate and not self.ignores_baudrate_change:
+            self.baudrate = self._pending_baudrate
+        self._pending_baudrate = None
+        self.baudrate_history.append(self.baudrate)
+
     def _power_up(self) -> None:
+        if self._pending_baudrate:
+            self._apply_stored_baudrate()
         self._rx = bytearray()
         self._outbox = bytearray()
         self._heard_host = False
+        self._boot_until: float | None = None
         self._awaiting_wakeup_ack_until: float | None = None
         self.state = "config" if self.power_on == "config" else "measurement"
         self._counter = 0
@@ -504,7 +530,7 @@ class XsensSerialEmulator:
                 self._awaiting_wakeup_ack_until = None
                 self.state = "config"
             return b""
-        if self.state == "waking":
+        if self.state in ("waking", "booting"):
             return b""
         if mid == MID_GOTO_CONFIG:
             self.state = "config"
@@ -523,18 +549,16 @@ class XsensSerialEmulator:
         if mid == MID_BAUDRATE:
             if not data:
                 return xbus_frame(mid + 1, bytes((_RATE_TO_CODE[self.baudrate],)))
-            if data[0] not in BAUD_CODES:
+            if data[0] not in BAUD_CODES or BAUD_CODES[data[0]] > self.max_baudrate:
                 return xbus_frame(MID_ERROR, bytes((ERR_BAUDRATE_INVALID,)))
             self._pending_baudrate = BAUD_CODES[data[0]]  # takes effect at the next reset
             return xbus_frame(mid + 1)
         if mid == MID_RESET:
-            if self._pending_baudrate:
-                self.baudrate, self._pending_baudrate = self._pending_baudrate, None
-            self._power_up()
-            self._heard_host = True
-            self.state = "waking"  # WakeUp sent; a WakeUpAck within 0.5 s keeps the device in Config
-            self._awaiting_wakeup_ack_until = self.clock.now() + 0.5
-            return xbus_frame(mid + 1) + xbus_frame(MID_WAKEUP)
+            # acknowledged at the old rate (the caller encodes it before the rate changes); then it boots
+            self._apply_stored_baudrate()
+            self.state = "booting"
+            self._boot_until = self.clock.now() + self.boot_s
+            return xbus_frame(mid + 1)
         if mid == MID_OUTPUT_CONFIGURATION:
             if not data:
                 return xbus_frame(mid + 1, b"".join(struct.pack(">HH", x, f) for x, f in self.output))
@@ -584,6 +608,7 @@ class XsensSerialEmulator:
                 del buf[:1]
                 continue
             out.append((buf[2], bytes(buf[head : head + n])))
+            self.frames_received.append(bytes(buf[: head + n + 1]))
             del buf[: head + n + 1]
 
     # ------------------------------------------------------------------ I/O loop
@@ -641,6 +666,12 @@ class XsensSerialEmulator:
             # nobody listening yet: samples go nowhere, keep only the most recent few as the host will see them
             self._k_next = max(self._k_next, _grid_count(
                 int(self.clock.now() * TICKS_PER_S) - self._tick0, self._rate_hz) - 8)
+        if self.state == "booting" and self.clock.now() >= self._boot_until:
+            self._rx.clear()  # heard while booting: lost
+            self._counter = 0
+            self.state = "waking"  # WakeUp at the new rate; a WakeUpAck within 0.5 s keeps the device in Config
+            self._awaiting_wakeup_ack_until = self.clock.now() + 0.5
+            out += xbus_frame(MID_WAKEUP)
         if self._awaiting_wakeup_ack_until is not None and self.clock.now() > self._awaiting_wakeup_ack_until:
             self._awaiting_wakeup_ack_until = None  # no WakeUpAck: the power-on state, stored configuration
             if self.power_on == "measurement":

@@ -10,7 +10,8 @@ site:
 imu:
   driver: xsens-serial
   port: /dev/serial/by-id/usb-Xsens_MTi_USB_Converter-if00-port0
-  baudrate: 921600
+  baudrate: 921600         # optional: without it the driver finds the MTi's rate; it switches to the lowest Xbus
+                           # rate that carries the procedure's sample rate (switch_baudrate: false to refuse instead)
 table:
   driver: odrive-can
   interface: socketcan

@@ -55,9 +55,21 @@ def test_missing_port_is_exit_1_naming_the_port(tmp_path, capsys):
 
 def test_too_high_a_rate_for_the_baud_rate_is_refused_before_streaming(tmp_path, capsys):
     rc = main(["imu", "record", "--port", "sim", "--rate", "400", "--samples", "10", "--out",
-               str(tmp_path / "x.csv"), "--sim-speed", "50"])
+               str(tmp_path / "x.csv"), "--sim-speed", "50", "--fixed-baudrate"])
     assert rc == 1
     assert "needs 244000 baud" in capsys.readouterr().err
+
+
+def test_rate_alone_is_enough_the_baud_rate_is_found_and_switched(tmp_path, capsys):
+    """The emulated MTi ships at 115 200 baud; 400 Hz needs 244 000: the driver switches it to 460 800."""
+    rc = main(["imu", "record", "--port", "sim", "--rate", "400", "--samples", "800", "--out",
+               str(tmp_path / "x.csv"), "--sim-speed", "50"])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "at 115200 baud" in out and "baud rate: switched from 115200 to 460800 for 400 Hz" in out
+    assert "recorded 800 samples" in out and "gaps:     0 (0 samples lost" in out
+    _, data = read_csv(tmp_path / "x.csv")
+    assert np.all(np.round(np.diff(data[:, 0]) * 1e4) == 25)
 
 
 def test_info_over_can_reports_the_stream_rate(capsys):

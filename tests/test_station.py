@@ -63,7 +63,8 @@ def test_station_site_overrides_the_procedure_site(tmp_path):
      "imu: missing required option 'port' for driver xsens-serial"),
     (lambda t: t.replace("baudrate: 921600", "baudrate: 921600, parity: N"), 4,
      "imu.parity: unknown option 'parity' for driver xsens-serial; expected one of baudrate, config_attempts, "
-     "idle_flush_wall_s, min_wall_timeout_s, port, precision, time_tolerance_ticks, timeout_s"),
+     "idle_flush_wall_s, max_baudrate, min_wall_timeout_s, port, precision, reopen_timeout_s, switch_baudrate, "
+     "time_tolerance_ticks, timeout_s"),
     (lambda t: t.replace("driver: odrive-can", "driver: odrive-usb"), 5,
      "table.driver: unknown table driver 'odrive-usb'; expected one of cia402, odrive-can"),
     (lambda t: t.replace("node: 0", "node: zero"), 5,

@@ -264,7 +264,7 @@ def test_device_refusal_and_bandwidth_are_clear_errors(emulator, clock):
     slow = XsensSerialEmulator(smooth_source, clock, baudrate=115200)
     slow.start()
     try:
-        with open_imu(slow, clock, baudrate=115200) as imu:
+        with open_imu(slow, clock, baudrate=115200, switch_baudrate=False) as imu:
             with pytest.raises(DriverError, match="needs 244000 baud"):
                 imu.configure(400)
     finally:

@@ -1,11 +1,13 @@
 """`benchctl imu info|record`: talk to an IMU by hand.
 
     benchctl imu info   --driver xsens-serial --port PORT [--baudrate B]
-    benchctl imu record --driver xsens-serial --port PORT [--baudrate B] --rate HZ --samples N --out FILE.csv
+    benchctl imu record --driver xsens-serial --port PORT [--baudrate B] [--fixed-baudrate] --rate HZ --samples N --out FILE.csv
     benchctl imu record --driver xsens-can --interface I --channel C [--bitrate B] --rate HZ --samples N --out F
 
 ``record`` writes the recording's ``imu.csv`` columns (t s, ax ay az m/s^2, gx gy gz rad/s) plus ``temp`` (deg C),
-``counter`` and ``status``, flushed as it goes, and prints what it saw on the wire. ``--port sim`` /
+``counter`` and ``status``, flushed as it goes, and prints what it saw on the wire. Over Xbus the port's baud
+rate is found when ``--baudrate`` is not given, and switched when ``--rate`` needs more (``--fixed-baudrate``:
+refuse instead). ``--port sim`` /
 ``--channel sim`` starts an emulated MTi in this process (fed by sim.physics, table at rest); ``--sim-speed``
 runs it on a virtual clock that many times faster than real time.
 Exit codes: 0 done, 1 device or port error (the message says which port and what was expected), 2 a setting
@@ -56,7 +58,10 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--driver", default="xsens-serial", choices=["xsens-serial", "xsens-can"])
     serial = p.add_argument_group("xsens-serial")
     serial.add_argument("--port", help="serial port or pyserial URL (socket://host:port); 'sim' runs an emulated MTi")
-    serial.add_argument("--baudrate", type=_positive_int, default=115200, help="serial baud rate (default 115200)")
+    serial.add_argument("--baudrate", type=_positive_int, default=None,
+                        help="the IMU's current baud rate (default: found by trying the Xbus rates)")
+    serial.add_argument("--fixed-baudrate", action="store_true",
+                        help="never switch the IMU's baud rate (default: switched to the lowest that carries --rate)")
     serial.add_argument("--precision", default="f32", choices=["f32", "fp1220", "fp1632", "f64"],
                         help="number format asked for accelerations and rates (default f32)")
     can_group = p.add_argument_group("xsens-can")
@@ -94,8 +99,9 @@ def _open_driver(args):
                 stack.callback(emu.close)
                 port = emu.start()
             imu = cls(port=port, baudrate=args.baudrate, clock=clock, timeout_s=args.timeout,
-                      precision=args.precision, min_wall_timeout_s=args.timeout)
-            where = f"{args.port}" + (f" ({port})" if args.port == "sim" else "") + f" at {args.baudrate} baud"
+                      precision=args.precision, min_wall_timeout_s=args.timeout,
+                      switch_baudrate=not args.fixed_baudrate)
+            where = f"{args.port}" + (f" ({port})" if args.port == "sim" else "")
         else:
             if not args.channel:
                 raise SystemExit("benchctl imu: --channel is required for --driver xsens-can (or --channel sim)")
@@ -121,8 +127,8 @@ def _sim_world(args):
 def _sim_serial(args, clock):
     from sim.xsens_device import XsensSerialEmulator
 
-    return XsensSerialEmulator(_sim_world(args).imu_raw, clock, baudrate=args.baudrate,
-                               device_id=0x03700000 + args.sim_seed % 0x10000)
+    return XsensSerialEmulator(_sim_world(args).imu_raw, clock, baudrate=args.baudrate or 115200,
+                               device_id=0x03700000 + args.sim_seed % 0x10000)  # as shipped: 115200
 
 
 @contextlib.contextmanager
@@ -154,7 +160,8 @@ def _row(s) -> str:
 
 def _info(imu, where: str) -> None:
     info = imu.device_info()
-    print(f"device: {where}")
+    baudrate = getattr(imu, "baudrate", None)
+    print(f"device: {where}" + (f" at {baudrate} baud" if baudrate else ""))
     print(f"  serial:   {info.serial or '(not reported)'}")
     print(f"  model:    {info.model}")
     if info.firmware:
@@ -179,7 +186,10 @@ def _record(args, imu, where: str) -> int:
     if args.samples is None or not args.out:
         raise SystemExit("benchctl imu record: --samples N and --out FILE.csv are required")
     _info(imu, where)
+    before = getattr(imu, "baudrate", None)
     imu.configure(args.rate)
+    if before and imu.baudrate != before:
+        print(f"  baud rate: switched from {before} to {imu.baudrate} for {args.rate:g} Hz")
     n = 0
     first = last = None
     interrupted = False
