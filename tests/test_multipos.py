@@ -138,3 +138,52 @@ def test_model_groups_and_offsets_roundtrip():
     assert np.allclose(S_f, t.S_f) and np.allclose(b_f, t.b_f) and np.allclose(b_w, t.b_w)
     assert isinstance(prep.model, Model)
     assert as_experiment(prep.exp) is prep.exp
+
+
+SHORT_SPINS = """format: benchctl-procedure/1
+name: short-spins
+sample_rate: 100 Hz
+site: {gravity: 9.81, earth_rate: false}
+defaults: {accel: 2 rad/s^2, settle: 1 s}
+mountings:
+"""
+STEPS = ("[{stop: {duration: 4 s}}, {spin: {rate: 2 rad/s, duration: 1 s}}, {stop: {duration: 4 s}}, "
+         "{spin: {rate: -2 rad/s, duration: 1.5 s}}, {stop: {duration: 4 s}}, {spin: {rate: 2 rad/s, duration: 2 s}}, "
+         "{stop: {duration: 4 s}}]")
+
+
+def test_horizontal_turntable_with_short_spins(tmp_path):
+    """Stops and spins of under two revolutions on a horizontal shaft: not the FFT's plan; auto solves it with the
+    multi-position model (each stop a pose, each stop-to-stop move a transport) and the sigmas hold."""
+    from benchctl.procedure import load_procedure
+    from benchctl.simulate import simulate_procedure
+
+    text = SHORT_SPINS + "".join(f"  - {{name: '{a}', axis: '{a}', prompt: p, steps: {STEPS}}}\n"
+                                 for a in ("+x", "+y", "+z"))
+    (tmp_path / "short.yaml").write_text(text)
+    proc = load_procedure(tmp_path / "short.yaml")
+    for seed in (1, 2):
+        rec, truth = simulate_procedure(proc, seed=seed, sigma_f=1e-2, sigma_w=1e-3)
+        assert "revolutions" in turntable_misfit(rec)
+        cal = solve_recording(rec, "auto")
+        assert cal.method == "multipos" and cal.extra["motions"]["transport"] == 9
+        assert np.sqrt(np.mean(normalised_errors(cal, truth) ** 2)) < 1.6
+
+
+def test_simulate_plan_then_solve_and_bound_on_the_command_line(tmp_path, capsys):
+    """benchctl simulate --plan, then solve (auto picks multipos and says so) and crlb on the recording; the
+    vertical table's feedback goes to table.csv and comes back."""
+    from benchctl.cli import main
+    from benchctl.recording import read_recording
+
+    run = tmp_path / "vt"
+    assert main(["simulate", "--plan", "vertical-table", "--seed", "3", "--sigma-f", "0.01", "--out", str(run)]) == 0
+    assert read_recording(run).table is not None
+    assert main(["solve", str(run)]) == 0
+    out = capsys.readouterr().out
+    assert "solved with multipos (vertical shaft)" in out and "consistency on the recording" in out
+    rms = float(out.split("error / reported sigma: RMS ")[1].split(",")[0])
+    assert 0.3 < rms < 2.0
+    assert main(["crlb", str(run)]) == 0
+    assert "multi-position model" in capsys.readouterr().out
+    assert main(["simulate", "--plan", "ferraris", "procedures/paper-T40.yaml", "--out", str(tmp_path / "x")]) == 2

@@ -27,8 +27,10 @@ Residuals, each whitened by its noise:
   of the integrated rotation error (``strapdown`` module docstring);
 * an isolated fixed-axis motion with a known angle: W against phi a (its norm carries the scale).
 
-The accelerometers during motions are not used (a hand accelerates the IMU); nor is the gyro's horizontal Earth
-rate (unknown azimuth), which is below any MEMS bias.
+The accelerometers during motions are not used (a hand accelerates the IMU). Of the Earth rate only the vertical
+part is modelled: the horizontal part needs each pose's unknown azimuth. It is about 4e-5 rad/s at mid
+latitudes: below what a MEMS gyro's bias can be told to from such a plan (the Ferraris Monte Carlo gives the
+same J's with and without it in the truth), not below a tactical-grade gyro's (not done).
 """
 
 from __future__ import annotations
