@@ -311,6 +311,14 @@ def build_station(config: StationConfig, procedure_site: dict, *, realtime: bool
     return _build_simulated(config, clock, site, sample_rate_hz)
 
 
+def simulated_table_limits(gyro_range_rad_s: float):
+    """The simulated station's table limits: the defaults (drivers.base.TableLimits) with the rate kept where
+    the emulated gyro of full scale ``gyro_range_rad_s`` (rad/s) still reads unclipped."""
+    from drivers.table_base import limits_within_gyro_range
+
+    return limits_within_gyro_range(gyro_range_rad_s)
+
+
 def _build_simulated(config: StationConfig, clock, site: dict, sample_rate_hz: float) -> Station:
     import can
     import numpy as np
@@ -338,18 +346,6 @@ def _build_simulated(config: StationConfig, clock, site: dict, sample_rate_hz: f
     period = max(0.1, 0.01 * speed)
     timeout = max(5 * period, 2.0 * speed)  # 2 s of wall time at any speed: a loaded CI host stalls threads
     try:
-        channel = f"benchctl-sim-{uuid.uuid4().hex}"
-        drive_bus = can.Bus(interface="virtual", channel=channel)
-        closers.append(drive_bus.shutdown)
-        drive = EmulatedODrive(drive_bus, node=0, clock=clock, shaft=world.shaft,
-                               vel_ramp_rate_endpoint=SIM_VEL_RAMP_RATE_ENDPOINT, watchdog_timeout_s=2 * timeout,
-                               heartbeat_period_s=period, encoder_period_s=period / 2)
-        drive.start()
-        closers.append(drive.close)
-        table = ODriveCanTable(interface="virtual", channel=channel, node=0, clock=clock,
-                               vel_ramp_rate_endpoint=SIM_VEL_RAMP_RATE_ENDPOINT, heartbeat_timeout_s=timeout,
-                               feed_period_s=period / 2, connect_timeout_s=4 * timeout, estimate_max_age_s=period)
-        closers.append(table.close)
         device_id = sim.get("device_id")
         if device_id is None:
             device_id = 0x03700000 + int(sim["seed"]) % 0x10000
@@ -359,6 +355,20 @@ def _build_simulated(config: StationConfig, clock, site: dict, sample_rate_hz: f
         imu = XsensSerialImu(port=emulator.link_path or port, clock=clock, timeout_s=timeout,
                              min_wall_timeout_s=2.0)
         closers.append(imu.close)
+        channel = f"benchctl-sim-{uuid.uuid4().hex}"
+        drive_bus = can.Bus(interface="virtual", channel=channel)
+        closers.append(drive_bus.shutdown)
+        drive = EmulatedODrive(drive_bus, node=0, clock=clock, shaft=world.shaft,
+                               vel_ramp_rate_endpoint=SIM_VEL_RAMP_RATE_ENDPOINT, watchdog_timeout_s=2 * timeout,
+                               heartbeat_period_s=period, encoder_period_s=period / 2)
+        drive.start()
+        closers.append(drive.close)
+        # the simulated table may spin as fast as the emulated gyro reads unclipped (drivers.table_base)
+        table = ODriveCanTable(interface="virtual", channel=channel, node=0, clock=clock,
+                               limits=simulated_table_limits(emulator.sensor.gyro_range_rad_s),
+                               vel_ramp_rate_endpoint=SIM_VEL_RAMP_RATE_ENDPOINT, heartbeat_timeout_s=timeout,
+                               feed_period_s=period / 2, connect_timeout_s=4 * timeout, estimate_max_age_s=period)
+        closers.append(table.close)
     except BaseException:
         for closer in reversed(closers):
             try:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
@@ -165,6 +166,20 @@ class ImuDriver(ABC):
 
 
 # ----------------------------------------------------------------------------------------------- turntable
+class LimitExceeded(ValueError):
+    """A turntable command (or a limit) refused before anything moved: the message names the value and the limit."""
+
+
+def _finite(value, what: str, unit: str) -> float:
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise LimitExceeded(f"{what} must be a number ({unit}), got {value!r}") from None
+    if not math.isfinite(x):
+        raise LimitExceeded(f"{what} must be a finite number ({unit}), got {value!r}")
+    return x
+
+
 @dataclass(frozen=True)
 class TableLimits:
     """What a turntable may be asked to do (DESIGN.md section 8): the station states them (``table: {max_rate,
@@ -173,13 +188,94 @@ class TableLimits:
 
     max_rate_rad_s: largest |table rate| (rad/s); max_accel_rad_s2: largest ramp acceleration (rad/s^2), and
     min_accel_rad_s2 the smallest (a slower ramp never ends in practice); max_segment_s: longest single step
-    (s); max_run_s: longest whole run (s)."""
+    (s); max_run_s: longest whole run (s).
+
+    Every value must be finite and > 0 (min_accel <= max_accel); the ``check_*`` methods refuse a command beyond
+    a limit, or NaN, inf or a negative value, with :class:`LimitExceeded` naming the value and the limit."""
 
     max_rate_rad_s: float = 20.0
     max_accel_rad_s2: float = 20.0
     min_accel_rad_s2: float = 1e-3
     max_segment_s: float = 3600.0
     max_run_s: float = 8 * 3600.0
+
+    def __post_init__(self):
+        for name in ("max_rate_rad_s", "max_accel_rad_s2", "min_accel_rad_s2", "max_segment_s", "max_run_s"):
+            value = _finite(getattr(self, name), f"table limit {name}", "> 0")
+            if value <= 0:
+                raise LimitExceeded(f"table limit {name} must be > 0, got {getattr(self, name)!r}")
+            object.__setattr__(self, name, value)
+        if self.min_accel_rad_s2 > self.max_accel_rad_s2:
+            raise LimitExceeded(f"table limit min_accel_rad_s2 {self.min_accel_rad_s2} rad/s^2 is above "
+                                f"max_accel_rad_s2 {self.max_accel_rad_s2} rad/s^2")
+
+    @classmethod
+    def coerce(cls, limits) -> "TableLimits":
+        """``limits`` as TableLimits: one already, or a mapping of its field names (a station file's values)."""
+        if isinstance(limits, cls):
+            return limits
+        if isinstance(limits, dict):
+            unknown = set(limits) - set(cls.__dataclass_fields__)
+            if unknown:
+                raise LimitExceeded(f"unknown table limit(s) {sorted(unknown)}; expected "
+                                    f"{', '.join(cls.__dataclass_fields__)}")
+            return cls(**limits)
+        raise LimitExceeded(f"table limits must be TableLimits or a mapping, got {limits!r}")
+
+    def check_rate(self, rate_rad_s: float) -> float:
+        """``rate_rad_s`` as float when |rate| <= max_rate_rad_s, else LimitExceeded."""
+        rate = _finite(rate_rad_s, "table rate", "rad/s")
+        if abs(rate) > self.max_rate_rad_s:
+            raise LimitExceeded(f"table rate {rate_rad_s!r} rad/s is beyond the limit max_rate "
+                                f"{self.max_rate_rad_s:g} rad/s")
+        return rate
+
+    def check_accel(self, accel_rad_s2: float) -> float:
+        """``accel_rad_s2`` as float when min_accel <= accel <= max_accel, else LimitExceeded."""
+        accel = _finite(accel_rad_s2, "table acceleration", "rad/s^2")
+        if accel <= 0:
+            raise LimitExceeded(f"table acceleration {accel_rad_s2!r} rad/s^2 must be > 0")
+        if accel > self.max_accel_rad_s2:
+            raise LimitExceeded(f"table acceleration {accel_rad_s2!r} rad/s^2 is beyond the limit max_accel "
+                                f"{self.max_accel_rad_s2:g} rad/s^2")
+        if accel < self.min_accel_rad_s2:
+            raise LimitExceeded(f"table acceleration {accel_rad_s2!r} rad/s^2 is below the limit min_accel "
+                                f"{self.min_accel_rad_s2:g} rad/s^2 (the ramp would not end in practice)")
+        return accel
+
+    def clamp_accel(self, accel_rad_s2: float | None, fallback_rad_s2: float) -> float:
+        """An acceleration for a *stop*, which is never refused: NaN/None/<= 0 -> ``fallback``, then clamped
+        into [min_accel, max_accel]."""
+        try:
+            accel = float(accel_rad_s2)
+        except (TypeError, ValueError):
+            accel = math.nan
+        if not math.isfinite(accel) or accel <= 0:
+            accel = fallback_rad_s2
+        return min(max(accel, self.min_accel_rad_s2), self.max_accel_rad_s2)
+
+    def _check_duration(self, seconds: float, what: str, limit_name: str, limit: float) -> float:
+        value = _finite(seconds, what, "s")
+        if value < 0:
+            raise LimitExceeded(f"{what} {seconds!r} s must be >= 0")
+        if value > limit:
+            raise LimitExceeded(f"{what} {seconds!r} s is beyond the limit {limit_name} {limit:g} s")
+        return value
+
+    def check_segment(self, seconds: float, what: str = "segment duration") -> float:
+        """One step's duration (s) when 0 <= seconds <= max_segment_s, else LimitExceeded."""
+        return self._check_duration(seconds, what, "max_segment", self.max_segment_s)
+
+    def check_run(self, seconds: float, what: str = "run duration") -> float:
+        """A whole run's duration (s) when 0 <= seconds <= max_run_s, else LimitExceeded."""
+        return self._check_duration(seconds, what, "max_run", self.max_run_s)
+
+    def check_timeout(self, seconds: float, what: str = "timeout") -> float:
+        """A wait (s): finite and > 0 (a wait is not a motion, so no table limit bounds it)."""
+        value = _finite(seconds, what, "s")
+        if value <= 0:
+            raise LimitExceeded(f"{what} {seconds!r} s must be > 0")
+        return value
 
 
 @dataclass(frozen=True)

@@ -24,7 +24,7 @@ import canopen
 from canopen.profiles.p402 import State402
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
-from drivers.base import WallClock, DriverError, DriverTimeout, TableFault, TableState, TurntableDriver
+from drivers.base import WallClock, DriverError, DriverTimeout, TableFault, TableLimits, TableState, TurntableDriver
 
 TWO_PI = 2.0 * math.pi
 CONTROLWORD, STATUSWORD = 0x6040, 0x6041
@@ -91,7 +91,9 @@ class Cia402Table(TurntableDriver):
                  drive_consumer_timeout_s: float | None = 0.5, heartbeat_timeout_s: float = 1.0,
                  poll_period_s: float = 0.02, connect_timeout_s: float = 2.0, sdo_timeout_s: float = 0.5,
                  rest_rate_rad_s: float = 0.01, max_rate_rad_s: float | None = None,
-                 stop_accel_rad_s2: float = 1.0, bus_kwargs: dict | None = None):
+                 stop_accel_rad_s2: float = 1.0, bus_kwargs: dict | None = None,
+                 limits: TableLimits | dict | None = None):
+        self.limits = TableLimits.coerce(limits) if limits is not None else TableLimits()
         if not 1 <= node <= 127 or not 1 <= host_node <= 127 or node == host_node:
             raise ValueError(f"CANopen node ids must be 1..127 and differ: drive {node}, host {host_node}")
         if not gear_ratio or not math.isfinite(gear_ratio):
@@ -335,6 +337,8 @@ class Cia402Table(TurntableDriver):
         self._raise_if_fault()
 
     def set_rate(self, rate_rad_s: float, accel_rad_s2: float) -> None:
+        self.limits.check_rate(rate_rad_s)
+        self.limits.check_accel(accel_rad_s2)
         if not (math.isfinite(rate_rad_s) and math.isfinite(accel_rad_s2)) or accel_rad_s2 <= 0:
             raise ValueError(f"set_rate needs a finite rate (rad/s) and an acceleration limit > 0 rad/s^2, "
                              f"got {rate_rad_s}, {accel_rad_s2}")

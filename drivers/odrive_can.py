@@ -11,6 +11,9 @@ thread supervises the heartbeat: an axis error, an unexpected fall out of closed
 driver commands zero and idle at once (the drive has disarmed anyway); after a lost heartbeat it keeps feeding a
 ramp to zero and then commands idle (the drive may still hear us), and ``stop()`` waits for that before it raises.
 
+The supervision (command thread, fault latch, heartbeat watch, blind halt, limits, close) is the shared
+:class:`drivers.table_base.SupervisedTable`; this module is the CAN Simple wire protocol under it.
+
 Acceleration limit: CAN Simple has no message for ``controller.config.vel_ramp_rate``. When the firmware's endpoint
 id of that property is given (``vel_ramp_rate_endpoint``, from the firmware's flat_endpoints.json), it is written
 with RxSdo and the drive ramps by itself (exact). Otherwise the driver ramps the setpoint on the host, advancing it
@@ -21,6 +24,7 @@ any window w, on average within accel * (w + 2 p) / w (p: feed period).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import struct
 import threading
@@ -28,7 +32,8 @@ from dataclasses import dataclass
 
 import can
 
-from drivers.base import WallClock, DriverError, DriverTimeout, TableFault, TableState, TurntableDriver
+from drivers.base import DriverError, DriverTimeout, TableFault, TableLimits, TableState
+from drivers.table_base import SupervisedTable
 
 TWO_PI = 2.0 * math.pi
 
@@ -138,24 +143,29 @@ def decode_encoder_estimates(data: bytes) -> tuple[float, float]:
 
 
 # ----------------------------------------------------------------------------------------------- driver
-class ODriveCanTable(TurntableDriver):
-    """Rate-controlled turntable on one ODrive axis.
+class ODriveCanTable(SupervisedTable):
+    """Rate-controlled turntable on one ODrive axis (supervision and limits: :class:`SupervisedTable`).
 
     interface/channel/bitrate: python-can bus (ignored when ``bus`` is given; then the caller owns the bus).
     node: CAN node id of the axis. gear_ratio: motor turns per table turn. clock: ``now()``/``sleep()`` in s
-    (a virtual clock makes every period and timeout below virtual seconds). heartbeat_timeout_s: longest
-    silence accepted from the drive (its heartbeat comes every 0.1 s by default; the default 1 s leaves room
-    for a busy host or serial adapter, the drive's own watchdog covers the other direction). feed_period_s: re-send
-    period of Set_Input_Vel; must be well below the drive's watchdog timeout. rest_rate_rad_s: |rate| under
-    which the table counts as at rest. max_rate_rad_s: refuse faster commands (None: no host limit).
+    (a virtual clock makes every period and timeout below virtual seconds). limits: the station's TableLimits
+    (None: ``default_limits``, at the motor the firmware's default vel_limit of 2 turn/s). heartbeat_timeout_s:
+    longest silence accepted from the drive (its heartbeat comes every 0.1 s by default; the default 1 s leaves
+    room for a busy host or serial adapter, the drive's own watchdog covers the other direction). feed_period_s:
+    re-send period of Set_Input_Vel; must be well below the drive's watchdog timeout. rest_rate_rad_s: |rate|
+    under which the table counts as at rest. max_rate_rad_s: a tighter host limit on |rate| (None: the limits').
     stop_accel_rad_s2: deceleration of a stop when no acceleration was ever commanded (e.g. taking over a
     drive another process left spinning).
     vel_ramp_rate_endpoint: firmware endpoint id of ``axis0.controller.config.vel_ramp_rate`` (see module doc).
     bus_kwargs: extra keyword arguments for ``can.Bus`` (e.g. ``sleep_after_open`` for slcan).
     """
 
+    # ODrive's default controller.config.vel_limit is 2 turn/s at the motor: 4 pi rad/s of a direct drive
+    default_limits = TableLimits(max_rate_rad_s=4 * math.pi)
+
     def __init__(self, interface: str = "virtual", channel: str = "bench", bitrate: int | None = None,
                  node: int = 0, gear_ratio: float = 1.0, bus: can.BusABC | None = None, clock=None,
+                 limits: TableLimits | dict | None = None,
                  heartbeat_timeout_s: float = 1.0, feed_period_s: float = 0.05, connect_timeout_s: float = 2.0,
                  estimate_max_age_s: float = 0.1, rest_rate_rad_s: float = 0.01,
                  max_rate_rad_s: float | None = None, stop_accel_rad_s2: float = 1.0,
@@ -164,45 +174,33 @@ class ODriveCanTable(TurntableDriver):
         if not gear_ratio or not math.isfinite(gear_ratio):
             raise ValueError(f"gear_ratio must be a finite non-zero number of motor turns per table turn, "
                              f"got {gear_ratio}")
-        if feed_period_s <= 0 or heartbeat_timeout_s <= 0:
-            raise ValueError("feed_period_s and heartbeat_timeout_s must be > 0 s")
+        if limits is None:
+            d = self.default_limits
+            limits = TableLimits(max_rate_rad_s=d.max_rate_rad_s / abs(gear_ratio), max_accel_rad_s2=d.max_accel_rad_s2,
+                                 min_accel_rad_s2=d.min_accel_rad_s2, max_segment_s=d.max_segment_s,
+                                 max_run_s=d.max_run_s)
+        limits = _tighter_rate(TableLimits.coerce(limits), max_rate_rad_s)
+        super().__init__(clock=clock, limits=limits, heartbeat_timeout_s=heartbeat_timeout_s,
+                         cycle_period_s=feed_period_s, connect_timeout_s=connect_timeout_s,
+                         rest_rate_rad_s=rest_rate_rad_s, stop_accel_rad_s2=stop_accel_rad_s2,
+                         drive_ramps=vel_ramp_rate_endpoint is not None)
         self.interface, self.channel, self.bitrate = interface, channel, bitrate
         self.node = node
         self.gear_ratio = float(gear_ratio)
-        self.heartbeat_timeout_s = float(heartbeat_timeout_s)
-        self.feed_period_s = float(feed_period_s)
-        self.connect_timeout_s = float(connect_timeout_s)
+        self.feed_period_s = self.cycle_period_s
         self.estimate_max_age_s = float(estimate_max_age_s)
-        self.rest_rate_rad_s = float(rest_rate_rad_s)
-        self.max_rate_rad_s = max_rate_rad_s
-        self.stop_accel_rad_s2 = float(stop_accel_rad_s2)
+        self.max_rate_rad_s = self.limits.max_rate_rad_s
         self.vel_ramp_rate_endpoint = vel_ramp_rate_endpoint
         self._bus_kwargs = dict(bus_kwargs or {})
-        self._clock = clock or WallClock()
         self._bus = bus
         self._own_bus = bus is None
         self._notifier: can.Notifier | None = None
-        self._lock = threading.RLock()
         self._send_lock = threading.Lock()
-        self._stop_event = threading.Event()
-        self._thread: threading.Thread | None = None
         # drive feedback
         self._heartbeat: Heartbeat | None = None
-        self._heartbeat_t: float | None = None
         self._estimate: tuple[float, float] | None = None  # pos rev, vel rev/s
         self._estimate_t: float | None = None
         self._seen_closed_loop = False
-        # command state (table frame, rad/s)
-        self._feeding = False
-        self._halting = False  # ramping to zero blind after a lost heartbeat
-        self._halt_end_t = 0.0
-        self._target_rad_s = 0.0
-        self._setpoint_rad_s = 0.0
-        self._setpoint_t = 0.0
-        self._accel_rad_s2: float | None = None
-        self._sent_ramp_rate: float | None = None
-        self._fault: str | None = None
-        self._closed = False
 
     # ------------------------------------------------------------------ plumbing
     @property
@@ -232,7 +230,8 @@ class ODriveCanTable(TurntableDriver):
             if cmd == CMD_HEARTBEAT:
                 hb = decode_heartbeat(msg.data)
                 with self._lock:
-                    self._heartbeat, self._heartbeat_t = hb, now
+                    self._heartbeat = hb
+                    self._heard(now)
                     self._check_heartbeat(hb)
             elif cmd == CMD_GET_ENCODER_ESTIMATES:
                 est = decode_encoder_estimates(msg.data)
@@ -252,31 +251,17 @@ class ODriveCanTable(TurntableDriver):
                 self._latch_fault(f"{self.where}: drive left closed loop without an error "
                                   f"(now {AXIS_STATE_NAMES.get(hb.axis_state, hb.axis_state)})")
 
-    def _latch_fault(self, text: str, blind: bool = False) -> None:
-        """Record the first fault and stop the motor.
+    def _to_motor(self, rad_s: float) -> float:
+        return rad_s / TWO_PI * self.gear_ratio
 
-        A drive that disarmed itself (axis error, out of closed loop) gets zero and IDLE at once. A drive that
-        cannot be heard (``blind``: heartbeat lost) may still hear us: the supervisor keeps feeding a ramp to
-        zero at the last acceleration limit and then sends IDLE, a controlled stop instead of a coast; if the
-        drive hears nothing either, its own watchdog disarms it.
-        """
-        with self._lock:
-            if self._fault is None:
-                self._fault = text
-            if blind and self._feeding:
-                if not self._halting:
-                    self._halting = True
-                    self._target_rad_s = 0.0
-                    accel = self._accel_rad_s2 = self._accel_rad_s2 or self.stop_accel_rad_s2
-                    seen = abs(self._to_table(self._estimate[1])) if self._estimate else 0.0
-                    self._halt_end_t = (self._clock.now() + max(abs(self._setpoint_rad_s), seen) / accel
-                                        + self.feed_period_s)
-                return
-            was_feeding, self._feeding, self._halting = self._feeding, False, False
-        if was_feeding:
-            self._halt_quietly()
+    def _to_table(self, rev: float) -> float:
+        return rev * TWO_PI / self.gear_ratio
 
-    def _halt_quietly(self) -> None:
+    # ------------------------------------------------------------------ SupervisedTable hooks
+    def _send_setpoint(self, rate_rad_s: float) -> None:
+        self._send(CMD_SET_INPUT_VEL, encode_set_input_vel(self._to_motor(rate_rad_s)))
+
+    def _halt_now(self) -> None:
         for cmd, data in ((CMD_SET_INPUT_VEL, encode_set_input_vel(0.0)),
                           (CMD_SET_AXIS_STATE, encode_set_axis_state(AXIS_STATE_IDLE))):
             try:
@@ -284,74 +269,34 @@ class ODriveCanTable(TurntableDriver):
             except DriverError:
                 pass
 
-    def _to_motor(self, rad_s: float) -> float:
-        return rad_s / TWO_PI * self.gear_ratio
+    def _estop_now(self) -> None:
+        try:
+            self._send(CMD_ESTOP)
+        except DriverError:
+            pass
+        self._halt_now()
 
-    def _to_table(self, rev: float) -> float:
-        return rev * TWO_PI / self.gear_ratio
+    def _feedback(self) -> tuple[float, float] | None:
+        if self._estimate is None:
+            return None
+        return self._estimate_t, self._to_table(self._estimate[1])
 
-    def _supervise(self) -> None:
-        """Feed the drive's watchdog with the (ramped) setpoint and watch the heartbeat."""
-        next_feed = self._clock.now()
-        while not self._stop_event.is_set():
-            now = self._clock.now()
-            with self._lock:
-                if self._heartbeat_t is not None and now - self._heartbeat_t > self.heartbeat_timeout_s \
-                        and self._fault is None:
-                    silent = now - self._heartbeat_t
-                    fault = f"{self.where}: no heartbeat for {silent:.3f} s (limit {self.heartbeat_timeout_s} s)"
-                else:
-                    fault = None
-                feeding = self._feeding
-                if feeding:
-                    setpoint = self._advance_setpoint(now)
-                    if self._halting and setpoint == 0.0 and now >= self._halt_end_t:
-                        # blind halt done: zero and idle go out before stop(), waiting on the flag, returns
-                        self._halt_quietly()
-                        self._feeding = self._halting = feeding = False
-            if fault:
-                self._latch_fault(fault, blind=True)
-            elif feeding:
-                try:
-                    self._send(CMD_SET_INPUT_VEL, encode_set_input_vel(self._to_motor(setpoint)))
-                except DriverError as exc:
-                    self._latch_fault(str(exc))
-            # on a schedule, so that sleep overheads do not add up and stretch the ramps
-            next_feed += self.feed_period_s
-            if next_feed <= self._clock.now():
-                next_feed = self._clock.now() + self.feed_period_s
-            self._clock.sleep(next_feed - self._clock.now())
-
-    def _advance_setpoint(self, now: float) -> float:
-        """Host-side ramp toward the target (the whole step when the drive ramps by itself)."""
-        if self.vel_ramp_rate_endpoint is not None or self._accel_rad_s2 is None:
-            self._setpoint_rad_s = self._target_rad_s
-        else:
-            # a feed after a stall (busy host) must not make a big step: beyond two feed periods the ramp
-            # takes longer instead
-            step = self._accel_rad_s2 * min(max(0.0, now - self._setpoint_t), 2 * self.feed_period_s)
-            delta = self._target_rad_s - self._setpoint_rad_s
-            self._setpoint_rad_s += max(-step, min(step, delta))
-        self._setpoint_t = now
-        return self._setpoint_rad_s
-
-    def _wait_for(self, predicate, timeout_s: float, what: str):
-        deadline = self._clock.now() + timeout_s
-        poll = min(self.feed_period_s / 4, timeout_s / 10)
-        while True:
-            with self._lock:
-                value = predicate()
-            if value:
-                return value
-            if self._clock.now() >= deadline:
-                raise DriverTimeout(f"{self.where}: {what} within {timeout_s} s")
-            self._clock.sleep(poll)
-
-    def _raise_if_fault(self) -> None:
+    def _drive_running(self) -> bool:
         with self._lock:
-            fault = self._fault
-        if fault:
-            raise TableFault(fault)
+            hb = self._heartbeat
+        return hb is not None and hb.axis_state == AXIS_STATE_CLOSED_LOOP_CONTROL
+
+    def _on_take_over(self) -> None:
+        self._seen_closed_loop = True
+
+    def _apply_accel(self, accel_rad_s2: float) -> None:
+        self._send(CMD_RX_SDO, encode_rx_sdo_write_f32(self.vel_ramp_rate_endpoint, abs(self._to_motor(accel_rad_s2))))
+
+    def _release(self) -> None:
+        if self._notifier is not None:
+            self._notifier.stop(timeout=1.0)
+        if self._own_bus and self._bus is not None:
+            self._bus.shutdown()
 
     # ------------------------------------------------------------------ TurntableDriver
     def connect(self) -> None:
@@ -367,14 +312,12 @@ class ODriveCanTable(TurntableDriver):
         self._send(CMD_HEARTBEAT, remote=True)
         self._wait_for(lambda: self._heartbeat is not None, self.connect_timeout_s, "no heartbeat")
         self._send(CMD_GET_ENCODER_ESTIMATES, remote=True)
-        self._thread = threading.Thread(target=self._supervise, name=f"odrive-{self.node}-supervisor", daemon=True)
-        self._thread.start()
+        self._start_supervision()
 
     def enable(self) -> None:
         if self._heartbeat is None:
             raise DriverError(f"{self.where}: enable() before connect()")
-        with self._lock:
-            self._feeding = self._halting = False
+        self._end_feeding()
         t_clear = self._clock.now()
         self._send(CMD_CLEAR_ERRORS, encode_clear_errors())
         self._send(CMD_HEARTBEAT, remote=True)
@@ -385,91 +328,26 @@ class ODriveCanTable(TurntableDriver):
             bits = self._heartbeat.axis_error
             raise TableFault(f"{self.where}: Clear_Errors did not clear axis error {error_names(bits)} "
                              f"(0x{bits:08x}) within {self.connect_timeout_s} s") from None
-        with self._lock:
-            self._fault = None  # faults latched before the clear are history now
+        self._clear_fault()
         self._send(CMD_SET_CONTROLLER_MODE, encode_set_controller_mode(CONTROL_MODE_VELOCITY, INPUT_MODE_VEL_RAMP))
-        with self._lock:
-            self._target_rad_s = self._setpoint_rad_s = 0.0
-            self._setpoint_t = self._clock.now()
-            self._accel_rad_s2 = None
-            self._sent_ramp_rate = None
         self._send(CMD_SET_INPUT_VEL, encode_set_input_vel(0.0))
         self._send(CMD_SET_AXIS_STATE, encode_set_axis_state(AXIS_STATE_CLOSED_LOOP_CONTROL))
         with self._lock:
             self._seen_closed_loop = False
-            self._feeding = True
-            self._enable_t = self._clock.now()
+            enable_t = self._clock.now()
+        self._begin_feeding()
         try:
             self._wait_for(lambda: self._fault or (self._heartbeat.axis_state == AXIS_STATE_CLOSED_LOOP_CONTROL
-                                                    and self._heartbeat_t >= self._enable_t),
+                                                    and self._heartbeat_t >= enable_t),
                            self.connect_timeout_s, "drive did not enter CLOSED_LOOP_CONTROL")
         except DriverTimeout:
             self._latch_fault(f"{self.where}: drive did not enter CLOSED_LOOP_CONTROL "
                               f"(state {AXIS_STATE_NAMES.get(self._heartbeat.axis_state)})")
         self._raise_if_fault()
 
-    def set_rate(self, rate_rad_s: float, accel_rad_s2: float) -> None:
-        if not (math.isfinite(rate_rad_s) and math.isfinite(accel_rad_s2)) or accel_rad_s2 <= 0:
-            raise ValueError(f"set_rate needs a finite rate (rad/s) and an acceleration limit > 0 rad/s^2, "
-                             f"got {rate_rad_s}, {accel_rad_s2}")
-        if self.max_rate_rad_s is not None and abs(rate_rad_s) > self.max_rate_rad_s:
-            raise ValueError(f"{self.where}: rate {rate_rad_s} rad/s exceeds the limit {self.max_rate_rad_s} rad/s")
-        self._raise_if_fault()
-        with self._lock:
-            if not self._feeding:
-                raise DriverError(f"{self.where}: set_rate() needs enable() first")
-        if self.vel_ramp_rate_endpoint is not None and accel_rad_s2 != self._sent_ramp_rate:
-            self._send(CMD_RX_SDO, encode_rx_sdo_write_f32(self.vel_ramp_rate_endpoint,
-                                                           abs(self._to_motor(accel_rad_s2))))
-            self._sent_ramp_rate = accel_rad_s2
-        with self._lock:
-            now = self._clock.now()
-            self._advance_setpoint(now)  # settle the ramp so far under the old limit
-            self._target_rad_s = float(rate_rad_s)
-            self._accel_rad_s2 = float(accel_rad_s2)
-            setpoint = self._advance_setpoint(now)
-        self._send(CMD_SET_INPUT_VEL, encode_set_input_vel(self._to_motor(setpoint)))
-
-    def stop(self, accel_rad_s2: float | None = None, timeout_s: float = 30.0) -> None:
-        with self._lock:
-            halting = self._halting
-        if halting:  # let the blind halt finish (a controlled stop if the drive hears us), then report the fault
-            self._wait_for(lambda: not self._halting, timeout_s, "halt after the lost heartbeat did not end")
-        self._raise_if_fault()
-        with self._lock:
-            feeding = self._feeding
-            hb = self._heartbeat
-        if not feeding:
-            if hb is not None and hb.axis_state == AXIS_STATE_CLOSED_LOOP_CONTROL:
-                self._take_over()  # another process left it running (or its watchdog is about to stop it)
-            else:
-                return  # idle: nothing drives the table
-        accel = accel_rad_s2 or self._accel_rad_s2 or self.stop_accel_rad_s2
-        self.set_rate(0.0, accel)
-        t_cmd = self._clock.now()
-        self._wait_for(lambda: self._fault or (self._setpoint_rad_s == 0.0 and self._estimate_t is not None
-                                               and self._estimate_t > t_cmd
-                                               and abs(self._to_table(self._estimate[1])) <= self.rest_rate_rad_s),
-                       timeout_s, f"table not at rest (|rate| <= {self.rest_rate_rad_s} rad/s)")
-        with self._lock:
-            halting = self._halting
-        if halting:  # the heartbeat went during the stop: finish the ramp blind, then report
-            self._wait_for(lambda: not self._halting, timeout_s, "halt after the lost heartbeat did not end")
-        self._raise_if_fault()
-
-    def _take_over(self) -> None:
-        """Start feeding from the measured rate so that the ramp to zero starts where the table is."""
-        with self._lock:
-            rate = self._to_table(self._estimate[1]) if self._estimate else 0.0
-            self._target_rad_s = self._setpoint_rad_s = rate
-            self._setpoint_t = self._clock.now()
-            self._seen_closed_loop = True
-            self._feeding = True
-
     def disable(self) -> None:
-        with self._lock:
-            self._feeding = False
-            t_cmd = self._clock.now()
+        self._end_feeding()
+        t_cmd = self._clock.now()
         self._send(CMD_SET_INPUT_VEL, encode_set_input_vel(0.0))
         self._send(CMD_SET_AXIS_STATE, encode_set_axis_state(AXIS_STATE_IDLE))
         self._send(CMD_HEARTBEAT, remote=True)  # ask rather than wait up to a heartbeat period
@@ -477,25 +355,11 @@ class ODriveCanTable(TurntableDriver):
                        and self._heartbeat.axis_state == AXIS_STATE_IDLE,
                        self.heartbeat_timeout_s + self.connect_timeout_s, "drive did not report IDLE")
 
-    def emergency_stop(self) -> None:
-        with self._lock:
-            self._feeding = self._halting = False
-        try:
-            self._send(CMD_ESTOP)
-        except Exception:  # noqa: BLE001 - never raises; the watchdog is the last line
-            pass
-        self._halt_quietly()
-
     def state(self) -> TableState:
-        self._raise_if_fault()
+        self._check_alive()
         now = self._clock.now()
         with self._lock:
-            hb_t, est_t = self._heartbeat_t, self._estimate_t
-        if hb_t is None or now - hb_t > self.heartbeat_timeout_s:
-            self._latch_fault(f"{self.where}: no heartbeat for "
-                              f"{'ever' if hb_t is None else f'{now - hb_t:.3f} s'} (limit {self.heartbeat_timeout_s} s)",
-                              blind=True)
-            self._raise_if_fault()
+            est_t = self._estimate_t
         if est_t is None or now - est_t > self.estimate_max_age_s:
             self._send(CMD_GET_ENCODER_ESTIMATES, remote=True)
             self._wait_for(lambda: self._fault or (self._estimate_t is not None and self._estimate_t > now),
@@ -514,20 +378,9 @@ class ODriveCanTable(TurntableDriver):
         with self._lock:
             return self._heartbeat
 
-    @property
-    def fault(self) -> str | None:
-        """The latched fault in words, or None."""
-        with self._lock:
-            return self._fault
 
-    def close(self) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        self._stop_event.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-        if self._notifier is not None:
-            self._notifier.stop(timeout=1.0)
-        if self._own_bus and self._bus is not None:
-            self._bus.shutdown()
+def _tighter_rate(limits: TableLimits, max_rate_rad_s: float | None) -> TableLimits:
+    """``limits`` with max_rate lowered to ``max_rate_rad_s`` (a driver option kept for old station files)."""
+    if max_rate_rad_s is None or max_rate_rad_s >= limits.max_rate_rad_s:
+        return limits
+    return dataclasses.replace(limits, max_rate_rad_s=max_rate_rad_s)

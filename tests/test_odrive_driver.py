@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from benchctl.clock import VirtualClock
-from drivers.base import DriverTimeout, TableFault, table_safe_state
+from drivers.base import DriverTimeout, TableFault, TableLimits, table_safe_state
 from drivers.odrive_can import ODriveCanTable
 from sim.odrive_device import (ERR_CURRENT_LIMIT_VIOLATION, ERR_WATCHDOG_TIMER_EXPIRED, VEL_RAMP_RATE_ENDPOINT,
                                EmulatedODrive)
@@ -95,8 +95,9 @@ def test_enable_sends_the_golden_sequence(rig):
 
 @pytest.mark.parametrize("gear_ratio,rate", [(1.0, 2.0), (1.0, -0.5), (36.0, 1.5)])
 def test_achieved_rate_matches_commanded_rate(rig, gear_ratio, rate):
+    # the station's limits: the driver's default follows the firmware's vel_limit (2 turn/s at the motor)
     r = rig(drive_kw=dict(gear_ratio=gear_ratio, vel_ramp_rate_rev_s2=50.0 * gear_ratio),
-            driver_kw=dict(gear_ratio=gear_ratio))
+            driver_kw=dict(gear_ratio=gear_ratio, limits=TableLimits(max_rate_rad_s=2.0)))
     r.table.connect()
     r.table.enable()
     accel = 8.0

@@ -15,7 +15,7 @@ import sys
 import uuid
 
 from drivers import load_table_driver
-from drivers.base import DriverError, table_safe_state
+from drivers.base import DriverError, LimitExceeded, table_safe_state
 from benchctl.cli.common import bus_option
 
 EXIT_FAULT, EXIT_SIGINT, EXIT_SIGTERM = 1, 130, 143
@@ -97,8 +97,21 @@ def run(args) -> int:
 
             extra["vel_ramp_rate_endpoint"] = VEL_RAMP_RATE_ENDPOINT
     cls = load_table_driver(args.driver)
-    table = cls(interface=interface, channel=channel, bitrate=args.bitrate, node=node,
-                gear_ratio=args.gear_ratio, bus_kwargs=dict(args.bus_opt), **extra)
+    table = None
+    try:
+        table = cls(interface=interface, channel=channel, bitrate=args.bitrate, node=node,
+                    gear_ratio=args.gear_ratio, bus_kwargs=dict(args.bus_opt), **extra)
+        if args.action == "spin":  # refused before anything moves (the driver refuses it again in set_rate)
+            table.limits.check_rate(args.rate)
+            table.limits.check_accel(args.accel)
+            table.limits.check_segment(args.seconds, "--seconds")
+    except (LimitExceeded, ValueError) as exc:
+        if table is not None:
+            table.close()
+        if close_sim:
+            close_sim()
+        print(f"benchctl table {args.action}: {exc}", file=sys.stderr)
+        return 2
     previous = signal.signal(signal.SIGTERM, _on_sigterm)
     # Ctrl-C must bring the table to rest even when the parent started us with SIGINT ignored (a background
     # job of a non-interactive shell, nohup): Python keeps an inherited SIG_IGN, so ask for the default handler.
