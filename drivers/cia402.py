@@ -1,17 +1,25 @@
 """Turntable motor on a CiA 402 drive over CANopen, in profile velocity mode, with the ``canopen`` library.
 
-Wire facts: protocols.md section 6. The driver uses canopen's Network (SDO client, NMT, EMCY, heartbeat) and its
-CiA 402 statusword table (``canopen.profiles.p402.State402``); it walks the controlword state machine itself on
-the duck-typed clock so that every wait is bounded and a refusal names the state the drive is stuck in.
+Wire facts: protocols.md section 6. The supervision (command thread, fault latch, heartbeat watch, blind halt,
+limits, close) is the shared :class:`drivers.table_base.SupervisedTable`; this module is the CANopen side:
 
-Feedback is polled by SDO (statusword 0x6041, velocity actual 0x606C, position actual 0x6064) every
-``poll_period_s``: any drive answers that without PDO commissioning. Velocity and position are in drive user
-units; ``units_per_rev`` says how many user units make one motor revolution (so velocity units/s per rev/s,
-acceleration units/s^2 per rev/s^2). Position actual is an i32 and is unwrapped.
+* **state machine**: canopen's ``BaseNode402`` profile walks the controlword to OPERATION ENABLED from any of
+  the eight states by the shortest way its transition table knows (QUICK STOP ACTIVE -> 0x0F directly, SWITCHED
+  ON -> 0x0F, READY TO SWITCH ON -> 0x07, 0x0F, FAULT -> rising edge of bit 7 first, NOT READY TO SWITCH ON and
+  FAULT REACTION ACTIVE: waits for the drive's own transition); from OPERATION ENABLED it sends nothing, so the
+  power stage never drops on the way;
+* **PDOs**, configured by SDO at ``connect()`` with canopen's PDO API (``PdoMap.add_variable``/``save``):
+  TPDO1 = statusword 0x6041, error code 0x603F, mode display 0x6061; TPDO2 = velocity actual 0x606C, position
+  actual 0x6064; both transmission type 1, i.e. sent by the drive at every SYNC, which this driver produces
+  every ``sync_period_s`` (100 Hz by default); RPDO1 = controlword 0x6040, RPDO2 = target velocity 0x60FF, both
+  type 255 (acted on when they arrive); the target velocity is re-sent every SYNC period while enabled;
+* **heartbeats**: the drive's (0x700 + node) is watched; the driver produces its own (0x700 + ``host_node``) and,
+  on enable, writes the drive's consumer 0x1016:1 (host node << 16 | ms) so that the drive faults and brakes by
+  itself when benchctl dies. The time must fit the 16 bits of milliseconds (1 ms .. 65.535 s): anything else is
+  refused at construction rather than spilling into the node-id field.
 
-Safety: the driver produces a heartbeat (``0x700 + host_node``) from its supervision thread and, on enable, writes
-the drive's heartbeat consumer 0x1016:1 so that the drive faults (and brakes) by itself when benchctl dies. A drive
-fault (statusword FAULT, an EMCY), or no drive heartbeat for ``heartbeat_timeout_s``, latches a TableFault.
+Velocity and position are in drive user units; ``units_per_rev`` says how many make one motor revolution (so
+velocity units/s per rev/s, acceleration units/s^2 per rev/s^2). Position actual is an i32 and is unwrapped.
 """
 
 from __future__ import annotations
@@ -21,10 +29,12 @@ import threading
 
 import can
 import canopen
+from canopen.objectdictionary import ODRecord, ODVariable, datatypes as dt
 from canopen.profiles.p402 import State402
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
-from drivers.base import WallClock, DriverError, DriverTimeout, TableFault, TableLimits, TableState, TurntableDriver
+from drivers.base import DriverError, DriverTimeout, TableLimits, TableState
+from drivers.table_base import SupervisedTable
 
 TWO_PI = 2.0 * math.pi
 CONTROLWORD, STATUSWORD = 0x6040, 0x6041
@@ -34,7 +44,12 @@ PROFILE_ACCEL, PROFILE_DECEL, QUICK_STOP_DECEL = 0x6083, 0x6084, 0x6085
 ERROR_CODE, CONSUMER_HEARTBEAT = 0x603F, 0x1016
 PROFILE_VELOCITY_MODE = 3
 PV_SUPPORTED_BIT = 1 << 2  # 0x6502 bit 2: pv
-CW_FAULT_RESET = 0x0080
+SYNC_EVERY = 1  # PDO transmission type 1..240: sent at every n-th SYNC
+ON_ARRIVAL = 255  # transmission type 255: acted on (RPDO) / sent (TPDO) when the event happens
+# (PDO number, mapped objects, transmission type)
+TPDOS = ((1, (STATUSWORD, ERROR_CODE, MODES_DISPLAY), SYNC_EVERY), (2, (VELOCITY_ACTUAL, POSITION_ACTUAL), SYNC_EVERY))
+RPDOS = ((1, (CONTROLWORD,), ON_ARRIVAL), (2, (TARGET_VELOCITY,), ON_ARRIVAL))
+MAX_CONSUMER_MS = 0xFFFF  # 0x1016:n bits 0..15 (ms); bits 16..23 are the producer's node id
 
 
 def statusword_state(sw: int) -> str:
@@ -45,10 +60,28 @@ def statusword_state(sw: int) -> str:
     return f"UNKNOWN (0x{sw:04x})"
 
 
-def _od() -> canopen.ObjectDictionary:
-    """The objects this driver touches, with their CiA 402 types (no EDS needed)."""
-    from canopen.objectdictionary import ODRecord, ODVariable, datatypes as dt
+def consumer_heartbeat_value(host_node: int, timeout_s: float) -> int:
+    """0x1016:n entry: ``host_node << 16 | ms``, refused (ValueError naming the bound) beyond its fields."""
+    if not 1 <= host_node <= 127:
+        raise ValueError(f"heartbeat producer node id must be 1..127, got {host_node}")
+    if not isinstance(timeout_s, (int, float)) or not math.isfinite(timeout_s):
+        raise ValueError(f"drive_consumer_timeout_s must be a finite number of s, got {timeout_s!r}")
+    ms = round(timeout_s * 1000)
+    if not 1 <= ms <= MAX_CONSUMER_MS:
+        raise ValueError(f"drive_consumer_timeout_s {timeout_s!r} s is outside 0.001 .. 65.535 s, the 16-bit "
+                         f"milliseconds of the drive's consumer heartbeat time 0x1016")
+    return host_node << 16 | ms
 
+
+def _variable(name: str, index: int, kind: int, sub: int = 0) -> ODVariable:
+    var = ODVariable(name, index, sub)
+    var.data_type = kind
+    var.access_type = "rw"
+    return var
+
+
+def _od() -> canopen.ObjectDictionary:
+    """The objects this driver touches, with their CiA 301/402 types (no EDS needed)."""
     od = canopen.ObjectDictionary()
     for index, name, kind in [
         (CONTROLWORD, "Controlword", dt.UNSIGNED16), (STATUSWORD, "Statusword", dt.UNSIGNED16),
@@ -60,83 +93,79 @@ def _od() -> canopen.ObjectDictionary:
         (PROFILE_ACCEL, "Profile acceleration", dt.UNSIGNED32), (PROFILE_DECEL, "Profile deceleration", dt.UNSIGNED32),
         (QUICK_STOP_DECEL, "Quick stop deceleration", dt.UNSIGNED32), (ERROR_CODE, "Error code", dt.UNSIGNED16),
     ]:
-        var = ODVariable(name, index)
-        var.data_type = kind
-        var.access_type = "rw"
-        od.add_object(var)
+        od.add_object(_variable(name, index, kind))
     rec = ODRecord("Consumer heartbeat time", CONSUMER_HEARTBEAT)
-    for sub, name, kind in [(0, "Number of entries", dt.UNSIGNED8), (1, "Consumer heartbeat time 1", dt.UNSIGNED32)]:
-        var = ODVariable(name, CONSUMER_HEARTBEAT, sub)
-        var.data_type = kind
-        var.access_type = "rw"
-        rec.add_member(var)
+    rec.add_member(_variable("Number of entries", CONSUMER_HEARTBEAT, dt.UNSIGNED8, 0))
+    rec.add_member(_variable("Consumer heartbeat time 1", CONSUMER_HEARTBEAT, dt.UNSIGNED32, 1))
     od.add_object(rec)
+    # PDO communication and mapping parameters (CiA 301 7.5.2.35-38), what canopen's PdoMap reads and writes
+    for n in range(2):
+        for com, mapping in ((0x1400 + n, 0x1600 + n), (0x1800 + n, 0x1A00 + n)):
+            rec = ODRecord(f"PDO communication parameter 0x{com:04X}", com)
+            for sub, name, kind in ((1, "COB-ID", dt.UNSIGNED32), (2, "Transmission type", dt.UNSIGNED8)):
+                rec.add_member(_variable(name, com, kind, sub))
+            od.add_object(rec)
+            rec = ODRecord(f"PDO mapping parameter 0x{mapping:04X}", mapping)
+            rec.add_member(_variable("Number of mapped objects", mapping, dt.UNSIGNED8, 0))
+            for sub in range(1, 9):
+                rec.add_member(_variable(f"Mapped object {sub}", mapping, dt.UNSIGNED32, sub))
+            od.add_object(rec)
     return od
 
 
-
-
-class Cia402Table(TurntableDriver):
-    """Rate-controlled turntable on a CiA 402 drive (profile velocity mode).
+class Cia402Table(SupervisedTable):
+    """Rate-controlled turntable on a CiA 402 drive (profile velocity mode; supervision: SupervisedTable).
 
     node: the drive's CANopen node id. gear_ratio: motor revolutions per table revolution. units_per_rev: drive
-    user units per motor revolution. host_node: node id of the heartbeat this driver produces.
-    host_heartbeat_period_s: its period. drive_consumer_timeout_s: written to the drive's 0x1016:1 on enable
-    (None: leave the drive's own setting). sdo_timeout_s: wait for each SDO answer (one retry). Other arguments as :class:`drivers.odrive_can.ODriveCanTable`.
+    user units per motor revolution. limits: the station's TableLimits (None: ``default_limits``). host_node:
+    node id of the heartbeat this driver produces; host_heartbeat_period_s: its period. drive_consumer_timeout_s:
+    written to the drive's 0x1016:1 on enable (0.001 .. 65.535 s; None: leave the drive's own setting).
+    sync_period_s: SYNC period (TPDO feedback rate), also the supervisor's. sdo_timeout_s: wait for each SDO
+    answer (one retry). Other arguments as :class:`drivers.odrive_can.ODriveCanTable`.
     """
 
     def __init__(self, interface: str = "virtual", channel: str = "bench", bitrate: int | None = None,
                  node: int = 1, gear_ratio: float = 1.0, bus: can.BusABC | None = None, clock=None,
+                 limits: TableLimits | dict | None = None,
                  units_per_rev: int = 65536, host_node: int = 127, host_heartbeat_period_s: float = 0.05,
                  drive_consumer_timeout_s: float | None = 0.5, heartbeat_timeout_s: float = 1.0,
-                 poll_period_s: float = 0.02, connect_timeout_s: float = 2.0, sdo_timeout_s: float = 0.5,
-                 rest_rate_rad_s: float = 0.01, max_rate_rad_s: float | None = None,
-                 stop_accel_rad_s2: float = 1.0, bus_kwargs: dict | None = None,
-                 limits: TableLimits | dict | None = None):
-        self.limits = TableLimits.coerce(limits) if limits is not None else TableLimits()
+                 sync_period_s: float = 0.01, connect_timeout_s: float = 2.0, sdo_timeout_s: float = 0.5,
+                 rest_rate_rad_s: float = 0.01, stop_accel_rad_s2: float = 1.0, bus_kwargs: dict | None = None):
         if not 1 <= node <= 127 or not 1 <= host_node <= 127 or node == host_node:
             raise ValueError(f"CANopen node ids must be 1..127 and differ: drive {node}, host {host_node}")
         if not gear_ratio or not math.isfinite(gear_ratio):
             raise ValueError(f"gear_ratio must be a finite non-zero number, got {gear_ratio}")
         if units_per_rev <= 0:
             raise ValueError(f"units_per_rev must be > 0 user units per motor revolution, got {units_per_rev}")
+        super().__init__(clock=clock, limits=limits, heartbeat_timeout_s=heartbeat_timeout_s,
+                         cycle_period_s=sync_period_s, connect_timeout_s=connect_timeout_s,
+                         rest_rate_rad_s=rest_rate_rad_s, stop_accel_rad_s2=stop_accel_rad_s2, drive_ramps=True)
+        self._consumer_value = (None if drive_consumer_timeout_s is None
+                                else consumer_heartbeat_value(host_node, drive_consumer_timeout_s))
         self.interface, self.channel, self.bitrate = interface, channel, bitrate
         self.node, self.host_node = node, host_node
         self.gear_ratio = float(gear_ratio)
         self.units_per_rev = int(units_per_rev)
         self.host_heartbeat_period_s = float(host_heartbeat_period_s)
         self.drive_consumer_timeout_s = drive_consumer_timeout_s
-        self.heartbeat_timeout_s = float(heartbeat_timeout_s)
-        self.poll_period_s = float(poll_period_s)
-        self.connect_timeout_s = float(connect_timeout_s)
+        self.sync_period_s = self.cycle_period_s
         self.sdo_timeout_s = float(sdo_timeout_s)
-        self.rest_rate_rad_s = float(rest_rate_rad_s)
-        self.max_rate_rad_s = max_rate_rad_s
-        self.stop_accel_rad_s2 = float(stop_accel_rad_s2)
         self._bus_kwargs = dict(bus_kwargs or {})
-        self._clock = clock or WallClock()
         self._bus = bus
         self._own_bus = bus is None
         self._network: canopen.Network | None = None
         self._drive: canopen.BaseNode402 | None = None
-        self._lock = threading.RLock()
         self._sdo_lock = threading.Lock()
-        self._stop_event = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._hb_thread: threading.Thread | None = None
-        self._heartbeat_t: float | None = None
+        self._next_host_heartbeat = 0.0
         self._nmt_state: int | None = None
         self._statusword: int | None = None
+        self._error_code = 0
+        self._status_t: float | None = None
         self._velocity: int | None = None
         self._position_raw: int | None = None
         self._position_units = 0  # unwrapped
         self._feedback_t: float | None = None
-        self._accel_rad_s2: float | None = None
-        self._target_rad_s = 0.0
-        self._enabled_by_us = False
-        self._halt_pending = False
-        self._fault: str | None = None
-        self._closed = False
+        self._target_var = None  # RPDO2's target velocity
 
     @property
     def where(self) -> str:
@@ -149,7 +178,11 @@ class Cia402Table(TurntableDriver):
     def _to_table(self, units: float) -> float:
         return units / self.units_per_rev / self.gear_ratio * TWO_PI
 
-    # ------------------------------------------------------------------ plumbing
+    def _wall_s(self, seconds: float) -> float:
+        """``seconds`` of this driver's clock in wall seconds (canopen waits on the wall clock)."""
+        return seconds / float(getattr(self._clock, "speed", 1.0))
+
+    # ------------------------------------------------------------------ SDO (configuration only)
     def _sdo_read(self, index: int, sub: int | None = None) -> int:
         with self._sdo_lock:
             try:
@@ -166,118 +199,113 @@ class Cia402Table(TurntableDriver):
             except (SdoCommunicationError, SdoAbortedError, can.CanError) as exc:
                 raise DriverError(f"{self.where}: SDO write 0x{index:04x} = {value} failed: {exc}") from exc
 
+    def _configure_pdos(self) -> None:
+        """TPDO1/2 and RPDO1/2 as in the module doc, written by SDO with canopen's PdoMap."""
+        try:
+            for maps, table, cob_base in ((self._drive.tpdo, TPDOS, 0x180), (self._drive.rpdo, RPDOS, 0x200)):
+                for n, objects, trans_type in table:
+                    pdo = maps[n]
+                    pdo.clear()
+                    for index in objects:
+                        pdo.add_variable(index)
+                    pdo.cob_id = cob_base + 0x100 * (n - 1) + self.node
+                    pdo.trans_type = trans_type
+                    pdo.enabled = True
+                    with self._sdo_lock:
+                        pdo.save()
+        except (SdoCommunicationError, SdoAbortedError, can.CanError) as exc:
+            raise DriverError(f"{self.where}: PDO configuration by SDO failed: {exc}") from exc
+        self._drive.setup_402_state_machine(read_pdos=False)  # subscribes, and finds the mapped objects
+        self._drive.tpdo[1].add_callback(self._on_status)
+        self._drive.tpdo[2].add_callback(self._on_motion)
+        self._target_var = self._drive.rpdo[2][TARGET_VELOCITY]
+
+    # ------------------------------------------------------------------ receive path (canopen's thread)
     def _on_heartbeat(self, state: int) -> None:
-        with self._lock:
-            self._heartbeat_t = self._clock.now()
-            self._nmt_state = state
+        self._nmt_state = state
+        self._heard(self._clock.now())
 
     def _on_emcy(self, emcy) -> None:
         if emcy.code:  # code 0: error reset / no error
             self._latch_fault(f"{self.where}: EMCY 0x{emcy.code:04x} {emcy.get_desc()}")
 
-    def _latch_fault(self, text: str) -> None:
-        """Record the first fault; the supervisor then commands zero and quick stop (the drive ramps at 0x6085).
-
-        Deferred to the supervisor because this may run in canopen's receive thread (EMCY), where a blocking SDO
-        would wait for an answer that only that very thread could deliver.
-        """
+    def _on_status(self, pdo) -> None:
+        sw, code, _mode = (var.raw for var in pdo)
         with self._lock:
-            if self._fault is None:
-                self._fault = text
-            if self._enabled_by_us:
-                self._enabled_by_us = False
-                self._halt_pending = True
+            self._statusword, self._error_code, self._status_t = sw, code, self._clock.now()
+            feeding = self._feeding
+        state = statusword_state(sw)
+        if state in ("FAULT", "FAULT REACTION ACTIVE"):
+            self._latch_fault(f"{self.where}: drive in {state}, error code 0x{code:04x}")
+        elif feeding and state != "OPERATION ENABLED":
+            self._latch_fault(f"{self.where}: drive left OPERATION ENABLED without a fault (now {state})")
 
-    def _halt(self) -> None:
-        with self._lock:
-            pending, self._halt_pending = self._halt_pending, False
-        if pending:
-            try:
-                self._sdo_write(TARGET_VELOCITY, 0)
-                self._sdo_write(CONTROLWORD, State402.CW_QUICK_STOP)
-            except DriverError:
-                pass
-
-    def _poll(self) -> None:
-        sw = self._sdo_read(STATUSWORD)
-        vel = self._sdo_read(VELOCITY_ACTUAL)
-        pos = self._sdo_read(POSITION_ACTUAL)
+    def _on_motion(self, pdo) -> None:
+        vel, pos = (var.raw for var in pdo)
         with self._lock:
             if self._position_raw is not None:
                 self._position_units += (pos - self._position_raw + 2**31) % 2**32 - 2**31  # i32 wrap
             else:
                 self._position_units = pos
-            self._position_raw, self._statusword, self._velocity = pos, sw, vel
+            self._position_raw, self._velocity = pos, vel
             self._feedback_t = self._clock.now()
-            enabled = self._enabled_by_us
-        state = statusword_state(sw)
-        if state in ("FAULT", "FAULT REACTION ACTIVE"):
-            code = self._sdo_read(ERROR_CODE)
-            self._latch_fault(f"{self.where}: drive in {state}, error code 0x{code:04x}")
-        elif enabled and state != "OPERATION ENABLED":
-            self._latch_fault(f"{self.where}: drive left OPERATION ENABLED without a fault (now {state})")
 
-    def _produce_heartbeat(self) -> None:
-        """The host heartbeat the drive consumes; a thread of its own so that a slow SDO never delays it."""
-        next_hb = self._clock.now()
-        while not self._stop_event.is_set():
-            try:
-                self._network.send_message(0x700 + self.host_node, [0x05])  # NMT state OPERATIONAL
-            except can.CanError:
-                pass
-            next_hb += self.host_heartbeat_period_s
-            if next_hb <= self._clock.now():
-                next_hb = self._clock.now() + self.host_heartbeat_period_s
-            self._clock.sleep(next_hb - self._clock.now())
-
-    def _supervise(self) -> None:
-        next_poll = self._clock.now()
-        while not self._stop_event.is_set():
-            self._halt()
-            now = self._clock.now()
-            if now >= next_poll:
-                try:
-                    self._poll()
-                except DriverError as exc:
-                    if self._heartbeat_stale(now):
-                        self._latch_fault(f"{self.where}: no heartbeat and no SDO answer ({exc})")
-                next_poll = max(next_poll + self.poll_period_s, now)
-            if self._heartbeat_stale(now):
-                self._latch_fault(f"{self.where}: no heartbeat for {now - self._heartbeat_t:.3f} s "
-                                  f"(limit {self.heartbeat_timeout_s} s)")
-            self._clock.sleep(max(0.0, next_poll - self._clock.now()))
-
-    def _heartbeat_stale(self, now: float) -> bool:
-        with self._lock:
-            return self._heartbeat_t is not None and now - self._heartbeat_t > self.heartbeat_timeout_s
-
-    def _wait_for(self, predicate, timeout_s: float, what: str):
-        deadline = self._clock.now() + timeout_s
-        while True:
-            with self._lock:
-                value = predicate()
-            if value:
-                return value
-            if self._clock.now() >= deadline:
-                raise DriverTimeout(f"{self.where}: {what} within {timeout_s} s")
-            self._clock.sleep(self.poll_period_s / 2)
-
-    def _raise_if_fault(self) -> None:
-        with self._lock:
-            fault = self._fault
-        if fault:
-            raise TableFault(fault)
-
-    def _walk_to(self, cw: int, target: str) -> None:
-        """Write one controlword and wait for the statusword of ``target``."""
-        t_cmd = self._clock.now()
-        self._sdo_write(CONTROLWORD, cw)
+    # ------------------------------------------------------------------ SupervisedTable hooks
+    def _send_setpoint(self, rate_rad_s: float) -> None:
         try:
-            self._wait_for(lambda: self._feedback_t > t_cmd and statusword_state(self._statusword) == target,
-                           self.connect_timeout_s, f"statusword did not reach {target}")
-        except DriverTimeout as exc:
-            raise DriverError(f"{exc} after controlword 0x{cw:04x} "
-                              f"(drive in {statusword_state(self._statusword)})") from None
+            self._target_var.raw = round(self._to_units(rate_rad_s))
+            self._drive.rpdo[2].transmit()
+        except can.CanError as exc:
+            raise DriverError(f"{self.where}: RPDO target velocity not sent: {exc}") from exc
+
+    def _controlword(self, value: int) -> None:
+        """Controlword by RPDO1 (canopen's BaseNode402 setter: sent at once)."""
+        try:
+            self._drive.controlword = value
+        except can.CanError as exc:
+            raise DriverError(f"{self.where}: RPDO controlword 0x{value:04x} not sent: {exc}") from exc
+
+    def _halt_now(self) -> None:
+        """Target zero and quick stop (the drive ramps at 0x6085 itself), by RPDO: nothing waits for an answer."""
+        for send in (lambda: self._send_setpoint(0.0), lambda: self._controlword(State402.CW_QUICK_STOP)):
+            try:
+                send()
+            except (DriverError, AttributeError, TypeError):
+                pass  # not connected yet, or the bus is gone: the heartbeat consumer is the last line
+
+    def _estop_now(self) -> None:
+        self._halt_now()
+
+    def _feedback(self) -> tuple[float, float] | None:
+        if self._velocity is None:
+            return None
+        return self._feedback_t, self._to_table(self._velocity)
+
+    def _drive_running(self) -> bool:
+        with self._lock:
+            sw = self._statusword
+        return sw is not None and statusword_state(sw) == "OPERATION ENABLED"
+
+    def _apply_accel(self, accel_rad_s2: float) -> None:
+        # floor: the drive never ramps faster than asked
+        accel_units = max(1, math.floor(abs(self._to_units(accel_rad_s2))))
+        self._sdo_write(PROFILE_ACCEL, accel_units)
+        self._sdo_write(PROFILE_DECEL, accel_units)
+
+    def _cycle(self, now: float) -> None:
+        try:
+            self._network.sync.transmit()
+            if now >= self._next_host_heartbeat:
+                self._network.send_message(0x700 + self.host_node, [0x05])  # NMT state OPERATIONAL
+                self._next_host_heartbeat = max(self._next_host_heartbeat + self.host_heartbeat_period_s, now)
+        except can.CanError:
+            pass  # the drive's heartbeat watch and its consumer judge a dead bus
+
+    def _release(self) -> None:
+        if self._network is not None and self._network.notifier is not None:
+            self._network.notifier.stop(timeout=1.0)
+        if self._own_bus and self._bus is not None:
+            self._bus.shutdown()
 
     # ------------------------------------------------------------------ TurntableDriver
     def connect(self) -> None:
@@ -292,23 +320,28 @@ class Cia402Table(TurntableDriver):
         self._network = canopen.Network(self._bus)
         self._network.NOTIFIER_CYCLE = 0.05  # so that close() does not wait a second for the notifier
         self._network.connect()
-        self._drive = canopen.BaseNode402(self.node, _od())
-        self._network.add_node(self._drive)
-        self._drive.sdo.RESPONSE_TIMEOUT = self.sdo_timeout_s
-        self._drive.sdo.MAX_RETRIES = 2  # one lost frame on a busy serial adapter is not yet a dead drive
-        self._drive.nmt.add_heartbeat_callback(self._on_heartbeat)
-        self._drive.emcy.add_callback(self._on_emcy)
+        drive = self._drive = canopen.BaseNode402(self.node, _od())
+        self._network.add_node(drive)
+        drive.sdo.RESPONSE_TIMEOUT = self.sdo_timeout_s
+        drive.sdo.MAX_RETRIES = 2  # one lost frame on a busy serial adapter is not yet a dead drive
+        # canopen's state walk waits on the wall clock: give it this driver's timeouts in wall seconds
+        drive.TIMEOUT_SWITCH_STATE_FINAL = max(0.8, self._wall_s(self.connect_timeout_s))
+        drive.TIMEOUT_SWITCH_STATE_SINGLE = max(0.4, drive.TIMEOUT_SWITCH_STATE_FINAL / 2)
+        drive.TIMEOUT_CHECK_TPDO = max(0.2, self._wall_s(self.heartbeat_timeout_s))
+        drive.nmt.add_heartbeat_callback(self._on_heartbeat)
+        drive.emcy.add_callback(self._on_emcy)
         self._wait_for(lambda: self._heartbeat_t is not None, self.connect_timeout_s, "no heartbeat (0x700 + node)")
-        self._poll()
-        self._hb_thread = threading.Thread(target=self._produce_heartbeat, name="cia402-host-heartbeat",
-                                           daemon=True)
-        self._hb_thread.start()
-        self._thread = threading.Thread(target=self._supervise, name=f"cia402-{self.node}-supervisor", daemon=True)
-        self._thread.start()
+        self._configure_pdos()
+        drive.nmt.state = "OPERATIONAL"  # PDOs flow from now on
+        self._start_supervision()  # SYNC: the drive answers with TPDO1 and TPDO2
+        self._wait_for(lambda: self._status_t is not None and self._feedback_t is not None,
+                       self.connect_timeout_s, f"no TPDO feedback after SYNC (0x{0x180 + self.node:03x}, "
+                                               f"0x{0x280 + self.node:03x})")
 
     def enable(self) -> None:
         if self._drive is None:
             raise DriverError(f"{self.where}: enable() before connect()")
+        self._end_feeding()
         self._drive.nmt.state = "OPERATIONAL"
         supported = self._sdo_read(SUPPORTED_MODES)
         if not supported & PV_SUPPORTED_BIT:
@@ -317,84 +350,41 @@ class Cia402Table(TurntableDriver):
         mode = self._sdo_read(MODES_DISPLAY)
         if mode != PROFILE_VELOCITY_MODE:
             raise DriverError(f"{self.where}: mode display 0x6061 = {mode} after writing 3 (profile velocity)")
-        if self.drive_consumer_timeout_s is not None:
-            ms = max(1, round(self.drive_consumer_timeout_s * 1000))
-            self._sdo_write(CONSUMER_HEARTBEAT, self.host_node << 16 | ms, sub=1)
-        self._sdo_write(TARGET_VELOCITY, 0)
-        if statusword_state(self._statusword) in ("FAULT", "FAULT REACTION ACTIVE"):
-            self._sdo_write(CONTROLWORD, 0)  # fault reset acts on the rising edge of bit 7
-            self._walk_to(CW_FAULT_RESET, "SWITCH ON DISABLED")
+        if self._consumer_value is not None:
+            self._sdo_write(CONSUMER_HEARTBEAT, self._consumer_value, sub=1)
+        self._send_setpoint(0.0)
         with self._lock:
-            self._fault = None
-            self._halt_pending = False
-        for cw, target in ((State402.CW_SHUTDOWN, "READY TO SWITCH ON"), (State402.CW_SWITCH_ON, "SWITCHED ON"),
-                           (State402.CW_OPERATION_ENABLED, "OPERATION ENABLED")):
-            if statusword_state(self._statusword) != target:
-                self._walk_to(cw, target)
-        with self._lock:
-            self._target_rad_s = 0.0
-            self._enabled_by_us = True
-        self._raise_if_fault()
-
-    def set_rate(self, rate_rad_s: float, accel_rad_s2: float) -> None:
-        self.limits.check_rate(rate_rad_s)
-        self.limits.check_accel(accel_rad_s2)
-        if not (math.isfinite(rate_rad_s) and math.isfinite(accel_rad_s2)) or accel_rad_s2 <= 0:
-            raise ValueError(f"set_rate needs a finite rate (rad/s) and an acceleration limit > 0 rad/s^2, "
-                             f"got {rate_rad_s}, {accel_rad_s2}")
-        if self.max_rate_rad_s is not None and abs(rate_rad_s) > self.max_rate_rad_s:
-            raise ValueError(f"{self.where}: rate {rate_rad_s} rad/s exceeds the limit {self.max_rate_rad_s} rad/s")
-        self._raise_if_fault()
-        if not self._enabled_by_us:
-            raise DriverError(f"{self.where}: set_rate() needs enable() first")
-        if accel_rad_s2 != self._accel_rad_s2:
-            # floor: the drive never ramps faster than asked
-            accel_units = max(1, math.floor(abs(self._to_units(accel_rad_s2))))
-            self._sdo_write(PROFILE_ACCEL, accel_units)
-            self._sdo_write(PROFILE_DECEL, accel_units)
-            self._accel_rad_s2 = accel_rad_s2
-        self._sdo_write(TARGET_VELOCITY, round(self._to_units(rate_rad_s)))
-        with self._lock:
-            self._target_rad_s = float(rate_rad_s)
-
-    def stop(self, accel_rad_s2: float | None = None, timeout_s: float = 30.0) -> None:
-        self._raise_if_fault()
-        if not self._enabled_by_us:
-            if statusword_state(self._statusword) != "OPERATION ENABLED":
-                return  # not powered: nothing drives the table
-            with self._lock:
-                self._enabled_by_us = True  # take over a drive left running by another process
-        self.set_rate(0.0, accel_rad_s2 or self._accel_rad_s2 or self.stop_accel_rad_s2)
-        t_cmd = self._clock.now()
-        self._wait_for(lambda: self._fault or (self._feedback_t > t_cmd
-                                               and abs(self._to_table(self._velocity)) <= self.rest_rate_rad_s),
-                       timeout_s, f"table not at rest (|rate| <= {self.rest_rate_rad_s} rad/s)")
+            start = statusword_state(self._statusword)
+        if start in ("FAULT", "FAULT REACTION ACTIVE"):
+            self._controlword(State402.CW_DISABLE_VOLTAGE)  # fault reset acts on the rising edge of bit 7
+        try:
+            self._drive.state = "OPERATION ENABLED"  # canopen's CiA 402 walk (see the module doc)
+        except (RuntimeError, ValueError) as exc:
+            raise DriverError(f"{self.where}: statusword did not reach OPERATION ENABLED from {start} "
+                              f"({exc}; drive in {statusword_state(self._statusword)})") from None
+        self._clear_fault()
+        self._begin_feeding()
         self._raise_if_fault()
 
     def disable(self) -> None:
+        self._end_feeding()
+        self._send_setpoint(0.0)
         with self._lock:
-            self._enabled_by_us = False
-        self._sdo_write(TARGET_VELOCITY, 0)
-        if statusword_state(self._statusword) not in ("SWITCH ON DISABLED", "FAULT"):
-            self._walk_to(State402.CW_DISABLE_VOLTAGE, "SWITCH ON DISABLED")
-
-    def emergency_stop(self) -> None:
-        with self._lock:
-            self._enabled_by_us = False
+            state = statusword_state(self._statusword)
+        if state in ("SWITCH ON DISABLED", "FAULT", "FAULT REACTION ACTIVE", "NOT READY TO SWITCH ON"):
+            return
         try:
-            self._sdo_write(CONTROLWORD, State402.CW_QUICK_STOP)
-        except Exception:  # noqa: BLE001 - never raises; the drive's heartbeat consumer is the last line
-            pass
+            self._drive.state = "SWITCH ON DISABLED"  # disable voltage (transitions 7, 9, 10, 12)
+        except (RuntimeError, ValueError) as exc:
+            raise DriverError(f"{self.where}: statusword did not reach SWITCH ON DISABLED from {state} "
+                              f"({exc}; drive in {statusword_state(self._statusword)})") from None
 
     def state(self) -> TableState:
-        self._raise_if_fault()
+        self._check_alive()
         now = self._clock.now()
-        if self._heartbeat_t is None or now - self._heartbeat_t > self.heartbeat_timeout_s:
-            self._latch_fault(f"{self.where}: no heartbeat (limit {self.heartbeat_timeout_s} s)")
-            self._raise_if_fault()
         with self._lock:
             if self._feedback_t is None or now - self._feedback_t > self.heartbeat_timeout_s:
-                raise DriverTimeout(f"{self.where}: no SDO feedback for {self.heartbeat_timeout_s} s")
+                raise DriverTimeout(f"{self.where}: no TPDO feedback for {self.heartbeat_timeout_s} s")
             sw, t = self._statusword, self._feedback_t
             rate, angle = self._to_table(self._velocity), self._to_table(self._position_units)
         st = statusword_state(sw)
@@ -402,19 +392,7 @@ class Cia402Table(TurntableDriver):
                           fault=st if "FAULT" in st else None)
 
     @property
-    def fault(self) -> str | None:
+    def statusword(self) -> int | None:
+        """The latest statusword from TPDO1."""
         with self._lock:
-            return self._fault
-
-    def close(self) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        self._stop_event.set()
-        for thread in (self._thread, self._hb_thread):
-            if thread is not None:
-                thread.join(timeout=2.0)
-        if self._network is not None and self._network.notifier is not None:
-            self._network.notifier.stop(timeout=1.0)
-        if self._own_bus and self._bus is not None:
-            self._bus.shutdown()
+            return self._statusword

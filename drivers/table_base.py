@@ -261,7 +261,7 @@ class SupervisedTable(TurntableDriver):
                     setpoint = self._advance_setpoint(now)
                     if fault is None and self._fault is None:
                         fault = self._outlived_limit(now)
-                    if self._halting and setpoint == 0.0 and now >= self._halt_end_t:
+                    if self._halting and setpoint == 0.0 and self._halt_done(now):
                         # ramp done: the halt goes out before stop(), waiting on the flag, returns
                         self._feeding = self._halting = feeding = False
                         self._halt_now()
@@ -281,6 +281,15 @@ class SupervisedTable(TurntableDriver):
             if next_cycle <= self._clock.now():
                 next_cycle = self._clock.now() + self.cycle_period_s
             self._clock.sleep(next_cycle - self._clock.now())
+
+    def _halt_done(self, now: float) -> bool:
+        """The controlled halt's ramp has had its time; when the drive is heard, also its feedback is at rest
+        (a busy host may have sent the ramp late), though never longer than one heartbeat timeout more."""
+        if now < self._halt_end_t:
+            return False
+        fb = self._feedback()
+        heard = fb is not None and now - fb[0] <= self.heartbeat_timeout_s
+        return not heard or abs(fb[1]) <= self.rest_rate_rad_s or now >= self._halt_end_t + self.heartbeat_timeout_s
 
     def _outlived_limit(self, now: float) -> str | None:
         """A duration limit passed in motion (called under the lock while feeding)."""

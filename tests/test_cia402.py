@@ -71,25 +71,65 @@ def test_connect_without_a_drive_names_the_bus():
         table.close()
 
 
-def test_enable_and_target_velocity_match_the_golden_sdo_frames(rig):
+def test_pdo_configuration_enable_and_target_velocity_match_the_golden_frames(rig):
+    """CiA 301 SDO frames for the PDO configuration (what canopen's PdoMap.save writes), CiA 402 controlwords by
+    RPDO1, the target by RPDO2, feedback by TPDO1/TPDO2 after SYNC (protocols.md 6; node 5)."""
     r = rig(node=5)
     r.table.connect()
-    r.frames()
+    sent = [(m.arbitration_id, bytes(m.data)) for m in r.frames()]
+    requests = [d for i, d in sent if i == 0x605]
+    golden_config = [
+        "2300180185010080",  # 0x1800:1 = 0x80000185: TPDO1 invalid while it is mapped
+        "2f00180201000000",  # 0x1800:2 = 1: sent at every SYNC
+        "2f001a0000000000",  # 0x1A00:0 = 0
+        "23001a0110004160",  # 0x1A00:1 = 0x60410010 statusword, 16 bit
+        "23001a0210003f60",  # 0x1A00:2 = 0x603F0010 error code
+        "23001a0308006160",  # 0x1A00:3 = 0x60610008 mode display
+        "2f001a0003000000",  # 0x1A00:0 = 3
+        "2300180185010000",  # 0x1800:1 = 0x185: valid
+        "23011a012000 6c60".replace(" ", ""),  # 0x1A01:1 = 0x606C0020 velocity actual
+        "23011a0220006460",  # 0x1A01:2 = 0x60640020 position actual
+        "2300160110004060",  # 0x1600:1 = 0x60400010 controlword
+        "2f001402ff000000",  # 0x1400:2 = 255: acted on at arrival
+        "230116012000ff60",  # 0x1601:1 = 0x60FF0020 target velocity
+        "2301140105030000",  # 0x1401:1 = 0x305
+    ]
+    for frame in golden_config:
+        assert bytes.fromhex(frame) in requests, frame
+    assert (0x000, bytes.fromhex("0105")) in sent  # NMT start node 5: PDOs flow
+    assert (0x080, b"") in sent  # SYNC, DLC 0
+    assert any(i == 0x185 and len(d) == 5 for i, d in sent) and any(i == 0x285 and len(d) == 8 for i, d in sent)
     r.table.enable()
     r.table.set_rate(-1000 * UNIT_RAD_S, 1.0)  # -1000 user units/s
+    r.wait(lambda: r.drive.rate_rad_s() < -999 * UNIT_RAD_S, 1.0, "drive at the target")
     sent = [(m.arbitration_id, bytes(m.data)) for m in r.frames()]
     requests = [d for i, d in sent if i == 0x605]
     replies = [d for i, d in sent if i == 0x585]
     assert bytes.fromhex("2f60600003000000") in requests  # 0x6060 = 3
     assert bytes.fromhex("6060600000000000") in replies  # its acknowledgement
-    cws = [d for d in requests if d[:4] == bytes.fromhex("2b406000")]
-    assert [d[4] for d in cws] == [0x06, 0x07, 0x0F]
-    assert cws[-1] == bytes.fromhex("2b4060000f000000")
-    assert requests[-1] == bytes.fromhex("23ff600018fcffff")  # 0x60FF = -1000
-    statuswords = {int.from_bytes(d[4:6], "little") for d in replies if d[:4] == bytes.fromhex("4b416000")}
+    assert bytes.fromhex("231610 01f4017f00".replace(" ", "")) in requests  # 0x1016:1 = 127 << 16 | 500 ms
+    cws = [d for i, d in sent if i == 0x205]
+    assert cws == [bytes.fromhex("0600"), bytes.fromhex("0700"), bytes.fromhex("0f00")]
+    assert not any(d[:4] == bytes.fromhex("2b406000") for d in requests)  # no controlword by SDO
+    targets = [d for i, d in sent if i == 0x305]
+    assert targets[-1] == bytes.fromhex("18fcffff")  # 0x60FF = -1000, re-sent every SYNC period
+    statuswords = {int.from_bytes(d[:2], "little") for i, d in sent if i == 0x185}
     assert {0x21, 0x23, 0x27} <= statuswords  # READY TO SWITCH ON, SWITCHED ON, OPERATION ENABLED
+    assert (0x185, bytes.fromhex("2700000003")) in sent  # OPERATION ENABLED, no error, mode 3
     assert r.drive.state == "OPERATION ENABLED"
     assert (0x700 + 127, bytes([0x05])) in sent  # the host heartbeat the drive consumes
+
+
+def test_consumer_heartbeat_time_is_bounds_checked():
+    from drivers.cia402 import consumer_heartbeat_value
+
+    assert consumer_heartbeat_value(127, 0.5) == 0x007F01F4
+    assert consumer_heartbeat_value(1, 65.535) == 0x0001FFFF
+    for bad in (65.536, 70.0, 0.0, -1.0, math.nan, math.inf):
+        with pytest.raises(ValueError, match=r"drive_consumer_timeout_s .*65.535 s|finite"):
+            consumer_heartbeat_value(127, bad)
+    with pytest.raises(ValueError, match="65.535 s"):
+        Cia402Table(channel="unused", drive_consumer_timeout_s=100.0)  # refused before any frame
 
 
 @pytest.mark.parametrize("gear_ratio,rate", [(1.0, 2.0), (10.0, -0.75)])
@@ -186,7 +226,7 @@ def test_virtual_clock_fifty_times_faster():
     # timeouts in virtual s: 25 s is 0.5 s of wall time, room for a busy test machine; SDO answers are waited
     # for on the wall clock by canopen
     table = Cia402Table(channel=ch, clock=clock, units_per_rev=UNITS, host_heartbeat_period_s=0.5,
-                        drive_consumer_timeout_s=25.0, heartbeat_timeout_s=25.0, poll_period_s=0.25,
+                        drive_consumer_timeout_s=25.0, heartbeat_timeout_s=25.0, sync_period_s=0.25,
                         connect_timeout_s=50.0)
     try:
         table.connect()
@@ -200,7 +240,7 @@ def test_virtual_clock_fifty_times_faster():
         assert st.rate_rad_s == pytest.approx(2.0, abs=UNIT_RAD_S)
         t_stop = clock.now()
         table.stop()
-        assert clock.now() - t_stop >= 4.0 - 2 * table.poll_period_s  # 2 rad/s at 0.5 rad/s^2, never faster
+        assert clock.now() - t_stop >= 4.0 - 2 * table.sync_period_s  # 2 rad/s at 0.5 rad/s^2, never faster
         assert abs(table.state().rate_rad_s) <= table.rest_rate_rad_s
         table.disable()
         assert drive.state == "SWITCH ON DISABLED" and drive.error_code == 0

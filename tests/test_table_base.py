@@ -171,7 +171,7 @@ def test_a_rate_held_past_max_segment_is_stopped_by_the_driver(made):
     table, drive, clock = table_on(made, limits=TableLimits(max_segment_s=2.0))
     table.set_rate(2.0, 10.0)  # 0.2 s ramp, then nothing more from the caller
     t0 = clock.now()
-    wait_until(lambda: table.fault is not None and drive.halts, 1.5, "segment watchdog")
+    wait_until(lambda: table.fault is not None and drive.halts and drive.rate() == 0.0, 1.5, "segment watchdog")
     assert "held" in table.fault and "max_segment 2 s" in table.fault
     # a controlled ramp to zero at the commanded 10 rad/s^2, then the halt: not before the limit
     assert clock.now() - t0 >= 0.2 + 2.0
