@@ -250,3 +250,115 @@ def test_virtual_clock_fifty_times_faster():
         table.close()
         drive.close()
         dev_bus.shutdown()
+
+
+QS_STAY = 6  # 0x605A quick stop option code: ramp at 0x6085, then stay in QUICK STOP ACTIVE
+# state the drive is put in -> the path enable() must take (CiA 402 transitions; no power-stage drop where the
+# drive has power: SWITCHED ON, OPERATION ENABLED and QUICK STOP ACTIVE go straight on)
+PATHS = {
+    "NOT READY TO SWITCH ON": ["NOT READY TO SWITCH ON", "SWITCH ON DISABLED", "READY TO SWITCH ON", "SWITCHED ON",
+                               "OPERATION ENABLED"],
+    "SWITCH ON DISABLED": ["SWITCH ON DISABLED", "READY TO SWITCH ON", "SWITCHED ON", "OPERATION ENABLED"],
+    "READY TO SWITCH ON": ["READY TO SWITCH ON", "SWITCHED ON", "OPERATION ENABLED"],
+    "SWITCHED ON": ["SWITCHED ON", "OPERATION ENABLED"],
+    "OPERATION ENABLED": ["OPERATION ENABLED"],
+    "QUICK STOP ACTIVE": ["QUICK STOP ACTIVE", "OPERATION ENABLED"],
+    "FAULT": ["FAULT", "SWITCH ON DISABLED", "READY TO SWITCH ON", "SWITCHED ON", "OPERATION ENABLED"],
+    "FAULT REACTION ACTIVE": ["FAULT REACTION ACTIVE", "FAULT", "SWITCH ON DISABLED", "READY TO SWITCH ON",
+                              "SWITCHED ON", "OPERATION ENABLED"],
+}
+
+
+def _put_drive_in(r, state):
+    """Bring the emulated drive into ``state`` by its own means (controlwords from elsewhere, a fault)."""
+    d = r.drive
+    if state == "NOT READY TO SWITCH ON":
+        return  # the rig started it with a self test still running
+    if state in ("READY TO SWITCH ON", "SWITCHED ON", "OPERATION ENABLED", "QUICK STOP ACTIVE",
+                 "FAULT REACTION ACTIVE"):
+        d.set_object(0x605A, QS_STAY)
+        d.command(0x06)
+    if state in ("SWITCHED ON", "OPERATION ENABLED", "QUICK STOP ACTIVE", "FAULT REACTION ACTIVE"):
+        d.command(0x07)
+    if state in ("OPERATION ENABLED", "QUICK STOP ACTIVE", "FAULT REACTION ACTIVE"):
+        d.command(0x0F)
+    if state == "QUICK STOP ACTIVE":
+        d.command(0x02)
+    if state == "FAULT":
+        d.inject_fault("over_current")
+    if state == "FAULT REACTION ACTIVE":  # spinning, then a fault: braked at 0x6085 = 2 rad/s^2 for 0.5 s
+        d.set_object(0x6060, 3)
+        d.set_object(0x6083, 100 * UNITS)
+        d.set_object(0x6085, round(2.0 / (2 * math.pi) * UNITS))
+        d.set_object(0x60FF, round(1.0 / (2 * math.pi) * UNITS))
+        r.wait(lambda: d.rate_rad_s() > 0.99, 1.0, "spinning")
+        d.inject_fault("over_current")
+
+
+@pytest.mark.parametrize("state", list(PATHS))
+def test_enable_reaches_operation_enabled_from_each_of_the_eight_states(rig, state):
+    r = rig(drive_kw=dict(self_test_s=0.6 if state == "NOT READY TO SWITCH ON" else 0.0))
+    r.table.connect()
+    _put_drive_in(r, state)
+    r.wait(lambda: statusword_state(r.table.statusword) == state, 1.0, f"driver sees {state}")
+    n = len(r.drive.history)
+    r.frames()
+    r.table.enable()
+    assert r.drive.state == "OPERATION ENABLED" and r.table.fault is None
+    path = [state] + [s for _, s in r.drive.history[n:]]
+    assert path == PATHS[state]
+    controlwords = [int.from_bytes(d, "little") for i, d in ((m.arbitration_id, bytes(m.data)) for m in r.frames())
+                    if i == 0x201]
+    if state in ("OPERATION ENABLED", "QUICK STOP ACTIVE", "SWITCHED ON"):
+        # the power stage stays on: never shutdown (0x06), disable voltage (0x00) or quick stop (0x02)
+        assert not {0x00, 0x02, 0x06} & set(controlwords)
+        assert controlwords == ([] if state == "OPERATION ENABLED" else [0x0F])
+    r.table.set_rate(0.5, 5.0)  # and it drives
+    r.wait(lambda: abs(r.drive.rate_rad_s() - 0.5) < 1e-3, 1.0, "at 0.5 rad/s")
+    r.table.stop()
+    r.table.disable()
+    assert r.drive.state == "SWITCH ON DISABLED" and r.drive.rate_rad_s() == 0.0
+
+
+def test_lost_heartbeat_from_a_drive_that_still_hears_is_a_controlled_halt_to_disabled(rig):
+    """Broken drive TX: the driver hears nothing (no heartbeat, no TPDO) but the drive hears the RPDOs and the
+    host heartbeat: target zero, ramp at the commanded deceleration, then quick stop; not a coast, not a
+    consumer fault."""
+    r = rig(drive_kw=dict(coast_decel_rad_s2=0.1), driver_kw=dict(heartbeat_timeout_s=0.3))
+    r.table.connect()
+    r.table.enable()
+    with pytest.raises(TableFault, match="no heartbeat"):
+        with table_safe_state(r.table, log_fn=lambda text: None):
+            r.table.set_rate(2.0, 4.0)
+            r.wait(lambda: r.drive.rate_rad_s() > 1.99, 1.0, "spinning")
+            t_mute = r.drive.clock.now()
+            r.drive.inject_fault("mute")
+            while True:
+                r.table.state()
+                time.sleep(0.01)
+    r.wait(lambda: r.drive.state == "SWITCH ON DISABLED" and r.drive.rate_rad_s() == 0.0, 1.0, "disabled at rest")
+    # stopped by commands within the heartbeat timeout plus the 0.5 s ramp (a coast would take 20 s)
+    assert r.drive.clock.now() - t_mute < 0.3 + 2.0 / 4.0 + 0.5
+    assert r.drive.error_code == 0
+    assert "QUICK STOP ACTIVE" in [s for _, s in r.drive.history]
+
+
+def test_pdo_feedback_at_100_hz_with_sync(rig):
+    r = rig(node=3)
+    r.table.connect()
+    r.table.enable()
+    r.table.set_rate(1.0, 10.0)
+    r.frames()
+    t0 = time.monotonic()
+    time.sleep(1.0)
+    frames = [m for m in r.frames() if m.timestamp >= 0]
+    syncs = [m.timestamp for m in frames if m.arbitration_id == 0x080]
+    tpdo2 = [m for m in frames if m.arbitration_id == 0x283]
+    assert len(syncs) >= 50 and abs(len(tpdo2) - len(syncs)) <= 2  # every SYNC answered by TPDO2 (and TPDO1)
+    periods = np.diff(syncs)
+    assert np.median(periods) == pytest.approx(0.01, rel=0.1)  # 100 Hz (the median: a loaded host stalls)
+    st = r.table.state()
+    assert st.rate_rad_s == pytest.approx(1.0, abs=UNIT_RAD_S) and time.monotonic() - t0 >= 1.0
+    # the feedback is the drive's own velocity actual from the last TPDO2
+    vel = int.from_bytes(bytes(tpdo2[-1].data[:4]), "little", signed=True)
+    assert vel == round(1.0 / UNIT_RAD_S)
