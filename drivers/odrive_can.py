@@ -26,119 +26,22 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import struct
 import threading
-from dataclasses import dataclass
 
 import can
 
-from drivers.base import DriverError, DriverTimeout, TableFault, TableLimits, TableState
+from drivers.base import Deadline, DriverError, DriverTimeout, TableFault, TableLimits, TableState
 from drivers.table_base import SupervisedTable
+from drivers.odrive_protocol import (  # noqa: F401 - the codec, re-exported for callers of this module
+    AXIS_ERRORS_05, AXIS_STATE_CLOSED_LOOP_CONTROL, AXIS_STATE_IDLE, AXIS_STATE_NAMES, AXIS_STATE_NAMES_05,
+    CMD_CLEAR_ERRORS, CMD_ESTOP, CMD_GET_ENCODER_ESTIMATES, CMD_GET_ERROR, CMD_GET_VERSION, CMD_HEARTBEAT,
+    CMD_RX_SDO, CMD_SET_AXIS_STATE, CMD_SET_CONTROLLER_MODE, CMD_SET_INPUT_VEL, CONTROL_MODE_VELOCITY,
+    INPUT_MODE_VEL_RAMP, ODRIVE_ERRORS, PROCEDURE_RESULTS, SDO_OPCODE_WRITE, Firmware, Heartbeat, arbitration_id,
+    decode_encoder_estimates, decode_heartbeat, decode_version, encode_clear_errors, encode_rx_sdo_write_f32,
+    encode_set_axis_state, encode_set_controller_mode, encode_set_input_vel, error_names, heartbeat_fits_05,
+    split_id)
 
 TWO_PI = 2.0 * math.pi
-
-# ----------------------------------------------------------------------------------------------- protocol
-CMD_GET_VERSION = 0x00
-CMD_HEARTBEAT = 0x01
-CMD_ESTOP = 0x02
-CMD_GET_ERROR = 0x03
-CMD_RX_SDO = 0x04
-CMD_SET_AXIS_STATE = 0x07
-CMD_GET_ENCODER_ESTIMATES = 0x09
-CMD_SET_CONTROLLER_MODE = 0x0B
-CMD_SET_INPUT_VEL = 0x0D
-CMD_CLEAR_ERRORS = 0x18
-
-AXIS_STATE_IDLE = 1
-AXIS_STATE_CLOSED_LOOP_CONTROL = 8
-AXIS_STATE_NAMES = {0: "UNDEFINED", 1: "IDLE", 2: "STARTUP_SEQUENCE", 3: "FULL_CALIBRATION_SEQUENCE",
-                    4: "MOTOR_CALIBRATION", 6: "ENCODER_INDEX_SEARCH", 7: "ENCODER_OFFSET_CALIBRATION",
-                    8: "CLOSED_LOOP_CONTROL", 9: "LOCKIN_SPIN", 10: "ENCODER_DIR_FIND", 11: "HOMING",
-                    12: "ENCODER_HALL_POLARITY_CALIBRATION", 13: "ENCODER_HALL_PHASE_CALIBRATION"}
-CONTROL_MODE_VELOCITY = 2
-INPUT_MODE_VEL_RAMP = 2
-SDO_OPCODE_WRITE = 1
-
-# ODriveError bits (firmware 0.6, ODriveEnums.h)
-ODRIVE_ERRORS = {
-    0x1: "INITIALIZING", 0x2: "SYSTEM_LEVEL", 0x4: "TIMING_ERROR", 0x8: "MISSING_ESTIMATE", 0x10: "BAD_CONFIG",
-    0x20: "DRV_FAULT", 0x40: "MISSING_INPUT", 0x100: "DC_BUS_OVER_VOLTAGE", 0x200: "DC_BUS_UNDER_VOLTAGE",
-    0x400: "DC_BUS_OVER_CURRENT", 0x800: "DC_BUS_OVER_REGEN_CURRENT", 0x1000: "CURRENT_LIMIT_VIOLATION",
-    0x2000: "MOTOR_OVER_TEMP", 0x4000: "INVERTER_OVER_TEMP", 0x8000: "VELOCITY_LIMIT_VIOLATION",
-    0x10000: "POSITION_LIMIT_VIOLATION", 0x1000000: "WATCHDOG_TIMER_EXPIRED", 0x2000000: "ESTOP_REQUESTED",
-    0x4000000: "SPINOUT_DETECTED", 0x8000000: "BRAKE_RESISTOR_DISARMED", 0x10000000: "THERMISTOR_DISCONNECTED",
-    0x40000000: "CALIBRATION_ERROR",
-}
-
-
-def error_names(bits: int) -> str:
-    """ODriveError bit field in words, e.g. ``CURRENT_LIMIT_VIOLATION|WATCHDOG_TIMER_EXPIRED``."""
-    names = [name for bit, name in ODRIVE_ERRORS.items() if bits & bit]
-    unknown = bits & ~sum(ODRIVE_ERRORS)
-    if unknown:
-        names.append(f"0x{unknown:08x}")
-    return "|".join(names) or "none"
-
-
-def arbitration_id(node: int, cmd: int) -> int:
-    """11-bit CAN Simple id ``node << 5 | cmd`` (protocols.md 5)."""
-    if not 0 <= node <= 63:
-        raise ValueError(f"ODrive node id must be 0..63, got {node}")
-    if not 0 <= cmd <= 31:
-        raise ValueError(f"ODrive command id must be 0..31, got {cmd}")
-    return node << 5 | cmd
-
-
-def split_id(arb_id: int) -> tuple[int, int]:
-    """(node, cmd) of an 11-bit CAN Simple id."""
-    return arb_id >> 5, arb_id & 0x1F
-
-
-def encode_set_input_vel(vel_rev_s: float, torque_ff_nm: float = 0.0) -> bytes:
-    return struct.pack("<ff", vel_rev_s, torque_ff_nm)
-
-
-def encode_set_controller_mode(control_mode: int, input_mode: int) -> bytes:
-    return struct.pack("<II", control_mode, input_mode)
-
-
-def encode_set_axis_state(state: int) -> bytes:
-    # DLC 8 as in ODrive's generated message definitions; the drive reads the first u32
-    return struct.pack("<II", state, 0)
-
-
-def encode_clear_errors(identify: bool = False) -> bytes:
-    return bytes([1 if identify else 0])
-
-
-def encode_rx_sdo_write_f32(endpoint_id: int, value: float) -> bytes:
-    return struct.pack("<BHBf", SDO_OPCODE_WRITE, endpoint_id, 0, value)
-
-
-@dataclass(frozen=True)
-class Heartbeat:
-    axis_error: int
-    axis_state: int
-    procedure_result: int
-    trajectory_done: bool
-
-
-def decode_heartbeat(data: bytes) -> Heartbeat:
-    if len(data) < 5:
-        raise ValueError(f"ODrive heartbeat needs >= 5 data bytes, got {len(data)}: {bytes(data).hex(' ')}")
-    axis_error, axis_state = struct.unpack_from("<IB", data)
-    procedure_result = data[5] if len(data) > 5 else 0
-    trajectory_done = bool(data[6] & 1) if len(data) > 6 else False
-    return Heartbeat(axis_error, axis_state, procedure_result, trajectory_done)
-
-
-def decode_encoder_estimates(data: bytes) -> tuple[float, float]:
-    """(pos rev, vel rev/s) from Get_Encoder_Estimates."""
-    if len(data) < 8:
-        raise ValueError(f"ODrive encoder estimates need 8 data bytes, got {len(data)}: {bytes(data).hex(' ')}")
-    pos, vel = struct.unpack_from("<ff", data)
-    return pos, vel
-
 
 
 
@@ -156,8 +59,11 @@ class ODriveCanTable(SupervisedTable):
     under which the table counts as at rest. max_rate_rad_s: a tighter host limit on |rate| (None: the limits').
     stop_accel_rad_s2: deceleration of a stop when no acceleration was ever commanded (e.g. taking over a
     drive another process left spinning).
-    vel_ramp_rate_endpoint: firmware endpoint id of ``axis0.controller.config.vel_ramp_rate`` (see module doc).
-    bus_kwargs: extra keyword arguments for ``can.Bus`` (e.g. ``sleep_after_open`` for slcan).
+    vel_ramp_rate_endpoint: firmware endpoint id of ``axis0.controller.config.vel_ramp_rate`` (see module doc;
+    firmware 0.5 has no RxSdo: there the host ramps). bus_kwargs: extra keyword arguments for ``can.Bus`` (e.g.
+    ``sleep_after_open`` for slcan). firmware: "auto" identifies it at connect() (Get_Version, else the
+    heartbeat layout), "0.5" / "0.6" states it; anything but 0.5.x and 0.6.x is refused by name before a single
+    command that moves.
     """
 
     # ODrive's default controller.config.vel_limit is 2 turn/s at the motor: 4 pi rad/s of a direct drive
@@ -169,8 +75,11 @@ class ODriveCanTable(SupervisedTable):
                  heartbeat_timeout_s: float = 1.0, feed_period_s: float = 0.05, connect_timeout_s: float = 2.0,
                  estimate_max_age_s: float = 0.1, rest_rate_rad_s: float = 0.01,
                  max_rate_rad_s: float | None = None, stop_accel_rad_s2: float = 1.0,
-                 vel_ramp_rate_endpoint: int | None = None, bus_kwargs: dict | None = None):
+                 vel_ramp_rate_endpoint: int | None = None, bus_kwargs: dict | None = None,
+                 firmware: str = "auto"):
         arbitration_id(node, 0)  # validates the node id
+        if firmware not in ("auto", "0.5", "0.6"):
+            raise ValueError(f"firmware must be 'auto', '0.5' or '0.6', got {firmware!r}")
         if not gear_ratio or not math.isfinite(gear_ratio):
             raise ValueError(f"gear_ratio must be a finite non-zero number of motor turns per table turn, "
                              f"got {gear_ratio}")
@@ -201,6 +110,9 @@ class ODriveCanTable(SupervisedTable):
         self._estimate: tuple[float, float] | None = None  # pos rev, vel rev/s
         self._estimate_t: float | None = None
         self._seen_closed_loop = False
+        self._firmware_option = firmware
+        self._firmware: Firmware | None = None  # known after connect(); heartbeats are judged only then
+        self._version_reply: Firmware | None = None
 
     # ------------------------------------------------------------------ plumbing
     @property
@@ -228,11 +140,17 @@ class ODriveCanTable(SupervisedTable):
         now = self._clock.now()
         try:
             if cmd == CMD_HEARTBEAT:
-                hb = decode_heartbeat(msg.data)
                 with self._lock:
+                    fw = self._firmware
+                    hb = decode_heartbeat(msg.data, fw05=fw is not None and fw.fw05)
                     self._heartbeat = hb
                     self._heard(now)
-                    self._check_heartbeat(hb)
+                    if fw is not None:
+                        self._check_heartbeat(hb)
+            elif cmd == CMD_GET_VERSION and len(msg.data) == 8 and (self._firmware is None
+                                                                   or not self._firmware.fw05):
+                with self._lock:
+                    self._version_reply = decode_version(msg.data)
             elif cmd == CMD_GET_ENCODER_ESTIMATES:
                 est = decode_encoder_estimates(msg.data)
                 with self._lock:
@@ -240,16 +158,61 @@ class ODriveCanTable(SupervisedTable):
         except ValueError as exc:
             self._latch_fault(f"{self.where}: malformed frame 0x{msg.arbitration_id:03x}: {exc}")
 
+    def _state_name(self, state: int) -> str:
+        names = AXIS_STATE_NAMES_05 if self._firmware is not None and self._firmware.fw05 else AXIS_STATE_NAMES
+        return names.get(state, f"state {state}")
+
+    def _errors_in_words(self, hb: Heartbeat) -> str | None:
+        """The heartbeat's errors in the firmware's own names, or None."""
+        fw05 = self._firmware is not None and self._firmware.fw05
+        flags = [name for name, on in (("motor", hb.motor_error), ("encoder", hb.encoder_error),
+                                       ("controller", hb.controller_error)) if on]
+        if not hb.axis_error and not flags:
+            return None
+        text = f"{error_names(hb.axis_error, AXIS_ERRORS_05 if fw05 else ODRIVE_ERRORS)} (0x{hb.axis_error:08x})"
+        if flags:
+            text += f", {' and '.join(flags)} error flag{'s' if len(flags) > 1 else ''} set"
+        return text
+
     def _check_heartbeat(self, hb: Heartbeat) -> None:
-        if hb.axis_error:
-            self._latch_fault(f"{self.where}: axis error {error_names(hb.axis_error)} "
-                              f"(0x{hb.axis_error:08x}), axis state {AXIS_STATE_NAMES.get(hb.axis_state, hb.axis_state)}")
+        errors = self._errors_in_words(hb)
+        if errors:
+            self._latch_fault(f"{self.where}: axis error {errors}, axis state {self._state_name(hb.axis_state)}")
         elif self._feeding:
             if hb.axis_state == AXIS_STATE_CLOSED_LOOP_CONTROL:
                 self._seen_closed_loop = True
             elif self._seen_closed_loop:
                 self._latch_fault(f"{self.where}: drive left closed loop without an error "
-                                  f"(now {AXIS_STATE_NAMES.get(hb.axis_state, hb.axis_state)})")
+                                  f"(now {self._state_name(hb.axis_state)})")
+
+    def _identify(self) -> Firmware:
+        """The drive's firmware: Get_Version (0.6), else a heartbeat of the 0.5 layout; refused otherwise."""
+        if self._firmware_option == "0.5":
+            return Firmware(None)
+        reply = None
+        deadline = Deadline(self._clock, min(self.connect_timeout_s, 0.5), min_wall_s=0.3)
+        for _ in range(2):  # one retry: an RTR may be lost on a busy serial adapter
+            self._send(CMD_GET_VERSION, remote=True)
+            retry_at = Deadline(self._clock, min(self.connect_timeout_s, 0.25), min_wall_s=0.15)
+            while reply is None and not retry_at.expired() and not deadline.expired():
+                self._clock.sleep(self.cycle_period_s / 4)
+                with self._lock:
+                    reply = self._version_reply
+            if reply is not None:
+                break
+        if reply is not None:
+            if not reply.supported:
+                raise DriverError(f"{self.where}: ODrive firmware {reply} is not supported; benchctl speaks CAN "
+                                  f"Simple of firmware 0.5.x and 0.6.x")
+            return reply
+        if self._firmware_option == "0.6":
+            raise DriverError(f"{self.where}: no Get_Version answer from a drive stated to run firmware 0.6")
+        with self._lock:
+            hb = self._heartbeat  # the latest, heard during the wait
+        if not heartbeat_fits_05(hb.raw):
+            raise DriverError(f"{self.where}: no Get_Version answer (not firmware 0.6) and a heartbeat "
+                              f"{hb.raw.hex(' ')} that is not of the 0.5 layout either; firmware not supported")
+        return Firmware(None)
 
     def _to_motor(self, rad_s: float) -> float:
         return rad_s / TWO_PI * self.gear_ratio
@@ -311,6 +274,15 @@ class ODriveCanTable(SupervisedTable):
         self._notifier = can.Notifier(self._bus, [self._on_message], timeout=0.05)
         self._send(CMD_HEARTBEAT, remote=True)
         self._wait_for(lambda: self._heartbeat is not None, self.connect_timeout_s, "no heartbeat")
+        fw = self._identify()
+        with self._lock:
+            self._firmware = fw
+            if fw.fw05 and self.drive_ramps:
+                self.drive_ramps = False  # 0x04 is Get_Encoder_Error in 0.5, not RxSdo: the host ramps
+                self.vel_ramp_rate_endpoint = None
+            if self._heartbeat is not None:  # judged with the right tables now
+                self._heartbeat = hb = decode_heartbeat(self._heartbeat.raw, fw05=fw.fw05)
+                self._check_heartbeat(hb)
         self._send(CMD_GET_ENCODER_ESTIMATES, remote=True)
         self._start_supervision()
 
@@ -322,12 +294,11 @@ class ODriveCanTable(SupervisedTable):
         self._send(CMD_CLEAR_ERRORS, encode_clear_errors())
         self._send(CMD_HEARTBEAT, remote=True)
         try:
-            self._wait_for(lambda: self._heartbeat_t > t_clear and self._heartbeat.axis_error == 0,
+            self._wait_for(lambda: self._heartbeat_t > t_clear and self._errors_in_words(self._heartbeat) is None,
                            self.connect_timeout_s, "axis errors did not clear")
         except DriverTimeout:
-            bits = self._heartbeat.axis_error
-            raise TableFault(f"{self.where}: Clear_Errors did not clear axis error {error_names(bits)} "
-                             f"(0x{bits:08x}) within {self.connect_timeout_s} s") from None
+            raise TableFault(f"{self.where}: Clear_Errors did not clear axis error "
+                             f"{self._errors_in_words(self._heartbeat)} within {self.connect_timeout_s} s") from None
         self._clear_fault()
         self._send(CMD_SET_CONTROLLER_MODE, encode_set_controller_mode(CONTROL_MODE_VELOCITY, INPUT_MODE_VEL_RAMP))
         self._send(CMD_SET_INPUT_VEL, encode_set_input_vel(0.0))
@@ -342,7 +313,7 @@ class ODriveCanTable(SupervisedTable):
                            self.connect_timeout_s, "drive did not enter CLOSED_LOOP_CONTROL")
         except DriverTimeout:
             self._latch_fault(f"{self.where}: drive did not enter CLOSED_LOOP_CONTROL "
-                              f"(state {AXIS_STATE_NAMES.get(self._heartbeat.axis_state)})")
+                              f"(state {self._state_name(self._heartbeat.axis_state)})")
         self._raise_if_fault()
 
     def disable(self) -> None:
@@ -370,8 +341,13 @@ class ODriveCanTable(SupervisedTable):
             hb = self._heartbeat
             t = self._estimate_t
         return TableState(t=t, angle_rad=self._to_table(pos), rate_rad_s=self._to_table(vel),
-                          enabled=hb.axis_state == AXIS_STATE_CLOSED_LOOP_CONTROL,
-                          fault=error_names(hb.axis_error) if hb.axis_error else None)
+                          enabled=hb.axis_state == AXIS_STATE_CLOSED_LOOP_CONTROL, fault=self._errors_in_words(hb))
+
+    @property
+    def firmware(self) -> Firmware | None:
+        """The drive's firmware, identified at connect()."""
+        with self._lock:
+            return self._firmware
 
     def heartbeat(self) -> Heartbeat | None:
         """The latest heartbeat (None before the first)."""

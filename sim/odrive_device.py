@@ -1,4 +1,4 @@
-"""Emulated ODrive axis (firmware 0.6.x) speaking CAN Simple on a python-can bus, moving the simulated shaft.
+"""Emulated ODrive axis (firmware 0.6.x, or 0.5.x with ``firmware="0.5.6"``) speaking CAN Simple on a python-can bus, moving the simulated shaft.
 
 Independent of ``drivers.odrive_can`` on purpose (its own frame packing, written from protocols.md section 5), so
 that a codec mistake in the driver is not mirrored here. What it models:
@@ -11,6 +11,11 @@ that a codec mistake in the driver is not mirrored here. What it models:
   ``coast_decel_rad_s2`` (bearing friction);
 * watchdog: in closed loop, no Set_Input_* (or Set_Axis_State) for ``watchdog_timeout_s`` -> WATCHDOG_TIMER_EXPIRED;
 * cyclic Heartbeat and Get_Encoder_Estimates, and answers to RTRs (heartbeat, estimates, version, error);
+* firmware: ``firmware="0.6.11"`` (default) answers Get_Version (0x00, protocol 2, hw 4.4.58); ``"0.5.6"`` speaks
+  the 0.5 protocol (can-protocol.csv of fw 0.5): 0x00 is CANopen NMT (no Get_Version answer), 0x03/0x04 are
+  Get_Motor_Error (u64) / Get_Encoder_Error (u32), no RxSdo; the heartbeat carries the 0.5 axis error (e.g.
+  WATCHDOG_TIMER_EXPIRED 0x800, ESTOP_REQUESTED 0x4000, MOTOR_FAILED 0x40), the state, the motor / encoder /
+  controller error flags in bytes 5..7 and Trajectory_Done in bit 63;
 * faults on request: ``inject_fault("over_current")`` (CURRENT_LIMIT_VIOLATION), ``inject_fault("lost_bus")``
   (the node goes deaf and mute until ``restore_bus()``, as with a pulled cable; its watchdog then expires),
   ``inject_fault("mute")`` (it stops sending but still obeys).
@@ -47,6 +52,12 @@ ERR_CURRENT_LIMIT_VIOLATION = 0x1000
 ERR_WATCHDOG_TIMER_EXPIRED = 0x01000000
 ERR_ESTOP_REQUESTED = 0x02000000
 DISARM_REASONS = {"over_current": ERR_CURRENT_LIMIT_VIOLATION}
+# firmware 0.5.x (fw-v0.5.x axis.hpp / motor.hpp): the same events, other bits, and the motor's own error
+ERR05_MOTOR_FAILED, ERR05_WATCHDOG_TIMER_EXPIRED, ERR05_ESTOP_REQUESTED = 0x40, 0x800, 0x4000
+MOTOR_ERR05_CURRENT_LIMIT_VIOLATION = 0x1000
+FIRMWARE_05 = {ERR_CURRENT_LIMIT_VIOLATION: (ERR05_MOTOR_FAILED, MOTOR_ERR05_CURRENT_LIMIT_VIOLATION),
+               ERR_WATCHDOG_TIMER_EXPIRED: (ERR05_WATCHDOG_TIMER_EXPIRED, 0),
+               ERR_ESTOP_REQUESTED: (ERR05_ESTOP_REQUESTED, 0)}
 # endpoint id of axis0.controller.config.vel_ramp_rate in the emulated firmware's flat_endpoints.json (a real
 # firmware has its own; the driver takes it as `vel_ramp_rate_endpoint`)
 VEL_RAMP_RATE_ENDPOINT = 401
@@ -88,7 +99,8 @@ class EmulatedODrive:
                  gear_ratio: float = 1.0, vel_ramp_rate_rev_s2: float = 1.0, watchdog_timeout_s: float = 0.5,
                  heartbeat_period_s: float = 0.1, encoder_period_s: float = 0.01,
                  coast_decel_rad_s2: float = 0.5, max_accel_rad_s2: float = 100.0,
-                 vel_ramp_rate_endpoint: int | None = VEL_RAMP_RATE_ENDPOINT):
+                 vel_ramp_rate_endpoint: int | None = VEL_RAMP_RATE_ENDPOINT, firmware: str = "0.6.11",
+                 hardware: tuple[int, int, int] = (4, 4, 58), protocol_version: int = 2):
         self.bus = bus
         self.node = node
         self.clock = clock or WallClock()
@@ -100,7 +112,14 @@ class EmulatedODrive:
         self.encoder_period_s = float(encoder_period_s)
         self.coast_decel_rad_s2 = float(coast_decel_rad_s2)
         self.max_accel_rad_s2 = float(max_accel_rad_s2)
-        self.vel_ramp_rate_endpoint = vel_ramp_rate_endpoint
+        try:
+            self.firmware = tuple(int(x) for x in firmware.split("."))
+            assert len(self.firmware) == 3
+        except (ValueError, AssertionError):
+            raise ValueError(f"firmware must be 'major.minor.revision', got {firmware!r}") from None
+        self.fw05 = self.firmware[:2] == (0, 5)
+        self.hardware, self.protocol_version = tuple(hardware), int(protocol_version)
+        self.vel_ramp_rate_endpoint = None if self.fw05 else vel_ramp_rate_endpoint  # 0.5 has no RxSdo
         self._lock = threading.RLock()
         self._stop = threading.Event()
         self._axis_state = IDLE
@@ -200,7 +219,19 @@ class EmulatedODrive:
     def _frame(self, cmd: int, data: bytes) -> can.Message:
         return can.Message(arbitration_id=self.node << 5 | cmd, is_extended_id=False, data=data)
 
+    def _errors_05(self) -> tuple[int, int]:
+        """(0.5 axis error, 0.5 motor error) for the 0.6 error bits set."""
+        axis = motor = 0
+        for bit, (axis_bit, motor_bit) in FIRMWARE_05.items():
+            if self._axis_error & bit:
+                axis, motor = axis | axis_bit, motor | motor_bit
+        return axis, motor
+
     def _heartbeat(self) -> can.Message:
+        if self.fw05:  # axis error u32, state u8, motor/encoder/controller flags, Trajectory_Done bit 63
+            axis, motor = self._errors_05()
+            return self._frame(HEARTBEAT, struct.pack("<IBBBB", axis, self._axis_state, 1 if motor else 0, 0,
+                                                      0x80))  # no trajectory running: done
         return self._frame(HEARTBEAT, struct.pack("<IBBBB", self._axis_error, self._axis_state,
                                                   self._procedure_result, 0, 0))  # no trajectory
 
@@ -241,8 +272,14 @@ class EmulatedODrive:
             return [self._heartbeat()]
         if cmd == GET_ENCODER_ESTIMATES:
             return [self._estimates(t)]
-        if cmd == GET_VERSION:  # protocol 2, hw 4.4.58, fw 0.6.9
-            return [self._frame(GET_VERSION, bytes([2, 4, 4, 58, 0, 6, 9, 0]))]
+        if self.fw05:
+            if cmd == GET_ERROR:  # 0.5: Get_Motor_Error, u64
+                return [self._frame(GET_ERROR, struct.pack("<Q", self._errors_05()[1]))]
+            if cmd == RX_SDO:  # 0.5: Get_Encoder_Error, u32
+                return [self._frame(RX_SDO, struct.pack("<I", 0))]
+            return []  # 0x00 is CANopen NMT in 0.5: no Get_Version
+        if cmd == GET_VERSION:  # protocol, hw major/minor/variant, fw major/minor/revision, unreleased
+            return [self._frame(GET_VERSION, bytes([self.protocol_version, *self.hardware, *self.firmware, 0]))]
         if cmd == GET_ERROR:
             return [self._frame(GET_ERROR, struct.pack("<II", self._axis_error, self._disarm_reason))]
         return []
@@ -275,7 +312,7 @@ class EmulatedODrive:
         elif cmd == CLEAR_ERRORS:
             self._axis_error = 0
             self._procedure_result = PROCEDURE_SUCCESS
-        elif cmd == RX_SDO and len(data) >= 8:
+        elif cmd == RX_SDO and len(data) >= 8 and not self.fw05:
             opcode, endpoint, _reserved, value = struct.unpack_from("<BHBf", data)
             if opcode == 1 and endpoint == self.vel_ramp_rate_endpoint and value > 0:
                 self.vel_ramp_rate_rev_s2 = value

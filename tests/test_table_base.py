@@ -196,7 +196,7 @@ def test_motion_past_max_run_is_stopped_and_refused(made):
 
 
 def test_a_lost_heartbeat_is_a_controlled_halt_in_an_inherited_driver(made):
-    table, drive, clock = table_on(made, heartbeat_timeout_s=0.5)
+    table, drive, clock = table_on(made, speed=5.0, heartbeat_timeout_s=0.5)  # 1 virtual s: 0.2 s of wall time
     with pytest.raises(TableFault, match="no heartbeat"):
         with table_safe_state(table, log_fn=lambda text: None):
             table.set_rate(3.0, 6.0)
