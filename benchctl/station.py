@@ -13,9 +13,10 @@ options are refused with the list of known ones. The simulated station instead s
 
     format: benchctl-station/1
     id: sim
-    simulated: {speed: 50, seed: 1, grade: mems}
+    simulated: {speed: 50, seed: 1, grade: mems}      # table: odrive-can (default) | cia402
 
-and runs the emulated MTi (Xbus on a pty) and the emulated ODrive (CAN Simple on a python-can virtual bus)
+and runs the emulated MTi (Xbus on a pty) and the emulated ODrive (CAN Simple on a python-can virtual bus; or
+the emulated CiA 402 drive, PDOs over CANopen, with ``table: cia402``)
 behind the *real* drivers, all on one :class:`benchctl.clock.VirtualClock` (``realtime``: the wall clock).
 With no station file, :func:`simulated_station_config` gives that station.
 """
@@ -36,9 +37,11 @@ from benchctl.yamlpos import YamlDocument
 FORMAT = "benchctl-station/1"
 SITE_KEYS = ("gravity", "latitude_deg", "shaft_azimuth_deg", "earth_rate")
 SIM_KEYS = ("speed", "seed", "grade", "tilt_deg", "fixture_deg", "sigma_f", "sigma_w", "wobble_rad",
-            "device_id")
+            "device_id", "table")
+SIM_TABLES = ("odrive-can", "cia402")  # the emulated drive behind the real driver of that name
 SIM_DEFAULTS: dict[str, Any] = {"speed": 50.0, "seed": 1, "grade": "mems", "tilt_deg": 0.0, "fixture_deg": 2.0,
-                                "sigma_f": 1e-3, "sigma_w": 1e-3, "wobble_rad": 0.0, "device_id": None}
+                                "sigma_f": 1e-3, "sigma_w": 1e-3, "wobble_rad": 0.0, "device_id": None,
+                                "table": "odrive-can"}
 # Options a station file may not set: the station itself provides them.
 _RESERVED_OPTIONS = {"clock", "bus", "self"}
 # Firmware endpoint id of axis0.controller.config.vel_ramp_rate used by the simulated ODrive: with it the
@@ -79,7 +82,8 @@ class StationConfig:
             out["sha256"] = self.sha256
         if self.simulated is not None:
             # the real drivers, talking to emulated devices (MTi on a pty, ODrive on a virtual CAN bus)
-            out.update(imu="xsens-serial", table="odrive-can", simulated=dict(self.simulated))
+            out.update(imu="xsens-serial", table=self.simulated.get("table", "odrive-can"),
+                       simulated=dict(self.simulated))
         else:
             out.update(imu=self.imu.name, table=self.table.name,
                        imu_options=dict(self.imu.options), table_options=dict(self.table.options))
@@ -141,6 +145,9 @@ def load_station(path: str | os.PathLike) -> StationConfig:
                 if value not in SensorErrors.GRADES:
                     raise doc.error(("simulated", key), f"expected one of {', '.join(SensorErrors.GRADES)}, "
                                                         f"got {value!r}")
+            elif key == "table":
+                if value not in SIM_TABLES:
+                    raise doc.error(("simulated", key), f"expected one of {', '.join(SIM_TABLES)}, got {value!r}")
             elif key in ("seed", "device_id"):
                 if not isinstance(value, int) or isinstance(value, bool) or value < 0:
                     raise doc.error(("simulated", key), f"expected an integer >= 0, got {value!r}")
@@ -358,16 +365,28 @@ def _build_simulated(config: StationConfig, clock, site: dict, sample_rate_hz: f
         channel = f"benchctl-sim-{uuid.uuid4().hex}"
         drive_bus = can.Bus(interface="virtual", channel=channel)
         closers.append(drive_bus.shutdown)
-        drive = EmulatedODrive(drive_bus, node=0, clock=clock, shaft=world.shaft,
-                               vel_ramp_rate_endpoint=SIM_VEL_RAMP_RATE_ENDPOINT, watchdog_timeout_s=2 * timeout,
-                               heartbeat_period_s=period, encoder_period_s=period / 2)
-        drive.start()
-        closers.append(drive.close)
         # the simulated table may spin as fast as the emulated gyro reads unclipped (drivers.table_base)
-        table = ODriveCanTable(interface="virtual", channel=channel, node=0, clock=clock,
-                               limits=simulated_table_limits(emulator.sensor.gyro_range_rad_s),
-                               vel_ramp_rate_endpoint=SIM_VEL_RAMP_RATE_ENDPOINT, heartbeat_timeout_s=timeout,
-                               feed_period_s=period / 2, connect_timeout_s=4 * timeout, estimate_max_age_s=period)
+        limits = simulated_table_limits(emulator.sensor.gyro_range_rad_s)
+        if sim.get("table", "odrive-can") == "cia402":
+            from drivers.cia402 import Cia402Table
+            from sim.cia402_device import EmulatedCia402Drive
+
+            drive = EmulatedCia402Drive(drive_bus, node=1, clock=clock, shaft=world.shaft, heartbeat_period_s=period)
+            drive.start()
+            closers.append(drive.close)
+            # the drive's heartbeat consumer holds at most 65.535 s (0x1016: 16-bit ms)
+            table = Cia402Table(interface="virtual", channel=channel, node=1, clock=clock, limits=limits,
+                                heartbeat_timeout_s=timeout, sync_period_s=period / 2, connect_timeout_s=4 * timeout,
+                                host_heartbeat_period_s=period / 2, drive_consumer_timeout_s=min(2 * timeout, 65.0))
+        else:
+            drive = EmulatedODrive(drive_bus, node=0, clock=clock, shaft=world.shaft,
+                                   vel_ramp_rate_endpoint=SIM_VEL_RAMP_RATE_ENDPOINT, watchdog_timeout_s=2 * timeout,
+                                   heartbeat_period_s=period, encoder_period_s=period / 2)
+            drive.start()
+            closers.append(drive.close)
+            table = ODriveCanTable(interface="virtual", channel=channel, node=0, clock=clock, limits=limits,
+                                   vel_ramp_rate_endpoint=SIM_VEL_RAMP_RATE_ENDPOINT, heartbeat_timeout_s=timeout,
+                                   feed_period_s=period / 2, connect_timeout_s=4 * timeout, estimate_max_age_s=period)
         closers.append(table.close)
     except BaseException:
         for closer in reversed(closers):

@@ -1,6 +1,6 @@
 """Turntable drivers against the emulated drives: rate accuracy, acceleration-limit adherence, stop times.
 
-Run: /work/venv/bin/python benchmarks/bench_table.py [--quick]
+Run: .venv/bin/python benchmarks/bench_table.py [--quick]
 Prints three tables (results go in benchmarks/README_table.md). Everything runs on python-can virtual buses in
 this process, except the last table (benchctl table spin in a subprocess over slcan on a pty, stopped by SIGINT).
 """
@@ -17,6 +17,7 @@ import uuid
 import can
 import numpy as np
 
+from drivers.base import TableLimits
 from drivers.cia402 import Cia402Table
 from drivers.odrive_can import ODriveCanTable
 from sim.cia402_device import EmulatedCia402Drive
@@ -25,17 +26,22 @@ from sim.slcan_adapter import SlcanAdapter
 
 
 
+# the bench's limits for these runs: rates up to 6 rad/s at any gear ratio (the ODrive's default follows its
+# firmware's 2 turn/s at the motor)
+LIMITS = TableLimits(max_rate_rad_s=6.0)
+
+
 def make(kind: str, gear_ratio: float = 1.0):
     ch = uuid.uuid4().hex
     bus = can.Bus(interface="virtual", channel=ch)
     if kind == "cia402":
         drive = EmulatedCia402Drive(bus, gear_ratio=gear_ratio).start()
-        table = Cia402Table(channel=ch, gear_ratio=gear_ratio)
+        table = Cia402Table(channel=ch, gear_ratio=gear_ratio, limits=LIMITS)
     else:
         endpoint = VEL_RAMP_RATE_ENDPOINT if kind == "odrive (drive ramps)" else None
         drive = EmulatedODrive(bus, gear_ratio=gear_ratio, vel_ramp_rate_rev_s2=20.0 * gear_ratio,
                                vel_ramp_rate_endpoint=endpoint).start()
-        table = ODriveCanTable(channel=ch, gear_ratio=gear_ratio, vel_ramp_rate_endpoint=endpoint)
+        table = ODriveCanTable(channel=ch, gear_ratio=gear_ratio, vel_ramp_rate_endpoint=endpoint, limits=LIMITS)
     table.connect()
     table.enable()
 
@@ -86,7 +92,7 @@ def accel_table(accels):
             t1 = clock.now()
             t = np.arange(t0, t1, 2.5e-4)
             _, rate, acc = drive.shaft.state(t)
-            w = 4 * getattr(table, "feed_period_s", getattr(table, "poll_period_s", 0.05))
+            w = 4 * table.cycle_period_s
             n = int(round(w / 2.5e-4))
             mean = np.abs(rate[n:] - rate[:-n]) / w
             print(f"| {kind} | {a:g} | {np.max(np.abs(acc)) / a:.3f} | {np.max(mean) / a:.3f} | "

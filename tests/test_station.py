@@ -91,7 +91,8 @@ def test_malformed_station_file(tmp_path, edit, line, message):
     ("{grade: consumer}", "simulated.grade: expected one of mems, tactical, got 'consumer'"),
     ("{seed: -1}", "simulated.seed: expected an integer >= 0, got -1"),
     ("{sped: 50}", "simulated.sped: unknown key 'sped'; expected one of speed, seed, grade, tilt_deg, fixture_deg, "
-                   "sigma_f, sigma_w, wobble_rad, device_id"),
+                   "sigma_f, sigma_w, wobble_rad, device_id, table"),
+    ("{table: acutrol}", "simulated.table: expected one of odrive-can, cia402, got 'acutrol'"),
 ])
 def test_malformed_simulated_station(tmp_path, sim, message):
     path, msg = _error(tmp_path, f"format: benchctl-station/1\nid: sim\nsimulated: {sim}\n")
