@@ -39,8 +39,9 @@ def make(kind: str, gear_ratio: float = 1.0):
         table = Cia402Table(channel=ch, gear_ratio=gear_ratio, limits=LIMITS)
     else:
         endpoint = VEL_RAMP_RATE_ENDPOINT if kind == "odrive (drive ramps)" else None
+        firmware = "0.5.6" if "0.5" in kind else "0.6.11"
         drive = EmulatedODrive(bus, gear_ratio=gear_ratio, vel_ramp_rate_rev_s2=20.0 * gear_ratio,
-                               vel_ramp_rate_endpoint=endpoint).start()
+                               vel_ramp_rate_endpoint=endpoint, firmware=firmware).start()
         table = ODriveCanTable(channel=ch, gear_ratio=gear_ratio, vel_ramp_rate_endpoint=endpoint, limits=LIMITS)
     table.connect()
     table.enable()
@@ -54,7 +55,33 @@ def make(kind: str, gear_ratio: float = 1.0):
     return table, drive, close
 
 
-KINDS = ["odrive (drive ramps)", "odrive (host ramp)", "cia402"]
+KINDS = ["odrive (drive ramps)", "odrive (host ramp)", "odrive 0.5 (host ramp)", "cia402"]
+
+
+def feedback_table(seconds):
+    """CiA 402 feedback by TPDO at every SYNC: the SYNC period achieved and the age of state()'s feedback."""
+    print(f"\n## CiA 402 PDO feedback ({seconds:g} s at 1 rad/s; SYNC every 0.010 s, TPDO1+2 at every SYNC)")
+    print("| SYNC period median / p99 / max, ms | TPDO2 per SYNC | state() feedback age median / max, ms |")
+    print("|---|---|---|")
+    table, drive, close = make("cia402")
+    sniffer = can.Bus(interface="virtual", channel=table.channel)
+    table.set_rate(1.0, 10.0)
+    time.sleep(0.3)
+    while sniffer.recv(0.0) is not None:
+        pass
+    ages, end = [], time.monotonic() + seconds
+    while time.monotonic() < end:
+        st = table.state()
+        ages.append(time.monotonic() - st.t)
+        time.sleep(0.003)
+    frames = list(iter(lambda: sniffer.recv(0.0), None))
+    syncs = np.array([m.timestamp for m in frames if m.arbitration_id == 0x080])
+    tpdo2 = sum(1 for m in frames if m.arbitration_id == 0x280 + table.node)
+    period = np.diff(syncs) * 1e3
+    print(f"| {np.median(period):.2f} / {np.percentile(period, 99):.2f} / {period.max():.2f} | "
+          f"{tpdo2 / len(syncs):.3f} | {1e3 * np.median(ages):.2f} / {1e3 * max(ages):.2f} |")
+    sniffer.shutdown()
+    close()
 
 
 def rate_table(rates, gear_ratios):
@@ -156,6 +183,7 @@ def main() -> None:
     rate_table(rates, [1.0] if args.quick else [1.0, 36.0])
     accel_table([4.0] if args.quick else [1.0, 4.0, 20.0])
     stop_table(2 if args.quick else 5)
+    feedback_table(1.0 if args.quick else 5.0)
     sigint_table(2 if args.quick else 5)
 
 

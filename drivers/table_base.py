@@ -232,6 +232,7 @@ class SupervisedTable(TurntableDriver):
             self._setpoint_t = self._command_t = self._ramp_end_t = self._clock.now()
             self._accel_rad_s2 = None
             self._halting = False
+            self._motion_t = self._clock.now()  # motion is counted from here (idle time is not motion)
             self._feeding = True
 
     def _end_feeding(self) -> None:
@@ -389,7 +390,7 @@ class SupervisedTable(TurntableDriver):
             fb = self._feedback()
             rate = fb[1] if fb else 0.0
             self._target_rad_s = self._setpoint_rad_s = rate
-            self._setpoint_t = self._command_t = self._ramp_end_t = self._clock.now()
+            self._setpoint_t = self._command_t = self._ramp_end_t = self._motion_t = self._clock.now()
             self._on_take_over()
             self._feeding = True
 
