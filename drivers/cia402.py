@@ -215,7 +215,9 @@ class Cia402Table(SupervisedTable):
                         pdo.save()
         except (SdoCommunicationError, SdoAbortedError, can.CanError) as exc:
             raise DriverError(f"{self.where}: PDO configuration by SDO failed: {exc}") from exc
-        self._drive.setup_402_state_machine(read_pdos=False)  # subscribes, and finds the mapped objects
+        # what setup_402_state_machine does, without its warning that 0x6060 is not in an RPDO (it is written by
+        # SDO on purpose: a mode byte beside the controlword would be re-sent with every state change)
+        self._drive.setup_pdos(upload=False)
         self._drive.tpdo[1].add_callback(self._on_status)
         self._drive.tpdo[2].add_callback(self._on_motion)
         self._target_var = self._drive.rpdo[2][TARGET_VELOCITY]
