@@ -54,7 +54,7 @@ def test_a_run_on_the_cia402_table_records_the_tpdo_feedback(tmp_path):
     path = tmp_path / "p.yaml"
     path.write_text(PROCEDURE)
     procedure = load_procedure(path)
-    station = build_station(simulated_station_config(seed=2, table="cia402"), procedure.site,
+    station = build_station(simulated_station_config(seed=2, table="cia402", speed=20), procedure.site,
                             sample_rate_hz=procedure.sample_rate_hz)
     run = tmp_path / "run"
     with station:
@@ -72,9 +72,11 @@ def test_a_run_on_the_cia402_table_records_the_tpdo_feedback(tmp_path):
     rec = read_recording(run)
     t, angle, rate = rec.table.T
     quantum = 2 * np.pi / 65536  # one user unit/s of the drive's velocity actual, rad/s
+    rows = 0
     for seg in rec.segments:
         inside = (t >= seg.start) & (t <= seg.end)
-        assert inside.sum() >= 3  # rows at the runner's polls, a few per 8 s segment at 50x on a loaded host
+        assert inside.any()  # rows at the runner's polls: a loaded host polls a few times per segment
+        rows += inside.sum()
         expected = RATE if seg.kind == "spin" else 0.0
         assert np.max(np.abs(rate[inside] - expected)) <= quantum  # the drive's own velocity actual
         # the position actual turns with it (unwrapped i32 user units, in table rad) and holds at the stops (its
@@ -84,3 +86,4 @@ def test_a_run_on_the_cia402_table_records_the_tpdo_feedback(tmp_path):
             assert np.all(steps >= 0) and angle[inside][-1] - angle[inside][0] > 0.5 * RATE * np.ptp(t[inside])
         else:
             assert np.all(np.abs(steps) <= 2 * np.pi / 65536)
+    assert rows >= 30
