@@ -166,6 +166,7 @@ class Cia402Table(SupervisedTable):
         self._position_units = 0  # unwrapped
         self._feedback_t: float | None = None
         self._target_var = None  # RPDO2's target velocity
+        self._disarm_at_rest = False  # after our quick stop: disable voltage once at rest (option codes 5..8)
 
     @property
     def where(self) -> str:
@@ -237,6 +238,17 @@ class Cia402Table(SupervisedTable):
             self._statusword, self._error_code, self._status_t = sw, code, self._clock.now()
             feeding = self._feeding
         state = statusword_state(sw)
+        if self._disarm_at_rest and state == "QUICK STOP ACTIVE":
+            fb = self._feedback()
+            if fb is not None and abs(fb[1]) <= self.rest_rate_rad_s:
+                # a drive whose quick stop option code keeps QUICK STOP ACTIVE holds zero powered: disable it
+                self._disarm_at_rest = False
+                try:
+                    self._controlword(State402.CW_DISABLE_VOLTAGE)
+                except DriverError:
+                    pass
+        elif state not in ("QUICK STOP ACTIVE", "OPERATION ENABLED"):  # (OE: the quick stop is not acted on yet)
+            self._disarm_at_rest = False
         if state in ("FAULT", "FAULT REACTION ACTIVE"):
             self._latch_fault(f"{self.where}: drive in {state}, error code 0x{code:04x}")
         elif feeding and state != "OPERATION ENABLED":
@@ -274,6 +286,7 @@ class Cia402Table(SupervisedTable):
                 send()
             except (DriverError, AttributeError, TypeError):
                 pass  # not connected yet, or the bus is gone: the heartbeat consumer is the last line
+        self._disarm_at_rest = True  # then disabled at rest, if the drive stays in QUICK STOP ACTIVE
 
     def _estop_now(self) -> None:
         self._halt_now()
@@ -364,6 +377,7 @@ class Cia402Table(SupervisedTable):
         except (RuntimeError, ValueError) as exc:
             raise DriverError(f"{self.where}: statusword did not reach OPERATION ENABLED from {start} "
                               f"({exc}; drive in {statusword_state(self._statusword)})") from None
+        self._disarm_at_rest = False
         self._clear_fault()
         self._begin_feeding()
         self._raise_if_fault()

@@ -317,7 +317,7 @@ def test_enable_reaches_operation_enabled_from_each_of_the_eight_states(rig, sta
     r.wait(lambda: abs(r.drive.rate_rad_s() - 0.5) < 1e-3, 1.0, "at 0.5 rad/s")
     r.table.stop()
     r.table.disable()
-    assert r.drive.state == "SWITCH ON DISABLED" and r.drive.rate_rad_s() == 0.0
+    r.wait(lambda: r.drive.state == "SWITCH ON DISABLED" and r.drive.rate_rad_s() == 0.0, 0.5, "disabled at rest")
 
 
 def test_lost_heartbeat_from_a_drive_that_still_hears_is_a_controlled_halt_to_disabled(rig):
@@ -362,3 +362,17 @@ def test_pdo_feedback_at_100_hz_with_sync(rig):
     # the feedback is the drive's own velocity actual from the last TPDO2
     vel = int.from_bytes(bytes(tpdo2[-1].data[:4]), "little", signed=True)
     assert vel == round(1.0 / UNIT_RAD_S)
+
+
+def test_emergency_stop_ends_disabled_on_a_drive_that_stays_in_quick_stop(rig):
+    """Quick stop option code 6 keeps QUICK STOP ACTIVE (powered, holding zero): the driver disables it at rest."""
+    r = rig()
+    r.drive.set_object(0x605A, QS_STAY)
+    r.table.connect()
+    r.table.enable()
+    r.table.set_rate(1.5, 10.0)
+    r.wait(lambda: r.drive.rate_rad_s() > 1.49, 1.0, "spinning")
+    r.table.emergency_stop()
+    r.wait(lambda: r.drive.state == "SWITCH ON DISABLED", 1.0, "disabled after the quick stop")
+    states = [s for _, s in r.drive.history]
+    assert states[-2:] == ["QUICK STOP ACTIVE", "SWITCH ON DISABLED"] and r.drive.rate_rad_s() == 0.0
