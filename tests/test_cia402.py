@@ -372,7 +372,12 @@ def test_emergency_stop_ends_disabled_on_a_drive_that_stays_in_quick_stop(rig):
     r.table.enable()
     r.table.set_rate(1.5, 10.0)
     r.wait(lambda: r.drive.rate_rad_s() > 1.49, 1.0, "spinning")
+    r.frames()
     r.table.emergency_stop()
     r.wait(lambda: r.drive.state == "SWITCH ON DISABLED", 1.0, "disabled after the quick stop")
     states = [s for _, s in r.drive.history]
     assert states[-2:] == ["QUICK STOP ACTIVE", "SWITCH ON DISABLED"] and r.drive.rate_rad_s() == 0.0
+    sent = [(m.arbitration_id, bytes(m.data)) for m in r.frames()]
+    controlwords = [d for i, d in sent if i == 0x201]
+    assert controlwords == [bytes.fromhex("0200"), bytes.fromhex("0000")]  # RPDO1: quick stop, disable voltage
+    assert (0x301, bytes(4)) in sent  # RPDO2: target velocity 0
