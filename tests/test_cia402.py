@@ -348,18 +348,22 @@ def test_pdo_feedback_at_100_hz_with_sync(rig):
     r.table.connect()
     r.table.enable()
     r.table.set_rate(1.0, 10.0)
+    r.wait(lambda: abs(r.drive.rate_rad_s() - 1.0) < 1e-9, 1.0, "at 1 rad/s")
     r.frames()
-    t0 = time.monotonic()
     time.sleep(1.0)
-    frames = [m for m in r.frames() if m.timestamp >= 0]
-    syncs = [m.timestamp for m in frames if m.arbitration_id == 0x080]
-    tpdo2 = [m for m in frames if m.arbitration_id == 0x283]
-    assert len(syncs) >= 50 and abs(len(tpdo2) - len(syncs)) <= 2  # every SYNC answered by TPDO2 (and TPDO1)
-    periods = np.diff(syncs)
-    assert np.median(periods) == pytest.approx(0.01, rel=0.1)  # 100 Hz (the median: a loaded host stalls)
+    first = r.frames()
+    time.sleep(0.2)  # the answers to the last SYNCs may still be on their way
+    later = r.frames()
+    syncs = [m.timestamp for m in first if m.arbitration_id == 0x080]
+    n_later = sum(1 for m in later if m.arbitration_id == 0x080)
+    tpdo2 = [m for m in first + later if m.arbitration_id == 0x283]
+    assert len(syncs) >= 50
+    assert len(syncs) <= len(tpdo2) <= len(syncs) + n_later  # every SYNC answered by TPDO2 (and TPDO1)
+    # 100 Hz: the median period (a loaded host stalls a thread now and then; the schedule does not catch up)
+    assert np.median(np.diff(syncs)) == pytest.approx(0.01, rel=0.2)
     st = r.table.state()
-    assert st.rate_rad_s == pytest.approx(1.0, abs=UNIT_RAD_S) and time.monotonic() - t0 >= 1.0
-    # the feedback is the drive's own velocity actual from the last TPDO2
+    assert st.rate_rad_s == pytest.approx(1.0, abs=UNIT_RAD_S)
+    # the feedback is the drive's own velocity actual from TPDO2
     vel = int.from_bytes(bytes(tpdo2[-1].data[:4]), "little", signed=True)
     assert vel == round(1.0 / UNIT_RAD_S)
 

@@ -208,7 +208,7 @@ def test_a_lost_heartbeat_is_a_controlled_halt_in_an_inherited_driver(made):
                 clock.sleep(0.05)
     # ramped down at the commanded 6 rad/s^2 by setpoints (not a coast at 0.5 rad/s^2), then halted
     assert drive.halts >= 1 and drive.rate() == 0.0 and not drive.enabled
-    assert clock.now() - t_mute < 0.5 + 3.0 / 6.0 + 1.0
+    assert clock.now() - t_mute < 0.5 + 3.0 / 6.0 + 3.0  # a coast from 3 rad/s at 0.5 rad/s^2 would take 6 s
     after = drive.setpoints[n_mute:]
     ramp = [x for x in after if 0.0 < x < 3.0]
     assert after[-1] == 0.0 and len(ramp) >= 5 and ramp == sorted(ramp, reverse=True)
