@@ -348,7 +348,7 @@ def test_pdo_feedback_at_100_hz_with_sync(rig):
     r.table.connect()
     r.table.enable()
     r.table.set_rate(1.0, 10.0)
-    r.wait(lambda: abs(r.drive.rate_rad_s() - 1.0) < 1e-9, 1.0, "at 1 rad/s")
+    r.wait(lambda: abs(r.drive.rate_rad_s() - 1.0) <= UNIT_RAD_S, 1.0, "at 1 rad/s")
     r.frames()
     time.sleep(1.0)
     first = r.frames()
