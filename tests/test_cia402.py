@@ -358,7 +358,8 @@ def test_pdo_feedback_at_100_hz_with_sync(rig):
     n_later = sum(1 for m in later if m.arbitration_id == 0x080)
     tpdo2 = [m for m in first + later if m.arbitration_id == 0x283]
     assert len(syncs) >= 50
-    assert len(syncs) <= len(tpdo2) <= len(syncs) + n_later  # every SYNC answered by TPDO2 (and TPDO1)
+    # every SYNC answered by TPDO2 (and TPDO1); one answer may be to a SYNC from before the window
+    assert len(syncs) <= len(tpdo2) <= len(syncs) + n_later + 1
     # 100 Hz: the median period (a loaded host stalls a thread now and then; the schedule does not catch up)
     assert np.median(np.diff(syncs)) == pytest.approx(0.01, rel=0.2)
     st = r.table.state()
