@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from benchctl import __version__
-from benchctl.errors import EXIT_ABORTED, EXIT_FAIL, EXIT_PASS, RunAborted
+from benchctl.errors import EXIT_ABORTED, EXIT_BENCH_FAULT, EXIT_FAIL, EXIT_PASS, BenchFault, RunAborted
 from benchctl.imu_recorder import ImuRecorder
 from benchctl.interrupts import Interrupts, PromptInterrupted, Terminated
 from benchctl.operators import Operator
@@ -118,15 +118,18 @@ class Runner:
 
     ``operator`` answers prompts; ``reporter`` shows events and progress; ``interrupts`` carries the signal
     state (the CLI installs its handlers); ``dut``: serial to record instead of the IMU's device id (one IMU
-    only); ``store_path``: results database (SQLite) the verdict and result are added to, or None.
+    only); ``store_path``: results database (SQLite path or PostgreSQL URL) the verdict and result are added to,
+    or None; ``outbox_dir``: where a result waits while that database cannot be reached (default: ``outbox``
+    beside the run directory). A result kept nowhere makes the run's exit code 3 (a bench fault).
     """
 
     def __init__(self, procedure: Procedure, station, run_dir: str | Path, *, operator: Operator,
                  reporter: Reporter | None = None, interrupts: Interrupts | None = None, operator_name: str = "",
                  dut: str | None = None, resume: ResumeState | None = None, solve: bool = True,
-                 store_path: str | Path | None = None):
+                 store_path: str | Path | None = None, outbox_dir: str | Path | None = None):
         self.procedure = procedure
-        self.store_path = None if store_path is None else Path(store_path)
+        self.store_path = None if store_path is None else str(store_path)
+        self.outbox_dir = Path(outbox_dir) if outbox_dir is not None else Path(run_dir).resolve().parent / "outbox"
         self.station = station
         self.run_dir = Path(run_dir)
         self.operator = operator
@@ -346,7 +349,8 @@ class Runner:
                                          "verdict": r.verdict, "exit_code": r.exit_code} for r in results])
         self.writer.close()
         codes = [r.exit_code for r in results]
-        code = EXIT_ABORTED if status != "complete" or EXIT_ABORTED in codes else max(codes)
+        code = EXIT_BENCH_FAULT if EXIT_BENCH_FAULT in codes else (
+            EXIT_ABORTED if status != "complete" or EXIT_ABORTED in codes else max(codes))
         verdicts = [r.verdict for r in results]
         verdict = None if None in verdicts else "FAIL" if "FAIL" in verdicts else (
             "MARGINAL" if "MARGINAL" in verdicts else "PASS")
@@ -869,19 +873,33 @@ class Runner:
             self.event("report", ch=ch, file=str(report))
         except Exception as exc:  # noqa: BLE001 - the result stands without its HTML page
             self.event("report_error", ch=ch, level="warning", message=f"report.html not written: {exc}")
+        code, message = EXIT_FAIL if verdict == "FAIL" else EXIT_PASS, ""
         if self.store_path is not None:
-            try:
-                from benchctl.store import ResultStore
-
-                with ResultStore(self.store_path) as store:
-                    self.event("stored", ch=ch, database=str(self.store_path),
-                               id=store.add(cal, verdict, str(ch.run_dir)))
-            except Exception as exc:  # noqa: BLE001 - the run directory holds the result regardless
-                self.event("store_error", ch=ch, level="warning",
-                           message=f"result not stored in {self.store_path}: {exc}")
+            code, message = self._store(ch, cal, verdict, code)
         self.event("verdict", ch=ch, verdict=verdict, checks=[list(v) for v in verdicts])
-        return RunResult(EXIT_FAIL if verdict == "FAIL" else EXIT_PASS, "complete", verdict, verdicts,
-                         ch.run_dir, cal)
+        return RunResult(code, "complete", verdict, verdicts, ch.run_dir, cal, message)
+
+    def _store(self, ch: DutChannel, cal, verdict: str, code: int) -> tuple[int, str]:
+        """The result into the outbox, then the database (TEAM.md: an unreachable database is a warning when the
+        outbox keeps the result; a result kept nowhere is a bench fault, exit 3)."""
+        from benchctl.store import deliver, describe, result_record
+
+        record = result_record(cal, verdict, str(ch.run_dir), position=ch.position or None)
+        try:
+            out = deliver(record, self.store_path, self.outbox_dir)
+        except BenchFault as exc:
+            self.event("store_error", ch=ch, level="error", message=str(exc), uid=record["uid"])
+            return EXIT_BENCH_FAULT, str(exc)
+        except Exception as exc:  # noqa: BLE001 - e.g. a bad URL: the run directory holds the result regardless
+            message = f"result not stored in {describe(self.store_path)}: {type(exc).__name__}: {exc}"
+            self.event("store_error", ch=ch, level="error", message=message, uid=record["uid"])
+            return EXIT_BENCH_FAULT, message
+        if out["stored"] is not None:
+            self.event("stored", ch=ch, database=describe(self.store_path), id=out["stored"], uid=record["uid"])
+        else:
+            self.event("store_deferred", ch=ch, level="warning", message=out["warning"], outbox=out["outbox"],
+                       uid=record["uid"])
+        return code, ""
 
 
 def unsteady_segment(target: float, rate_at_start: float | None, rate_at_end: float | None,

@@ -86,6 +86,9 @@ class StationConfig:
     sha256: str = ""
     imus: tuple["ImuSlot", ...] = ()  # several IMUs on the fixture (``imus:``); empty for a single ``imu:``
     on_imu_fault: str = "abort-dut"
+    store: str | None = None  # results database: SQLite path (relative to the file) or postgresql:// URL
+    outbox: str | None = None  # where results wait while the database cannot be reached
+    self_check: dict | None = None  # {reference: SERIAL, every_days: N}: the station's reference IMU
 
     @property
     def multi(self) -> bool:
@@ -149,7 +152,8 @@ def load_station(path: str | os.PathLike) -> StationConfig:
         raise StationError(f"{path}: cannot read the station file ({exc.strerror})") from None
     doc = YamlDocument(raw.decode("utf-8", errors="replace"), str(path), StationError)
     data = doc.data
-    allowed = ("format", "id", "description", "site", "imu", "imus", "on_imu_fault", "table", "simulated")
+    allowed = ("format", "id", "description", "site", "imu", "imus", "on_imu_fault", "table", "simulated", "store",
+               "outbox", "self_check")
     if not isinstance(data, dict):
         raise doc.error((), f"expected a mapping with keys {', '.join(allowed)}, got {type(data).__name__}")
     for key in data:
@@ -168,6 +172,7 @@ def load_station(path: str | os.PathLike) -> StationConfig:
     on_imu_fault = data.get("on_imu_fault", "abort-dut")
     if on_imu_fault not in IMU_FAULT_POLICIES:
         raise doc.error(("on_imu_fault",), f"expected one of {', '.join(IMU_FAULT_POLICIES)}, got {on_imu_fault!r}")
+    common = {"on_imu_fault": on_imu_fault, **_line_keys(doc, data, path)}
 
     if "simulated" in data:
         for key in ("imu", "imus", "table"):
@@ -198,7 +203,7 @@ def load_station(path: str | os.PathLike) -> StationConfig:
                 what = "a speed-up factor > 0" if key == "speed" else "a number" if key == "tilt_deg" else "a number >= 0"
                 raise doc.error(("simulated", key), f"expected {what}, got {value!r}")
         return StationConfig(id=str(station_id), imu=None, table=None, site=site,
-                             simulated={**SIM_DEFAULTS, **sim}, path=path, sha256=sha, on_imu_fault=on_imu_fault)
+                             simulated={**SIM_DEFAULTS, **sim}, path=path, sha256=sha, **common)
 
     from drivers import IMU_DRIVERS, TABLE_DRIVERS, load_imu_driver, load_table_driver
 
@@ -230,7 +235,30 @@ def load_station(path: str | os.PathLike) -> StationConfig:
     imu = _driver_spec(doc, "imu", data["imu"], IMU_DRIVERS, load_imu_driver) if "imu" in data else None
     table = _driver_spec(doc, "table", data["table"], TABLE_DRIVERS, load_table_driver)
     return StationConfig(id=str(station_id), imu=imu, table=table, site=site, simulated=None,
-                         path=path, sha256=sha, imus=tuple(slots), on_imu_fault=on_imu_fault)
+                         path=path, sha256=sha, imus=tuple(slots), **common)
+
+
+def _line_keys(doc: YamlDocument, data: dict, path: Path) -> dict:
+    """``store`` (an SQLite path, relative to the station file, or a database URL), ``outbox`` (a folder) and
+    ``self_check: {reference: SERIAL, every_days: N}``."""
+    out: dict[str, Any] = {}
+    for key in ("store", "outbox"):
+        if key in data:
+            value = data[key]
+            if not isinstance(value, str) or not value.strip():
+                raise doc.error((key,), f"expected a {'database path or URL' if key == 'store' else 'folder'}, "
+                                        f"got {value!r}")
+            out[key] = value if "://" in value else str((path.parent / value).resolve())
+    if "self_check" in data:
+        raw = data["self_check"]
+        if not isinstance(raw, dict) or not isinstance(raw.get("reference"), (str, int)) or isinstance(
+                raw.get("reference"), bool):
+            raise doc.error(("self_check",), f"expected {{reference: SERIAL, every_days: N}}, got {raw!r}")
+        every = raw.get("every_days", 7)
+        if not _is_number(every) or every <= 0 or set(raw) - {"reference", "every_days"}:
+            raise doc.error(("self_check",), f"expected {{reference: SERIAL, every_days: N > 0}}, got {raw!r}")
+        out["self_check"] = {"reference": str(raw["reference"]), "every_days": float(every)}
+    return out
 
 
 def _site(doc: YamlDocument, raw: Any) -> dict:

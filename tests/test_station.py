@@ -73,7 +73,8 @@ def test_station_site_overrides_the_procedure_site(tmp_path):
     (lambda t: t.replace("latitude_deg: 55.7", "latitude: 55.7"), 3,
      "site.latitude: unknown key 'latitude'; expected one of gravity, latitude_deg, shaft_azimuth_deg, earth_rate"),
     (lambda t: t.replace("table: {", "tables: {"), 5,
-     "tables: unknown key 'tables'; expected one of format, id, description, site, imu, imus, on_imu_fault, table, simulated"),
+     "tables: unknown key 'tables'; expected one of format, id, description, site, imu, imus, on_imu_fault, table, simulated, "
+     "store, outbox, self_check"),
     (lambda t: t.replace("imu: {driver: xsens-serial, port: /dev/ttyUSB0, baudrate: 921600}\n", ""), 1,
      "missing required key 'imu' (or 'imus', or 'simulated' for the simulated station)"),
     (lambda t: t + "simulated: {speed: 50}\n", 4,

@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "crlb": ("benchctl.cli.crlb", "Cramer-Rao lower bound of J1-J3 for a procedure or a recording"),
     "imu": ("benchctl.cli.imu", "talk to an IMU by hand: info, record"),
     "table": ("benchctl.cli.table", "drive the turntable by hand: status, spin, stop"),
+    "results": ("benchctl.cli.results", "the results database: list, show, history, export, chart, selfcheck, sync"),
     "import": ("benchctl.cli.import_data", "import another tool's IMU data (imucal, imu_tk, CSV, ROS bag) as a run"),
     "export": ("benchctl.cli.export", "a calibration in another tool's format: imucal, kalibr, C header, JSON"),
     "apply": ("benchctl.cli.apply", "calibrated samples: a calibration applied to a CSV of raw samples"),

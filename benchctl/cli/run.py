@@ -14,7 +14,7 @@ import json
 import sys
 from pathlib import Path
 
-from benchctl.errors import EXIT_ABORTED, EXIT_FAIL, EXIT_PASS, RunAborted
+from benchctl.errors import EXIT_ABORTED, EXIT_BENCH_FAULT, EXIT_FAIL, EXIT_PASS, RunAborted
 from benchctl.interrupts import Interrupts
 from benchctl.operators import AutoOperator, ConsoleOperator, load_answers
 from benchctl.reporters import ConsoleReporter, JsonReporter
@@ -37,8 +37,11 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--imus", type=int, default=None, metavar="N",
                    help="simulated station: N emulated IMUs on the fixture (1-8; each DUT in RUN/<serial>/)")
     p.add_argument("--no-solve", action="store_true", help="record only; solve later with benchctl solve")
-    p.add_argument("--store", metavar="DB", help="results database (SQLite) to add the result to (default: "
-                   "results.sqlite beside the run directory; 'none' to skip)")
+    p.add_argument("--store", metavar="DB", help="results database to add the result to: an SQLite file or a "
+                   "postgresql://USER@HOST:PORT/DB URL (default: the station file's store, else results.sqlite "
+                   "beside the run directory; 'none' to skip)")
+    p.add_argument("--outbox", metavar="DIR", help="where results wait while the database cannot be reached "
+                   "(default: the station file's outbox, else outbox/ beside the run directory)")
     p.add_argument("--json", action="store_true", help="one JSON object per event on stdout, for automation")
 
 
@@ -177,7 +180,8 @@ def run(args: argparse.Namespace) -> int:
                             dut=args.dut or ((meta.get("imu") or {}).get("serial") if resume else None),
                             resume=resume, solve=not args.no_solve,
                             store_path=None if args.store == "none" else (
-                                args.store or Path(run_dir).resolve().parent / "results.sqlite"))
+                                args.store or config.store or Path(run_dir).resolve().parent / "results.sqlite"),
+                            outbox_dir=args.outbox or config.outbox)
             result = runner.run()
     finally:
         reporter.close()
@@ -185,10 +189,10 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(_json_result(result)))
     else:
-        if result.status != "complete" or result.exit_code == EXIT_ABORTED:
+        if result.status != "complete" or result.exit_code in (EXIT_ABORTED, EXIT_BENCH_FAULT):
             print(f"\nRUN {result.status.upper()}: {result.message}", file=err)
             if result.status != "complete":
                 print(f"resume with: benchctl run --resume {result.run_dir}", file=err)
         _print_result(result, station, sys.stdout)
-    assert result.exit_code in (EXIT_PASS, EXIT_FAIL, EXIT_ABORTED)
+    assert result.exit_code in (EXIT_PASS, EXIT_FAIL, EXIT_ABORTED, EXIT_BENCH_FAULT)
     return result.exit_code

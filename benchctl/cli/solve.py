@@ -24,7 +24,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                    help="estimate the accelerometer offset from the shaft (auto: when the plan separates it)")
     p.add_argument("--out", help="calibration file to write (default RUN/calibration.yaml, or "
                    "RUN/calibration-METHOD.yaml when the run already has one)")
-    p.add_argument("--store", metavar="DB", help="also add the result to this results database (SQLite)")
+    p.add_argument("--store", metavar="DB", help="also add the result to this results database (SQLite file or "
+                   "postgresql:// URL)")
     p.add_argument("--noise", type=_noise_pair, metavar="SIGMA_F,SIGMA_W",
                    help="ekf: white noise per sample, m/s^2 and rad/s (default: estimated from the stops)")
 
@@ -101,10 +102,15 @@ def _solve_one(args: argparse.Namespace, run_dir: Path) -> int:
         print(truth_comparison(cal, truth))
     print(f"wrote {out} and {report}")
     if args.store:
-        from benchctl.store import ResultStore
+        from benchctl.errors import BenchctlError
+        from benchctl.store import ResultStore, describe
 
-        with ResultStore(args.store) as store:
-            print(f"stored as result {store.add(cal, run_dir=str(run_dir))} in {args.store}")
+        try:
+            with ResultStore(args.store) as store:
+                print(f"stored as result {store.add(cal, run_dir=str(run_dir))} in {describe(args.store)}")
+        except BenchctlError as exc:
+            print(f"benchctl solve: {exc}", file=sys.stderr)
+            return exc.exit_code
     return 0
 
 
