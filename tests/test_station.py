@@ -63,7 +63,8 @@ def test_station_site_overrides_the_procedure_site(tmp_path):
      "imu: missing required option 'port' for driver xsens-serial"),
     (lambda t: t.replace("baudrate: 921600", "baudrate: 921600, parity: N"), 4,
      "imu.parity: unknown option 'parity' for driver xsens-serial; expected one of baudrate, config_attempts, "
-     "idle_flush_wall_s, min_wall_timeout_s, port, precision, time_tolerance_ticks, timeout_s"),
+     "idle_flush_wall_s, max_baudrate, min_wall_timeout_s, port, precision, reopen_timeout_s, switch_baudrate, "
+     "time_tolerance_ticks, timeout_s"),
     (lambda t: t.replace("driver: odrive-can", "driver: odrive-usb"), 5,
      "table.driver: unknown table driver 'odrive-usb'; expected one of cia402, odrive-can"),
     (lambda t: t.replace("node: 0", "node: zero"), 5,
@@ -73,7 +74,8 @@ def test_station_site_overrides_the_procedure_site(tmp_path):
     (lambda t: t.replace("latitude_deg: 55.7", "latitude: 55.7"), 3,
      "site.latitude: unknown key 'latitude'; expected one of gravity, latitude_deg, shaft_azimuth_deg, earth_rate"),
     (lambda t: t.replace("table: {", "tables: {"), 5,
-     "tables: unknown key 'tables'; expected one of format, id, description, site, imu, imus, on_imu_fault, table, simulated"),
+     "tables: unknown key 'tables'; expected one of format, id, description, site, imu, imus, on_imu_fault, table, simulated, "
+     "store, outbox, self_check"),
     (lambda t: t.replace("imu: {driver: xsens-serial, port: /dev/ttyUSB0, baudrate: 921600}\n", ""), 1,
      "missing required key 'imu' (or 'imus', or 'simulated' for the simulated station)"),
     (lambda t: t + "simulated: {speed: 50}\n", 4,
