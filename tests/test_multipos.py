@@ -187,3 +187,21 @@ def test_simulate_plan_then_solve_and_bound_on_the_command_line(tmp_path, capsys
     assert main(["crlb", str(run)]) == 0
     assert "multi-position model" in capsys.readouterr().out
     assert main(["simulate", "--plan", "ferraris", "procedures/paper-T40.yaml", "--out", str(tmp_path / "x")]) == 2
+
+
+def test_check_gives_the_multipos_bound_for_short_spins(tmp_path):
+    """benchctl check on a procedure whose spins turn under two revolutions: the bound is the multi-position
+    model's (what auto solves it with), and a plan too thin for it is refused in words."""
+    from benchctl.calib.crlb import check_plan
+    from benchctl.procedure import load_procedure
+
+    steps4 = STEPS
+    steps3 = STEPS.rsplit(", {spin", 1)[0] + "]"
+    for steps, ok in ((steps4, True), (steps3, False)):
+        text = SHORT_SPINS + "".join(f"  - {{name: '{a}', axis: '{a}', prompt: p, steps: {steps}}}\n"
+                                     for a in ("+x", "+y", "+z"))
+        (tmp_path / "p.yaml").write_text(text)
+        result = check_plan(load_procedure(tmp_path / "p.yaml"))
+        assert result.problems[0].startswith("Bound of the multi-position model")
+        assert result.ok is ok
+        assert bool(np.isfinite(result.J["gyroscope"]["J1"])) is ok

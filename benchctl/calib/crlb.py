@@ -367,8 +367,14 @@ def crlb_for_recording(recording, sigma_f: float | None = None, sigma_w: float |
 def check_plan(procedure, sigma_f: float = 1e-3, sigma_w: float = 1e-3) -> CrlbResult:
     """The bound of a procedure for ``benchctl check``: ``result.ok`` False means the plan cannot calibrate
     (``result.problems`` says why in words); predicted bias 1-sigma above the procedure's ``bias_std``
-    limits is added to the problems too (and makes ``ok`` False)."""
-    result = crlb_for_procedure(procedure, sigma_f=sigma_f, sigma_w=sigma_w)
+    limits is added to the problems too (and makes ``ok`` False). A plan that ``auto`` would solve with the
+    multi-position solver (spins under two revolutions) gets that model's bound (``multipos_crlb``)."""
+    from benchctl.calib.multipos_crlb import bound_for_procedure, procedure_misfit
+
+    if procedure_misfit(procedure):
+        result = bound_for_procedure(procedure, sigma_f=sigma_f, sigma_w=sigma_w)
+    else:
+        result = crlb_for_procedure(procedure, sigma_f=sigma_f, sigma_w=sigma_w)
     limits = getattr(procedure, "limits", None)
     for triad, unit in (("accelerometer", "m/s^2"), ("gyroscope", "rad/s")):
         limit = getattr(getattr(limits, triad, None), "bias_std", None) if limits is not None else None

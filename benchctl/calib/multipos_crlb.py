@@ -74,3 +74,39 @@ def bound(recording, calibration=None, sigma=None, gauge: str = "symmetric", g_s
 def require_observable(result: CrlbResult) -> None:
     if result.unobservable:
         raise NotObservable(" ".join(result.problems))
+
+
+def procedure_misfit(procedure) -> str | None:
+    """Why ``benchctl solve --method auto`` would solve a procedure's recording with the multi-position solver
+    (a spin of fewer than two revolutions), None when it would use the turntable solvers."""
+    from benchctl.calib.experiment import experiment_from_procedure
+    from benchctl.calib.fft import MIN_REVOLUTIONS
+
+    for seg in experiment_from_procedure(procedure).segments:
+        if seg.kind == "spin" and abs(seg.rate or 0.0) * (seg.n - 1) / procedure.sample_rate_hz < \
+                2 * np.pi * MIN_REVOLUTIONS:
+            return f"{seg.describe()}: fewer than {MIN_REVOLUTIONS:g} revolutions"
+    return None
+
+
+def bound_for_procedure(procedure, sigma_f: float = 1e-3, sigma_w: float = 1e-3, seed: int = 1) -> CrlbResult:
+    """The multi-position bound of a planned procedure: its recording simulated without noise (nominal sensor,
+    the simulator's fixture errors and table start angles for ``seed``), the bound at the truth with the given
+    white noise per sample (m/s^2, rad/s)."""
+    from benchctl.calib.model import truth_calibration
+    from benchctl.simulate import simulate_procedure
+    from sim.physics import SensorErrors
+
+    recording, _ = simulate_procedure(procedure, seed=seed, noise=False, errors=SensorErrors())
+    truth = truth_calibration(np.eye(3), np.zeros(3), np.eye(3), np.zeros(3))
+    why = f"Bound of the multi-position model ({procedure_misfit(procedure)})."
+    try:
+        result = bound(recording, truth, sigma=(sigma_f, sigma_w), g_sensitivity=False)
+    except NotObservable as exc:  # the plan cannot calibrate: said as a problem, not raised
+        inf = {k: math.inf for k in ("J1", "J2", "J3")}
+        return CrlbResult(J={"accelerometer": dict(inf), "gyroscope": dict(inf)}, std={}, problems=[why, str(exc)],
+                          rank=0, n_params=0, condition=math.inf, sigma_f=np.full(3, sigma_f),
+                          sigma_w=np.full(3, sigma_w), lever_arm=False, harmonics=0, n_samples=len(recording.t),
+                          unobservable=["accelerometer"])
+    result.problems.insert(0, why)
+    return result
