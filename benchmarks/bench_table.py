@@ -159,8 +159,10 @@ def sigint_table(reps):
         proc = subprocess.Popen([sys.executable, "-m", "benchctl.cli", "table", "spin", "--interface", "slcan",
                                  "--channel", adapter.port, "--bus-opt", "sleep_after_open=0", "--rate", "2",
                                  "--accel", "10", "--seconds", "30"], stdout=subprocess.DEVNULL,
-                                stderr=subprocess.DEVNULL)
+                                stderr=subprocess.PIPE, text=True)
         while drive.snapshot().rate_rad_s < 2.0 * (1 - 1e-6):
+            if proc.poll() is not None:
+                raise RuntimeError(f"benchctl table spin exited {proc.returncode}: {proc.stderr.read()}")
             time.sleep(0.002)
         time.sleep(0.3)
         t0 = time.monotonic()

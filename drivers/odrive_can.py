@@ -147,10 +147,17 @@ class ODriveCanTable(SupervisedTable):
                     self._heard(now)
                     if fw is not None:
                         self._check_heartbeat(hb)
-            elif cmd == CMD_GET_VERSION and len(msg.data) == 8 and (self._firmware is None
-                                                                   or not self._firmware.fw05):
+            elif cmd == CMD_GET_VERSION and len(msg.data) == 8:
+                # a 0.5 drive never sends on cmd 0 (CANopen NMT there): a late answer corrects the identification
+                reply = decode_version(msg.data)
                 with self._lock:
-                    self._version_reply = decode_version(msg.data)
+                    self._version_reply = reply
+                    late = self._firmware is not None and self._firmware.fw05
+                    if late:
+                        self._firmware = reply
+                if late and not reply.supported:
+                    self._latch_fault(f"{self.where}: ODrive firmware {reply} is not supported (its Get_Version "
+                                      f"answer came late); benchctl speaks CAN Simple of firmware 0.5.x and 0.6.x")
             elif cmd == CMD_GET_ENCODER_ESTIMATES:
                 est = decode_encoder_estimates(msg.data)
                 with self._lock:
@@ -190,10 +197,10 @@ class ODriveCanTable(SupervisedTable):
         if self._firmware_option == "0.5":
             return Firmware(None)
         reply = None
-        deadline = Deadline(self._clock, min(self.connect_timeout_s, 0.5), min_wall_s=0.3)
+        deadline = Deadline(self._clock, min(self.connect_timeout_s, 1.0), min_wall_s=0.5)
         for _ in range(2):  # one retry: an RTR may be lost on a busy serial adapter
             self._send(CMD_GET_VERSION, remote=True)
-            retry_at = Deadline(self._clock, min(self.connect_timeout_s, 0.25), min_wall_s=0.15)
+            retry_at = Deadline(self._clock, min(self.connect_timeout_s, 0.5), min_wall_s=0.25)
             while reply is None and not retry_at.expired() and not deadline.expired():
                 self._clock.sleep(self.cycle_period_s / 4)
                 with self._lock:
@@ -289,6 +296,9 @@ class ODriveCanTable(SupervisedTable):
     def enable(self) -> None:
         if self._heartbeat is None:
             raise DriverError(f"{self.where}: enable() before connect()")
+        if not self._firmware.supported:
+            raise DriverError(f"{self.where}: ODrive firmware {self._firmware} is not supported; benchctl speaks CAN "
+                              f"Simple of firmware 0.5.x and 0.6.x")
         self._end_feeding()
         t_clear = self._clock.now()
         self._send(CMD_CLEAR_ERRORS, encode_clear_errors())

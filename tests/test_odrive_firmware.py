@@ -152,3 +152,24 @@ def test_no_version_answer_and_no_05_heartbeat_is_refused(rig):
     with pytest.raises(DriverError, match="not of the 0.5 layout either"):
         r.table().connect()
     assert not {od.CMD_SET_AXIS_STATE, od.CMD_SET_INPUT_VEL} & set(r.commands())
+
+
+@pytest.mark.parametrize("late_version,supported", [("0204043a00060b00", True), ("0204043a00070000", False)])
+def test_a_late_get_version_answer_corrects_the_identification(rig, late_version, supported):
+    """A 0.6 drive whose answer came after the wait was taken for 0.5; a 0.5 drive never sends on cmd 0."""
+    r = rig("0.6.11")
+    r.drive._answer_rtr = lambda cmd, t, f=r.drive._answer_rtr: [] if cmd == 0 else f(cmd, t)  # answers late
+    table = r.table()
+    table.connect()
+    assert table.firmware.fw05
+    r.dev_bus.send(can.Message(arbitration_id=0x000, is_extended_id=False, data=bytes.fromhex(late_version)))
+    wait_for(lambda: not table.firmware.fw05, 1.0, "identification corrected")
+    if supported:
+        assert table.firmware.version == (0, 6, 11) and table.fault is None
+    else:
+        assert "firmware 0.7.0 (hardware 4.4.58, CAN protocol 2) is not supported" in table.fault
+        with pytest.raises(TableFault, match="not supported"):
+            table.state()
+        with pytest.raises(DriverError, match="not supported"):
+            table.enable()  # not even after a fault reset
+        assert not {od.CMD_SET_AXIS_STATE, od.CMD_SET_INPUT_VEL, od.CMD_CLEAR_ERRORS} & set(r.commands())
