@@ -48,8 +48,8 @@ def to_c_header(doc: CalibrationDoc, prefix: str = "BENCHCTL_IMU", ctype: str = 
         f"{cal.source.get('run', '?')}, created {cal.source.get('created', '?')}",
         " *",
         f" * Model (benchctl-calibration/1, DESIGN.md sections 3 and 8){bias_t}:",
-        f" *   f = S_f f' + b_f      f: specific force, m/s^2;  f': raw accelerometer, {acc_u}",
-        f" *   {model_w:<21} w: angular rate, rad/s;    w': raw gyro, {gyr_u}",
+        f" *   f = S_f f' + b_f        f: specific force, m/s^2;  f': raw accelerometer, {acc_u}",
+        f" *   {model_w:<23} w: angular rate, rad/s;    w': raw gyro, {gyr_u}",
     ]
     if G is not None:
         lines.append(" *   G: the gyro's g-sensitivity, (rad/s)/(m/s^2), acting on the calibrated f")
