@@ -90,7 +90,7 @@ class StationConfig:
     on_imu_fault: str = "abort-dut"
     store: str | None = None  # results database: SQLite path (relative to the file) or postgresql:// URL
     outbox: str | None = None  # where results wait while the database cannot be reached
-    self_check: dict | None = None  # {reference: SERIAL, every_days: N}: the station's reference IMU
+    self_check: dict | None = None  # {reference, every_days[, baseline, false_alarm]}: its reference IMU
 
     @property
     def multi(self) -> bool:
@@ -246,7 +246,7 @@ def load_station(path: str | os.PathLike) -> StationConfig:
 
 def _line_keys(doc: YamlDocument, data: dict, path: Path) -> dict:
     """``store`` (an SQLite path, relative to the station file, or a database URL), ``outbox`` (a folder) and
-    ``self_check: {reference: SERIAL, every_days: N}``."""
+    ``self_check: {reference: SERIAL, every_days: N[, baseline: N, false_alarm: P]}``."""
     out: dict[str, Any] = {}
     for key in ("store", "outbox"):
         if key in data:
@@ -257,13 +257,21 @@ def _line_keys(doc: YamlDocument, data: dict, path: Path) -> dict:
             out[key] = value if "://" in value else str((path.parent / value).resolve())
     if "self_check" in data:
         raw = data["self_check"]
+        shape = "{reference: SERIAL, every_days: N > 0, baseline: N >= 2, false_alarm: 0 < P < 0.5}"
         if not isinstance(raw, dict) or not isinstance(raw.get("reference"), (str, int)) or isinstance(
-                raw.get("reference"), bool):
-            raise doc.error(("self_check",), f"expected {{reference: SERIAL, every_days: N}}, got {raw!r}")
-        every = raw.get("every_days", 7)
-        if not _is_number(every) or every <= 0 or set(raw) - {"reference", "every_days"}:
-            raise doc.error(("self_check",), f"expected {{reference: SERIAL, every_days: N > 0}}, got {raw!r}")
-        out["self_check"] = {"reference": str(raw["reference"]), "every_days": float(every)}
+                raw.get("reference"), bool) or set(raw) - {"reference", "every_days", "baseline", "false_alarm"}:
+            raise doc.error(("self_check",), f"expected {shape} (baseline and false_alarm optional), got {raw!r}")
+        check = {"reference": str(raw["reference"])}
+        for key, default, ok in (("every_days", 7, lambda v: v > 0),
+                                 ("baseline", None, lambda v: isinstance(v, int) and v >= 2),
+                                 ("false_alarm", None, lambda v: 0 < v < 0.5)):
+            value = raw.get(key, default)
+            if value is None:
+                continue
+            if not _is_number(value) or not ok(value):
+                raise doc.error(("self_check", key), f"expected {shape}, got {key}: {value!r}")
+            check[key] = value if key == "baseline" else float(value)
+        out["self_check"] = check
     return out
 
 

@@ -78,31 +78,54 @@ def test_list_show_history_export(line_db, capsys):
 
 def test_chart_flags_the_shifted_parameter_and_shows_yield(line_db, tmp_path, capsys):
     page = tmp_path / "charts.html"
-    assert main(["results", "chart", "--store", line_db, "--out", str(page), "--baseline", "12",
-                 "--station", "A"]) == 0
+    station = tmp_path / "a.yaml"  # the reference IMU and its baseline from the station file
+    station.write_text(f"format: benchctl-station/1\nid: A\nsimulated: {{}}\nstore: {line_db}\n"
+                       "self_check: {reference: REF, every_days: 30, baseline: 4}\n")
+    assert main(["results", "chart", "--station-file", str(station), "--out", str(page), "--baseline", "12"]) == 0
     text = page.read_text()
-    assert text.count("<svg") == 24 + 1  # every parameter of station A, and the yield
+    assert text.count("<svg") == 24 + 24 + 1  # every parameter of station A, of its reference IMU, the yield
     assert "<script" not in text and "http" not in text.split("<svg", 1)[0]  # self-contained
-    # station A: the gyro x scale step is flagged, and only it
+    # station A: the gyro x scale step is flagged at each of the 8 shifted results
     station_a = text.split("<h2>Station A</h2>")[1].split("<h2>")[0]
-    assert "gyroscope.scale_x [ppm]  8 out" in station_a  # the 8 shifted results
-    outs = [int(n) for n in re.findall(r"\[[a-z/^0-9]+\]  (\d+) out", station_a)]
-    assert sorted(outs)[-1] == 8 and sorted(outs)[-2] <= 3  # the others: a few false alarms at most
+    assert "gyroscope.scale_x [ppm]  8 signalled" in station_a
+    counts = sorted(int(n) for n in re.findall(r"\[[a-z/^0-9]+\]  (\d+) signalled", station_a))
+    # The 23 unshifted parameters, 12 judged results each: every rule signals an in-control result with
+    # probability 0.27 % or less, the baseline's own error counted; in a simulation of 2000 such stations
+    # (benchmarks/line_rules.py) more than 10 signals in all came in 0.25 % of them.
+    assert counts[-1] == 8 and sum(counts[:-1]) <= 10, counts
+    # the reference IMU apart: its bias drift in its own section, not in the station's DUTs
+    reference = text.split("<h2>Self-check: reference IMU REF on A</h2>")[1].split("<h2>")[0]
+    assert "accelerometer.bias_z [m/s^2]  2 signalled" in reference
+    assert "accelerometer.bias_z [m/s^2]" in station_a and "bias_z [m/s^2]  " not in station_a.replace(
+        "gyroscope.bias_z [rad/s]", "")
     # yield of station A: its 24 DUTs and the 6 reference calibrations, one FAIL
     assert "<td>A</td><td>30</td><td>29</td><td>0</td><td>1</td><td>96.7%</td>" in text
 
 
-def test_selfcheck_flags_drift_and_a_missed_schedule(line_db, capsys):
+def test_selfcheck_flags_drift_and_a_missed_schedule(line_db, tmp_path, capsys):
     assert main(["results", "selfcheck", "--store", line_db, "--station", "A", "--reference", "REF",
                  "--baseline", "4", "--every-days", "30"]) == 1
     out = capsys.readouterr().out
-    assert "FLAGGED accelerometer.bias_z" in out and "OUT OF CONTROL" in out
+    assert "FLAGGED accelerometer.bias_z" in out and "OUT OF CONTROL since" in out
+    assert "(beyond at +0.0" in out and "2 judged by the run rules" in out and "at most 0.01" in out
     with ResultStore(line_db) as store:
         refs = store.query(station="A", dut="REF")
     check = self_check(refs[:4], "REF", every_days=30, baseline=4)  # before the drift: in control
     assert check["in_control"] and check["n"] == 4
     late = self_check(refs[:4], "REF", every_days=2, baseline=4)  # its last calibration 18 days ago
     assert late["overdue"] and not late["in_control"] and not late["flagged"]
+    # the station file's schedule and rules; --since sets the limits again (after a repair)
+    station = tmp_path / "a.yaml"
+    station.write_text(f"format: benchctl-station/1\nid: A\nsimulated: {{}}\nstore: {line_db}\n"
+                       "self_check: {reference: REF, every_days: 30, baseline: 4, false_alarm: 0.001}\n")
+    assert main(["results", "selfcheck", "--station-file", str(station), "--json"]) == 1
+    check = json.loads(capsys.readouterr().out)
+    assert check["false_alarm"] == 0.001 and check["baseline"] == 4
+    assert [f["parameter"] for f in check["flagged"]] == ["accelerometer.bias_z"]
+    assert check["flagged"][0]["first_rules"] == ["beyond"] and check["flagged"][0]["signals"] == 2
+    since = refs[2].created_at[:19]
+    assert main(["results", "selfcheck", "--station-file", str(station), "--since", since]) == 0
+    assert "IN CONTROL" in capsys.readouterr().out.splitlines()[-1]
 
 
 def test_run_with_its_database_down_keeps_the_verdict_then_sync_delivers_once(tmp_path, capsys):

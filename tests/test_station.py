@@ -157,3 +157,28 @@ mountings:
         emulator.close()
         drive.close()
         dev_bus.shutdown()
+
+
+@pytest.mark.parametrize("check, message", [
+    ("{reference: REF-1, every_days: 0}",
+     "self_check.every_days: expected {reference: SERIAL, every_days: N > 0, baseline: N >= 2, "
+     "false_alarm: 0 < P < 0.5}, got every_days: 0"),
+    ("{reference: REF-1, baseline: 1}",
+     "self_check.baseline: expected {reference: SERIAL, every_days: N > 0, baseline: N >= 2, "
+     "false_alarm: 0 < P < 0.5}, got baseline: 1"),
+    ("{reference: REF-1, false_alarm: 5}",
+     "self_check.false_alarm: expected {reference: SERIAL, every_days: N > 0, baseline: N >= 2, "
+     "false_alarm: 0 < P < 0.5}, got false_alarm: 5"),
+    ("{reference: REF-1, every: 7}",
+     "self_check: expected {reference: SERIAL, every_days: N > 0, baseline: N >= 2, false_alarm: 0 < P < 0.5} "
+     "(baseline and false_alarm optional), got {'reference': 'REF-1', 'every': 7}"),
+])
+def test_malformed_self_check(tmp_path, check, message):
+    path, msg = _error(tmp_path, f"format: benchctl-station/1\nid: sim\nsimulated: {{}}\nself_check: {check}\n")
+    assert msg == f"{path}:4: {message}"
+
+
+def test_self_check_keys(tmp_path):
+    path = tmp_path / "s.yaml"
+    path.write_text("format: benchctl-station/1\nid: s\nsimulated: {}\nself_check: {reference: 7, baseline: 6}\n")
+    assert load_station(path).self_check == {"reference": "7", "every_days": 7.0, "baseline": 6}

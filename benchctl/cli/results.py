@@ -9,7 +9,8 @@ import json
 import sys
 from pathlib import Path
 
-from benchctl.errors import EXIT_ABORTED, EXIT_FAIL, EXIT_PASS, BenchctlError
+from benchctl.control import FLEET_BASELINE, REFERENCE_BASELINE, SELF_CHECK_FALSE_ALARM
+from benchctl.errors import EXIT_ABORTED, EXIT_FAIL, EXIT_PASS, BenchctlError, InputError
 
 ACTIONS = ("list", "show", "history", "export", "chart", "selfcheck", "sync")
 
@@ -29,11 +30,18 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     fmt.add_argument("--json", action="store_true")
     fmt.add_argument("--csv", action="store_true")
     p.add_argument("--out", metavar="FILE", help="chart: the HTML page (default control-charts.html)")
-    p.add_argument("--baseline", type=int, default=20, help="chart, selfcheck: results that set the limits")
-    p.add_argument("--reference", metavar="SERIAL", help="chart, selfcheck: the station's reference IMU")
+    p.add_argument("--baseline", type=int, default=None, help="chart: a station's first results that set its "
+                   f"limits (default {FLEET_BASELINE}); selfcheck: the reference IMU's (default: the station file's, "
+                   f"else {REFERENCE_BASELINE})")
+    p.add_argument("--reference", metavar="SERIAL", help="chart, selfcheck: the station's reference IMU (its "
+                   "calibrations are charted apart from the station's DUTs)")
     p.add_argument("--every-days", type=float, default=7.0, help="selfcheck: its schedule (default 7 days)")
-    p.add_argument("--station-file", metavar="FILE", help="selfcheck: take --station, --reference, --every-days "
-                   "and --store from a station file (self_check: {reference, every_days}, store)")
+    p.add_argument("--false-alarm", type=float, default=SELF_CHECK_FALSE_ALARM, metavar="P",
+                   help="chart, selfcheck: probability that an in-control reference calibration is flagged "
+                   f"(default {SELF_CHECK_FALSE_ALARM:g})")
+    p.add_argument("--station-file", metavar="FILE", help="chart, selfcheck: take --station, --reference, "
+                   "--every-days, the reference's baseline, --false-alarm and --store from a station file (self_check: "
+                   "{reference, every_days, baseline, false_alarm}, store)")
     p.add_argument("--outbox", metavar="DIR", default="runs/outbox", help="sync: the outbox to deliver")
 
 
@@ -41,8 +49,12 @@ def run(args: argparse.Namespace) -> int:
     from benchctl.store import ResultStore
 
     try:
-        if args.action == "selfcheck" and args.station_file:
+        if args.action in ("selfcheck", "chart") and args.station_file:
             _from_station_file(args)
+        if not 0 < args.false_alarm < 0.5:
+            raise InputError(f"--false-alarm: expected a probability between 0 and 0.5, got {args.false_alarm:g}")
+        if args.baseline is not None and args.baseline < 2:
+            raise InputError(f"--baseline: expected at least 2 results, got {args.baseline}")
         if args.action == "sync":
             return _sync(args)
         with ResultStore(args.store) as store:
@@ -56,7 +68,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _from_station_file(args) -> None:
-    from benchctl.errors import InputError
     from benchctl.station import StationError, load_station
 
     try:
@@ -68,6 +79,8 @@ def _from_station_file(args) -> None:
     args.station = args.station or config.id
     args.reference = args.reference or config.self_check["reference"]
     args.every_days = config.self_check["every_days"]
+    args.reference_baseline = config.self_check.get("baseline")
+    args.false_alarm = config.self_check.get("false_alarm", args.false_alarm)
     if config.store:
         args.store = config.store
 
@@ -157,10 +170,19 @@ def _chart(args, store) -> int:
         print(f"benchctl results chart: no results match in {args.store}", file=sys.stderr)
         return EXIT_ABORTED
     out = Path(args.out or "control-charts.html")
-    out.write_text(chart_page(results, baseline=args.baseline, reference=args.reference,
-                              reference_baseline=min(args.baseline, 4)), encoding="utf-8")
+    out.write_text(chart_page(results, baseline=args.baseline or FLEET_BASELINE, reference=args.reference,
+                              reference_baseline=_reference_baseline(args, chart=True),
+                              false_alarm=args.false_alarm),
+                   encoding="utf-8")
     print(f"wrote {out} ({len(results)} results)")
     return EXIT_PASS
+
+
+def _reference_baseline(args, chart: bool = False) -> int:
+    """The reference IMU's baseline: --baseline (selfcheck; in a chart it is the station's), the station file's
+    self_check.baseline, or REFERENCE_BASELINE."""
+    given = None if chart else args.baseline
+    return given or getattr(args, "reference_baseline", None) or REFERENCE_BASELINE
 
 
 def _selfcheck(args, store) -> int:
@@ -170,21 +192,36 @@ def _selfcheck(args, store) -> int:
         print("benchctl results selfcheck: give --station ID and --reference SERIAL (or --station-file FILE)",
               file=sys.stderr)
         return EXIT_ABORTED
-    check = self_check(store.query(station=args.station), args.reference, args.every_days, args.baseline)
+    check = self_check(store.query(station=args.station, dut=args.reference, since=args.since), args.reference,
+                       args.every_days, _reference_baseline(args), args.false_alarm)
     if args.json:
         print(json.dumps(check, indent=1, default=str))
     else:
-        if check["n"] == 0:
-            print(f"station {args.station}: {check['message']}: SELF-CHECK DUE")
-        else:
-            print(f"station {args.station}, reference IMU {args.reference}: {check['n']} calibrations, the last "
-                  f"{check['age_days']:.1f} days ago (every {args.every_days:g} days"
-                  f"{': OVERDUE' if check['overdue'] else ''})")
-            for f in check["flagged"]:
-                print(f"  FLAGGED {f['parameter']:<26} {f['value']:+.4g} {f['unit']} outside "
-                      f"[{f['lower']:+.4g}, {f['upper']:+.4g}] (centre {f['centre']:+.4g})")
-            print("IN CONTROL" if check["in_control"] else "OUT OF CONTROL" if check["flagged"] else "SELF-CHECK DUE")
+        print(self_check_text(args.station, check))
     return EXIT_PASS if check["in_control"] else EXIT_FAIL
+
+
+def self_check_text(station: str, check: dict) -> str:
+    """The self-check for a person: schedule, the rules' false-alarm rate, each flagged parameter, the verdict."""
+    if check["n"] == 0:
+        return f"station {station}: {check['message']}: SELF-CHECK DUE"
+    lines = [f"station {station}, reference IMU {check['reference']}: {check['n']} calibrations, the last "
+             f"{check['age_days']:.1f} days ago (every {check['every_days']:g} days"
+             f"{': OVERDUE' if check['overdue'] else ''}); limits from the first {check['baseline']}, "
+             f"{check['judged']} judged by the run rules (an in-control calibration flagged with probability "
+             f"at most {check['false_alarm']:g})"]
+    for f in check["flagged"]:
+        lines.append(f"  FLAGGED {f['parameter']:<26} since {str(f['first'])[:19]} ({', '.join(f['first_rules'])} "
+                     f"at {f['first_value']:+.4g} {f['unit']}); latest {f['value']:+.4g} {f['unit']}, limits "
+                     f"[{f['lower']:+.4g}, {f['upper']:+.4g}], centre {f['centre']:+.4g}; {f['signals']} signal(s)")
+    if check["in_control"]:
+        lines.append("IN CONTROL")
+    elif check["flagged"]:
+        lines.append(f"OUT OF CONTROL since {str(check['out_of_control_since'])[:19]} (after the repair, set the "
+                     "limits again: --since DATE)")
+    else:
+        lines.append("SELF-CHECK DUE")
+    return "\n".join(lines)
 
 
 def _sync(args) -> int:
