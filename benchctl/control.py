@@ -233,6 +233,38 @@ def self_check(results, reference: str, every_days: float, baseline: int = REFER
             "in_control": not flagged and not overdue}
 
 
+def run_start_warning(store_target, station_id: str, schedule: dict,
+                      now: _dt.datetime | None = None) -> dict | None:
+    """What a run on a station with a self-check schedule (station file ``self_check:``) warns of at its start:
+    the reference IMU's calibration overdue (or never made), or the station out of control; None when it is in
+    control. The database not answering is itself said (the run goes on either way)."""
+    from benchctl.store import ResultStore, describe
+
+    reference = schedule["reference"]
+    try:
+        with ResultStore(store_target) as store:
+            rows = store.query(station=station_id, dut=reference)
+    except Exception as exc:  # noqa: BLE001 - the schedule is advice; the run does not depend on it
+        return {"reference": reference, "message": f"self-check of station {station_id} not known: "
+                f"{describe(store_target)}: {type(exc).__name__}: {exc}"}
+    check = self_check(rows, reference, schedule["every_days"], schedule.get("baseline", REFERENCE_BASELINE),
+                       schedule.get("false_alarm", SELF_CHECK_FALSE_ALARM), now)
+    if check["in_control"]:
+        return None
+    said = []
+    if check["n"] == 0:
+        said.append(f"the reference IMU {reference} has no calibration on station {station_id} yet")
+    elif check["overdue"]:
+        said.append(f"the reference IMU {reference} was last calibrated {check['age_days']:.1f} days ago (every "
+                    f"{check['every_days']:g} days)")
+    if check["flagged"]:
+        said.append(f"the station is out of control since {str(check['out_of_control_since'])[:19]} "
+                    f"({', '.join(f['parameter'] for f in check['flagged'][:3])}"
+                    f"{', ...' if len(check['flagged']) > 3 else ''})")
+    return {"reference": reference, "overdue": check["overdue"], "out_of_control": bool(check["flagged"]),
+            "message": "self-check: " + "; ".join(said) + f" (benchctl results selfcheck --station {station_id})"}
+
+
 # ---------------------------------------------------------------------------------------------- the page
 def chart_page(results, *, title: str = "benchctl control charts", baseline: int = FLEET_BASELINE,
                reference: str | None = None, reference_baseline: int = REFERENCE_BASELINE,

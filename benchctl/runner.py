@@ -263,6 +263,7 @@ class Runner:
             self.event("run_resume" if self.resume else "run_start", procedure=self.procedure.name,
                        station=self.station.config.id, run=str(self.run_dir),
                        completed_mountings=completed)
+            self._warn_self_check()
             self._execute()
             status = "complete"
         except KeyboardInterrupt:
@@ -304,6 +305,16 @@ class Runner:
             self.writer.close()
             return result
         return self._multi_result(status, message)
+
+    def _warn_self_check(self) -> None:
+        """A station with a self-check schedule warns at run start when it is overdue or out of control."""
+        schedule = getattr(self.station.config, "self_check", None)
+        if schedule and self.store_path is not None:
+            from benchctl.control import run_start_warning
+
+            warning = run_start_warning(self.store_path, self.station.config.id, schedule)
+            if warning:
+                self.event("self_check_due", level="warning", **warning)
 
     def _finish_channels(self, status: str, message: str) -> None:
         """Stop every recorder and IMU; mark each DUT that was still recording complete or aborted."""

@@ -16,7 +16,7 @@ import pytest
 
 from benchctl.calib.model import Calibration
 from benchctl.cli import main
-from benchctl.control import parameters, self_check
+from benchctl.control import parameters, parse_time, self_check
 from benchctl.store import ResultStore, result_record
 
 from test_store import calibration  # noqa: F401 - the module fixture (one real FFT result)
@@ -91,7 +91,7 @@ def test_chart_flags_the_shifted_parameter_and_shows_yield(line_db, tmp_path, ca
     counts = sorted(int(n) for n in re.findall(r"\[[a-z/^0-9]+\]  (\d+) signalled", station_a))
     # The 23 unshifted parameters, 12 judged results each: every rule signals an in-control result with
     # probability 0.27 % or less, the baseline's own error counted; in a simulation of 2000 such stations
-    # (benchmarks/line_rules.py) more than 10 signals in all came in 0.25 % of them.
+    # (benchmarks/line_rules.py) more than 10 signals in all came in 0.3 % of them.
     assert counts[-1] == 8 and sum(counts[:-1]) <= 10, counts
     # the reference IMU apart: its bias drift in its own section, not in the station's DUTs
     reference = text.split("<h2>Self-check: reference IMU REF on A</h2>")[1].split("<h2>")[0]
@@ -128,16 +128,48 @@ def test_selfcheck_flags_drift_and_a_missed_schedule(line_db, tmp_path, capsys):
     assert "IN CONTROL" in capsys.readouterr().out.splitlines()[-1]
 
 
+def test_run_start_warns_when_the_self_check_is_overdue_or_out_of_control(line_db):
+    from benchctl.control import run_start_warning
+
+    with ResultStore(line_db) as store:
+        refs = store.query(dut="REF")
+    last = parse_time(refs[-1].created_at)
+    schedule = {"reference": "REF", "every_days": 7, "baseline": 4}
+    # the last calibration 2 days ago and drifted (the fixture's bias step): out of control, not overdue
+    warning = run_start_warning(line_db, "A", schedule, now=last + _dt.timedelta(days=2))
+    assert warning["out_of_control"] and not warning["overdue"]
+    assert "out of control since" in warning["message"] and "accelerometer.bias_z" in warning["message"]
+    # the same 9 days later: overdue as well
+    warning = run_start_warning(line_db, "A", schedule, now=last + _dt.timedelta(days=9))
+    assert warning["overdue"] and "last calibrated 9.0 days ago (every 7 days)" in warning["message"]
+    # station B has no reference calibration at all; with the drift's calibrations left out A is in control
+    assert "has no calibration on station B yet" in run_start_warning(line_db, "B", schedule)["message"]
+    in_control = {"reference": "REF", "every_days": 30, "baseline": 4}
+    with ResultStore(line_db) as store:  # a copy of A's reference history without its last two
+        rows = store.query(dut="REF")[:4]
+    db2 = line_db.replace("results.sqlite", "early.sqlite")
+    with ResultStore(db2) as store:
+        for r in rows:
+            store.add_record(result_record(r.calibration, r.verdict, r.run_dir, created_at=r.created_at))
+    assert run_start_warning(db2, "A", in_control, now=parse_time(rows[-1].created_at)) is None
+
+
 def test_run_with_its_database_down_keeps_the_verdict_then_sync_delivers_once(tmp_path, capsys):
     from test_runner import SHORT
 
     proc = tmp_path / "short-3.yaml"
     proc.write_text(SHORT)
     down = "postgresql://bench@/line?host=/nonexistent-benchctl&port=1"
+    station = tmp_path / "sim.yaml"  # a station with a self-check schedule: the run says it cannot know it
+    station.write_text("format: benchctl-station/1\nid: sim-A\nsimulated: {}\n"
+                       "self_check: {reference: REF, every_days: 7}\n")
     run = tmp_path / "runs" / "r1"
-    code = main(["run", str(proc), "--yes", "--json", "--out", str(run), "--store", down])
+    code = main(["run", str(proc), "--station", str(station), "--yes", "--json", "--out", str(run), "--store", down])
     events = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert code == 0 and events[-1]["verdict"] == "PASS"
+    (due,) = [e for e in events if e["event"] == "self_check_due"]
+    assert due["level"] == "warning" and due["message"].startswith("self-check of station sim-A not known: ")
+    assert [e["event"] for e in events[:2]] == ["run_start", "self_check_due"]
     (deferred,) = [e for e in events if e["event"] == "store_deferred"]
     assert deferred["level"] == "warning" and "outbox" in deferred["message"]
     outbox = tmp_path / "runs" / "outbox"
