@@ -65,6 +65,7 @@ class ImuRecorder:
         self._last_counter: int | None = None
         self._last_rate = 0.0
         self.paused = False
+        self.last_sample: tuple | None = None  # (t s, accel m/s^2, gyro rad/s) of the latest sample, for displays
         self.n_paused = 0  # samples read while paused (not written)
 
     def start(self) -> None:
@@ -110,6 +111,7 @@ class ImuRecorder:
         t = float(s.t) + self.time_offset_s
         arrival = self.clock.now() if self.clock is not None else None
         with self._cond:
+            self.last_sample = (t, s.accel, s.gyro)
             if arrival is not None:
                 offset = arrival - t
                 if self._min_arrival_offset is None or offset < self._min_arrival_offset:

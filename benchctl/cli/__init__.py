@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "crlb": ("benchctl.cli.crlb", "Cramer-Rao lower bound of J1-J3 for a procedure or a recording"),
     "imu": ("benchctl.cli.imu", "talk to an IMU by hand: info, record"),
     "table": ("benchctl.cli.table", "drive the turntable by hand: status, spin, stop"),
+    "serve": ("benchctl.cli.serve", "the operator's station in the browser, with its JSON API"),
 }
 
 
