@@ -1,9 +1,12 @@
-"""``RUN/report.html``: one self-contained page a technician or an auditor reads after a run.
+"""``RUN/report.html``: one self-contained page an engineer, a technician or an auditor reads after a run.
 
 It shows the verdict and the acceptance checks, the parameters with their 1-sigma in engineering units (with
-the procedure's comparison methods and, on a simulated run, the truth beside them), the traceability record (DUT, station, operator, procedure and its sha256, software, timestamps), and a plot of
-the raw record (|f'| and the along-shaft rate) with the steady segments shaded, drawn as inline SVG so the
-page needs nothing else to open.
+the procedure's comparison methods and, on a simulated run, the truth beside them), the traceability record
+(DUT, station, operator, procedure and its sha256, software, timestamps) and the figures of
+:mod:`benchctl.report_figures` (matplotlib, the ``report`` extra), inline as SVG so that the file opens with no
+network: the record per mounting, the residuals per segment and against the noise, each spin's spectrum, the
+EKF's estimates over time, the Allan deviation of the stops, each parameter against its limits and the DUT's
+earlier calibrations. Without matplotlib the page is written all the same, with a note where the figures go.
 """
 
 from __future__ import annotations
@@ -16,42 +19,6 @@ import numpy as np
 from benchctl.calib.model import G0, Calibration
 
 _DEG_H = np.degrees(1.0) * 3600.0
-
-
-def _polyline(x, y, x0, x1, y0, y1, width, height, color):
-    if len(x) == 0 or y1 == y0:
-        return ""
-    px = (np.asarray(x) - x0) / (x1 - x0) * width
-    py = height - (np.asarray(y) - y0) / (y1 - y0) * height
-    pts = " ".join(f"{a:.1f},{b:.1f}" for a, b in zip(px, py))
-    return f'<polyline fill="none" stroke="{color}" stroke-width="1" points="{pts}"/>'
-
-
-def record_svg(recording, width: int = 900, height: int = 160, max_points: int = 3000) -> str:
-    """|f'| (m/s^2, blue) and |w'| (rad/s, red, right scale) over the run; steady segments shaded."""
-    t = recording.t
-    step = max(1, len(t) // max_points)
-    ts = t[::step]
-    fn = np.linalg.norm(recording.accel[::step], axis=1)
-    wn = np.linalg.norm(recording.gyro[::step], axis=1)
-    x0, x1 = float(t[0]), float(t[-1]) if t[-1] > t[0] else float(t[0]) + 1.0
-    parts = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height + 20}">']
-    for seg in recording.segments:
-        a = (seg.start - x0) / (x1 - x0) * width
-        b = (seg.end - x0) / (x1 - x0) * width
-        color = "#e8f0ff" if seg.kind == "spin" else "#eeeeee"
-        parts.append(f'<rect x="{a:.1f}" y="0" width="{max(b - a, 0.5):.1f}" height="{height}" fill="{color}">'
-                     f'<title>mounting {seg.mounting} {seg.kind} {seg.start:.1f}-{seg.end:.1f} s</title></rect>')
-    lo, hi = float(np.min(fn)), float(np.max(fn))
-    parts.append(_polyline(ts, fn, x0, x1, lo - 0.05 * (hi - lo + 1e-9), hi + 0.05 * (hi - lo + 1e-9),
-                           width, height, "#1f5fbf"))
-    parts.append(_polyline(ts, wn, x0, x1, 0.0, float(np.max(wn)) * 1.05 + 1e-12, width, height, "#c0392b"))
-    parts.append(f'<text x="0" y="{height + 15}" font-size="11">t = {x0:.0f} s</text>'
-                 f'<text x="{width - 80}" y="{height + 15}" font-size="11">t = {x1:.0f} s</text>'
-                 f'<text x="200" y="{height + 15}" font-size="11" fill="#1f5fbf">|f\'| {lo:.3f}-{hi:.3f} m/s^2</text>'
-                 f'<text x="450" y="{height + 15}" font-size="11" fill="#c0392b">|w\'| 0-{np.max(wn):.2f} rad/s</text>')
-    parts.append("</svg>")
-    return "".join(parts)
 
 
 def _parameter_rows(cal: Calibration) -> list[tuple[str, str, str]]:
@@ -107,16 +74,70 @@ def _methods_table(cal: Calibration, comparisons, truth: Calibration | None) -> 
     return out
 
 
+def _figures(cal, recording, limits, ekf_history, earlier) -> list[str]:
+    """The figures' HTML, each drawn on its own (one that fails is named, the others stay)."""
+    from benchctl import report_figures as rf
+
+    esc = html.escape
+    if not rf.available():
+        return ["<h2>Figures</h2><p class='note'>The figures need matplotlib, which is not installed here: "
+                "<code>pip install 'benchctl[report]'</code>, then <code>benchctl solve RUN</code> writes this "
+                "page again with them.</p>"]
+    noise = None
+    if recording is not None:
+        try:
+            from benchctl.calib.ekf import estimate_noise
+
+            noise = estimate_noise(recording)
+        except (ValueError, ImportError):
+            pass
+    serial = str(cal.imu.get("serial", ""))
+    jobs = [("Parameters against their limits", lambda: [rf.limits_figure(cal, limits)])]
+    if recording is not None and len(recording.t):
+        jobs += [("Residuals", lambda: rf.residual_figures(cal, recording, noise)),
+                 ("Record", lambda: rf.record_figures(recording)),
+                 ("Spin spectra", lambda: rf.spectrum_figures(recording))]
+    jobs.append(("EKF estimates", lambda: [rf.ekf_history_figure(ekf_history)]))
+    if recording is not None and len(recording.t):
+        jobs.append(("Allan deviation", lambda: [rf.allan_figure(recording, noise)]))
+    jobs.append(("Earlier calibrations", lambda: [rf.history_figure(cal, earlier or [], serial)]))
+    out = ["<h2 id='figures'>Figures</h2>"]
+    for name, job in jobs:
+        try:
+            figures = [f for f in job() if f is not None]
+        except Exception as exc:  # noqa: BLE001 - one figure's failure must not cost the page
+            out.append(f"<p class='note'>{esc(name)}: not drawn ({esc(type(exc).__name__)}: {esc(str(exc))})</p>")
+            continue
+        for f in figures:
+            out.append(f"<figure><h3>{esc(f.title)}</h3>{f.svg}<figcaption>{esc(f.caption)}</figcaption></figure>")
+    if earlier:
+        out.append("<table><tr><th>stored (UTC)</th><th>verdict</th><th>method</th><th>run</th></tr>" + "".join(
+            f"<tr><td>{esc(str(r.stored_at))}</td><td>{esc(str(r.verdict))}</td><td>{esc(r.calibration.method)}"
+            f"</td><td>{esc(str(r.run_dir))}</td></tr>" for r in earlier) + "</table>")
+    return out
+
+
 def render_report(cal: Calibration, verdicts=(), overall: str | None = None, recording=None,
-                  trace: dict | None = None, comparisons=(), truth: Calibration | None = None) -> str:
+                  trace: dict | None = None, comparisons=(), truth: Calibration | None = None, *, limits=None,
+                  ekf_history=None, earlier=()) -> str:
+    """The page. ``limits``: the procedure's acceptance limits (the limits figure); ``ekf_history``: an
+    :class:`benchctl.calib.ekf.EstimateHistory` of this recording's EKF solve; ``earlier``: the DUT's earlier
+    results (``StoredResult`` of the results database), oldest first."""
     esc = html.escape
     color = {"PASS": "#1e8449", "MARGINAL": "#b9770e", "FAIL": "#c0392b"}.get(overall or "", "#555")
     out = ["<!doctype html><html><head><meta charset='utf-8'><title>benchctl report</title>",
-           "<style>body{font-family:sans-serif;margin:2em}td,th{padding:2px 10px;text-align:left}"
-           "tr:nth-child(even){background:#f6f6f6}.v{font-size:2em;font-weight:bold}</style></head><body>",
+           "<style>body{font-family:sans-serif;margin:2em;max-width:1100px}td,th{padding:2px 10px;text-align:left}"
+           "tr:nth-child(even){background:#f6f6f6}.v{font-size:2em;font-weight:bold}figure{margin:1.5em 0}"
+           "figure svg{max-width:100%;height:auto}figcaption{font-size:0.9em;color:#333;max-width:60em}"
+           ".note{background:#fff4d6;padding:0.5em}</style></head><body>",
            f"<h1>IMU calibration {esc(str(cal.imu.get('serial', '')))}</h1>"]
     if overall:
         out.append(f"<p class='v' style='color:{color}'>{esc(overall)}</p>")
+    failed = [v for v in verdicts if v.verdict != "PASS"]
+    if failed:
+        out.append("<ul>" + "".join(f"<li><b>{esc(v.verdict)}</b> {esc(v.name)} = {v.value:.4g} "
+                                    f"(limit {v.limit:.4g})</li>" for v in failed) + "</ul>")
+    out.append("<p><a href='#figures'>Figures</a></p>")
     trace = dict(trace or {})
     trace.setdefault("method", f"{cal.method} (gauge {cal.gauge})")
     out.append("<h2>Record</h2><table>" + "".join(
@@ -136,14 +157,42 @@ def render_report(cal: Calibration, verdicts=(), overall: str | None = None, rec
     if cal.residuals:
         out.append("<h2>Residuals</h2><table>" + "".join(
             f"<tr><th>{esc(k)}</th><td>{v:.4g}</td></tr>" for k, v in cal.residuals.items()) + "</table>")
-    if recording is not None and len(recording.t):
-        out.append("<h2>Record</h2>" + record_svg(recording))
+    out += _figures(cal, recording, limits, ekf_history, earlier)
     out.append("</body></html>")
     return "\n".join(out)
 
 
+def write_run_report(path, cal: Calibration, recording, verdicts=(), overall=None, comparisons=(), *, limits=None,
+                     ekf_history=None, store_path=None) -> Path:
+    """A run's report: its traceability record, the truth on a simulated run (RUN/sim-truth.yaml) and the DUT's
+    earlier results from the results database at ``store_path`` (this result is not stored yet)."""
+    from benchctl.solve import trace_record
+
+    truth_path = Path(recording.path) / "sim-truth.yaml"
+    truth = Calibration.read(truth_path) if truth_path.exists() else None
+    return write_report(path, cal, verdicts, overall, recording, trace_record(recording), comparisons, truth,
+                        limits=limits, ekf_history=ekf_history, earlier=earlier_results(store_path, cal))
+
+
+def earlier_results(store_path, cal: Calibration) -> list:
+    """The DUT's stored results (oldest first) from the results database, or [] (none, or unreadable: the
+    report goes on without them)."""
+    serial = cal.imu.get("serial")
+    if store_path is None or not serial or not Path(store_path).exists():
+        return []
+    try:
+        from benchctl.store import ResultStore
+
+        with ResultStore(store_path) as store:
+            return list(store.history(str(serial)))
+    except Exception:  # noqa: BLE001 - history is context; its absence must not cost the report
+        return []
+
+
 def write_report(path, cal: Calibration, verdicts=(), overall=None, recording=None, trace=None, comparisons=(),
-                 truth: Calibration | None = None) -> Path:
+                 truth: Calibration | None = None, **figures) -> Path:
+    """Write the page (``figures``: the keyword arguments of :func:`render_report`)."""
     path = Path(path)
-    path.write_text(render_report(cal, verdicts, overall, recording, trace, comparisons, truth))
+    path.write_text(render_report(cal, verdicts, overall, recording, trace, comparisons, truth, **figures),
+                    encoding="utf-8")
     return path

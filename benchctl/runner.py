@@ -519,9 +519,14 @@ class Runner:
         from benchctl.solve import solve_recording
 
         proc = self.procedure
+        ekf_history = None
+        if "ekf" in proc.methods:  # the report plots the EKF's estimates over time
+            from benchctl.calib.ekf import EstimateHistory
+
+            ekf_history = EstimateHistory()
         try:
             recording = read_recording(self.run_dir)
-            cal = solve_recording(recording, method=proc.methods[0], gauge=proc.gauge)
+            cal = solve_recording(recording, method=proc.methods[0], gauge=proc.gauge, history=ekf_history)
             path = self.run_dir / "calibration.yaml"
             cal.write(path)
             self.event("solved", method=proc.methods[0], file=str(path), residuals=dict(cal.residuals))
@@ -534,7 +539,7 @@ class Runner:
         comparisons = []
         for method in proc.methods[1:]:
             try:
-                other = solve_recording(recording, method=method, gauge=proc.gauge)
+                other = solve_recording(recording, method=method, gauge=proc.gauge, history=ekf_history)
                 path = self.run_dir / f"calibration-{method}.yaml"
                 other.write(path)
                 comparisons.append(other)
@@ -548,14 +553,10 @@ class Runner:
                                         "checks": [{"name": v.name, "value": v.value, "limit": v.limit,
                                                     "verdict": v.verdict} for v in verdicts]})
         try:
-            from benchctl.calib.model import Calibration
-            from benchctl.report import write_report
-            from benchctl.solve import trace_record
+            from benchctl.report import write_run_report
 
-            truth_path = self.run_dir / "sim-truth.yaml"
-            truth = Calibration.read(truth_path) if truth_path.exists() else None
-            report = write_report(self.run_dir / "report.html", cal, verdicts, verdict, recording,
-                                  trace_record(recording), comparisons, truth)
+            report = write_run_report(self.run_dir / "report.html", cal, recording, verdicts, verdict, comparisons,
+                                      limits=proc.limits, ekf_history=ekf_history, store_path=self.store_path)
             self.event("report", file=str(report))
         except Exception as exc:  # noqa: BLE001 - the result stands without its HTML page
             self.event("report_error", level="warning", message=f"report.html not written: {exc}")

@@ -16,9 +16,11 @@ class SolveError(RuntimeError):
 
 
 def solve_recording(recording, method: str = "auto", gauge: str = "symmetric", init: str | Calibration = "auto",
-                    lever_arm: bool | str = "auto", noise: tuple[float, float] | None = None) -> Calibration:
+                    lever_arm: bool | str = "auto", noise: tuple[float, float] | None = None,
+                    history=None) -> Calibration:
     """Calibrate one recording. ``init``: 'nominal', 'fft', 'auto' (the method's own default) or a Calibration.
-    ``noise``: (sigma_f m/s^2, sigma_w rad/s) white noise per sample for the EKF (default: from the stops)."""
+    ``noise``: (sigma_f m/s^2, sigma_w rad/s) white noise per sample for the EKF (default: from the stops).
+    ``history``: an ``ekf.EstimateHistory`` the EKF fills with its estimates over time (other methods: unused)."""
     from benchctl.calib.fft import solve_fft
 
     if method not in METHODS:
@@ -30,7 +32,8 @@ def solve_recording(recording, method: str = "auto", gauge: str = "symmetric", i
 
         start = solve_fft(recording, lever_arm=False) if init == "fft" else (
             init if isinstance(init, Calibration) else None)
-        cal = solve_ekf(recording, gauge=gauge, init=start, lever_arm=bool(lever_arm is True), noise=noise)
+        cal = solve_ekf(recording, gauge=gauge, init=start, lever_arm=bool(lever_arm is True), noise=noise,
+                        history=history)
     else:  # mle, auto
         from benchctl.calib.fft import NotObservable as FftRefused
         from benchctl.calib.mle import solve_mle

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from benchctl.calib.model import GAUGES, Calibration
 from benchctl.recording import RecordingError, read_recording
-from benchctl.report import write_report
+from benchctl.report import earlier_results, write_report
 from benchctl.solve import METHODS, SolveError, solve_recording, trace_record
 
 
@@ -52,7 +52,13 @@ def run(args: argparse.Namespace) -> int:
         if args.noise and args.method != "ekf":
             print(f"benchctl solve: --noise applies to --method ekf only (got {args.method})", file=sys.stderr)
             return 2
-        cal = solve_recording(recording, args.method, args.gauge, args.init, lever, noise=args.noise)
+        history = None
+        if args.method == "ekf":  # the report plots the EKF's estimates over time
+            from benchctl.calib.ekf import EstimateHistory
+
+            history = EstimateHistory()
+        cal = solve_recording(recording, args.method, args.gauge, args.init, lever, noise=args.noise,
+                              history=history)
     except (NotObservable, SolveError, RuntimeError, ValueError) as exc:
         print(f"benchctl solve: {args.method}: {exc}", file=sys.stderr)
         return 2
@@ -67,7 +73,17 @@ def run(args: argparse.Namespace) -> int:
     report_path = out.with_name("report.html") if out.name == "calibration.yaml" else out.with_suffix(".html")
     truth_path = Path(args.run) / "sim-truth.yaml"
     truth = Calibration.read(truth_path) if truth_path.exists() else None
-    report = write_report(report_path, cal, recording=recording, trace=trace_record(recording), truth=truth)
+    from benchctl.procedure import ProcedureError, load_procedure
+
+    limits = None
+    proc_file = (recording.meta.get("procedure") or {}).get("file")
+    if proc_file:  # the run's own acceptance limits, for the limits figure
+        try:
+            limits = load_procedure(proc_file).limits
+        except (ProcedureError, OSError):
+            pass
+    report = write_report(report_path, cal, recording=recording, trace=trace_record(recording), truth=truth,
+                          limits=limits, ekf_history=history, earlier=earlier_results(args.store, cal))
     print(f"IMU {cal.imu.get('serial', '?')}, run {args.run}")
     print(cal.summary())
     if truth is not None:  # a simulated run: how far the result is from the truth, in its own sigma
