@@ -67,6 +67,7 @@ class ImuRecorder:
         self.paused = False
         self.last_sample: tuple | None = None  # (t s, accel m/s^2, gyro rad/s) of the latest sample, for displays
         self.n_paused = 0  # samples read while paused (not written)
+        self._resume_from: float | None = None
 
     def start(self) -> None:
         self._thread = threading.Thread(target=self._run, name="imu-recorder", daemon=True)
@@ -83,10 +84,12 @@ class ImuRecorder:
             self.paused = True
         self.flush()
 
-    def resume(self) -> int:
-        """Write samples again; returns how many were read (and dropped) during the pause."""
+    def resume(self, from_t: float | None = None) -> int:
+        """Write samples again, those measured at or after ``from_t`` (IMU clock, s; samples of the pause that
+        arrive late, as from a lagging host, are dropped too); returns how many were dropped so far."""
         with self._lock:
             self.paused = False
+            self._resume_from = from_t
             dropped, self.n_paused = self.n_paused, 0
         return dropped
 
@@ -121,7 +124,8 @@ class ImuRecorder:
                 self.on_event("imu_time_not_increasing", level="warning", t=t, previous_t=prev,
                               message=f"IMU sample at t = {t} s is not after {prev} s; dropped")
                 return
-            if self.paused:  # follow the stream, write nothing (see the class docstring)
+            if self.paused or (self._resume_from is not None and t < self._resume_from):
+                # follow the stream, write nothing (see the class docstring)
                 self.latest_t = t
                 self._last_counter = None if s.counter is None else int(s.counter)
                 self.n_paused += 1

@@ -303,8 +303,9 @@ class Runner:
 
     def _resume_recording(self, number: int) -> None:
         if self.recorder is not None and self.recorder.paused:
-            dropped = self.recorder.resume()
-            self.event("recording_resumed", mounting=number, t=self.recorder.latest_t, dropped_samples=dropped)
+            t_now = self.recorder.imu_time_of(self.clock.now())  # samples measured before now are the pause's
+            dropped = self.recorder.resume(t_now)
+            self.event("recording_resumed", mounting=number, t=t_now, dropped_samples=dropped)
 
     def _steps(self, index: int, mounting: Mounting) -> None:
         number = index + 1
@@ -589,6 +590,20 @@ def unsteady_segment(target: float, rate_at_start: float | None, rate_at_end: fl
                             f"{rate_at_end:.4f} rad/s at the end (commanded {target} rad/s): not steady; "
                             "recording it again")
     return None
+
+
+def new_run_dir(root: str | Path, procedure_name: str, taken=()) -> Path:
+    """A fresh run directory under ``root``: ``<UTC time>-<procedure>``, with ``-2``, ``-3`` ... when taken (on
+    disk or in ``taken``, names of runs not written yet)."""
+    import datetime as _dt
+
+    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    base = Path(root) / f"{stamp}-{procedure_name}"
+    path, k = base, 1
+    while path.exists() or path.name in taken:
+        k += 1
+        path = Path(f"{base}-{k}")
+    return path
 
 
 # ============================================================================================== resume

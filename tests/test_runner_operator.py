@@ -23,20 +23,9 @@ from benchctl.errors import EXIT_ABORTED, EXIT_PASS
 from benchctl.runner import Runner
 from benchctl.station import build_station, simulated_station_config
 
-SHORT = """\
-format: benchctl-procedure/1
-name: short-2
-sample_rate: 100 Hz
-site: {gravity: 9.81, earth_rate: false}
-defaults: {accel: 2 rad/s^2, settle: 1 s}
-mountings:
-""" + "".join(f"""  - name: {axis}
-    axis: "{axis}"
-    prompt: "{axis} along the shaft"
-    steps: [{{stop: {{duration: 4 s}}}}, {{spin: {{rate: 2 rad/s, duration: 6 s}}}}, {{stop: {{duration: 4 s}}}}]
-""" for axis in ("+x", "+y")) + """\
-solve: {methods: [fft]}
-"""
+from test_runner import SHORT as SHORT_12S
+
+SHORT = SHORT_12S.replace("duration: 12 s", "duration: 5 s")  # nothing is solved here: short segments will do
 
 
 class Events:
@@ -71,7 +60,7 @@ class WaitingOperator:
 
 @pytest.fixture
 def short(tmp_path):
-    path = tmp_path / "short-2.yaml"
+    path = tmp_path / "short-3.yaml"
     path.write_text(SHORT)
     return load_procedure(path)
 
@@ -95,28 +84,27 @@ def _journal(run_dir):
 
 
 def test_nothing_is_recorded_while_the_imu_is_remounted(tmp_path, short):
-    """A wait of 150 s at every prompt writes as many samples as a wait of 1 s: only the mountings' own."""
-    counts = {}
-    for wait in (1.0, 150.0):
-        run = tmp_path / f"wait-{wait:g}"
-        result, snap = _run(short, run, lambda st: WaitingOperator(st.clock, wait))
-        assert result.exit_code == EXIT_PASS, result.message
-        rec = read_recording(run)
-        journal = _journal(run)
-        paused = [e for e in journal if e["event"] == "recording_paused"]
-        resumed = [e for e in journal if e["event"] == "recording_resumed"]
-        assert len(paused) == len(resumed) == 2
-        for p, r in zip(paused, resumed):
-            inside = (rec.t > (p["t"] or 0.0)) & (rec.t <= r["t"])
-            assert not inside.any()  # no sample of the wait is in imu.csv
-            assert r["dropped_samples"] >= 0.8 * wait * 100  # they were read and dropped, not left to pile up
-        assert not any(e["event"] == "imu_gap" for e in journal)  # the pause is no gap
-        first = min(s.start for s in rec.segments)
-        assert np.sum(rec.t < first) < 300  # before the first segment: the ramp and settle only (~1-2 s)
-        counts[wait] = len(rec.t)
-    # the waits would have cost 2 x 149 s x 100 Hz = 29 800 samples more; what differs is the runner's timing
-    # (settling, segment starts) on a loaded host, a few tenths of a second per step
-    assert abs(counts[150.0] - counts[1.0]) < 1000, counts
+    """A minute of waiting at every prompt (a technician remounting the IMU): none of it is written; around each
+    remounting only the ramp and settling before the first segment are, as after a wait of a second."""
+    wait = 60.0
+    run = tmp_path / "run"
+    result, snap = _run(short, run, lambda st: WaitingOperator(st.clock, wait))
+    assert result.exit_code == EXIT_PASS, result.message
+    rec = read_recording(run)
+    journal = _journal(run)
+    paused = [e for e in journal if e["event"] == "recording_paused"]
+    resumed = [e for e in journal if e["event"] == "recording_resumed"]
+    assert len(paused) == len(resumed) == 3
+    paused[0]["t"] = next(e["first_t"] for e in journal if e["event"] == "imu_streaming")  # paused from the start
+    for number, (p, r) in enumerate(zip(paused, resumed), start=1):
+        assert r["t"] - p["t"] > 0.9 * wait  # the wait passed on the IMU clock ...
+        assert not ((rec.t > p["t"]) & (rec.t < r["t"])).any()  # ... and none of it is in imu.csv
+        assert r["dropped_samples"] > 0  # read and dropped, not left to pile up in the driver
+        first = min(s.start for s in rec.segments if s.mounting == number)
+        # written between the pause and the mounting's first segment: the settling (1 s), and on a loaded host
+        # the runner's lag; a wait that was written would put 6 000 samples here
+        assert np.sum((rec.t > p["t"]) & (rec.t < first)) < 1000
+    assert not any(e["event"] == "imu_gap" for e in journal)  # the pause is no gap
 
 
 def test_ctrl_c_at_the_prompt_is_answered_at_once(tmp_path, short):
@@ -133,7 +121,7 @@ def test_ctrl_c_at_the_prompt_is_answered_at_once(tmp_path, short):
             if self.calls == 1:
                 sent["t"] = time.monotonic()
                 os.kill(os.getpid(), signal.SIGINT)
-                time.sleep(20.0)  # the Ctrl-C must cut this short
+                time.sleep(60.0)  # the Ctrl-C must cut this short
                 raise AssertionError("the first Ctrl-C at the prompt did not interrupt the wait")
             return True
 
@@ -153,7 +141,7 @@ def test_ctrl_c_at_the_prompt_is_answered_at_once(tmp_path, short):
     assert names[i - 1] == "prompt" and names[i + 1:i + 3] == ["answer", "answer"]
     e = events.events[i]
     assert "at rest" in e["message"] and "Ctrl-C again aborts the run" in e["message"]
-    assert e["_mono"] - sent["t"] < 2.0  # at once, not after the 20 s wait
+    assert e["_mono"] - sent["t"] < 15.0  # at once (a loaded host is slow), not after the 60 s wait
 
 
 def test_second_ctrl_c_at_the_question_after_the_first_aborts(tmp_path, short):

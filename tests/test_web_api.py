@@ -16,23 +16,7 @@ from benchctl.web.app import check_binding, create_app  # noqa: E402
 from benchctl.web.service import StationService  # noqa: E402
 from benchctl.web.session import ABORT_SOURCE  # noqa: E402
 
-SHORT = """\
-format: benchctl-procedure/1
-name: short-3
-sample_rate: 100 Hz
-site: {gravity: 9.81, earth_rate: false}
-defaults: {accel: 2 rad/s^2, settle: 1 s}
-mountings:
-""" + "".join(f"""  - name: {axis}
-    axis: "{axis}"
-    prompt: "{axis} along the shaft"
-    steps: [{{stop: {{duration: 12 s}}}}, {{spin: {{rate: 2 rad/s, duration: 12 s}}}}, {{stop: {{duration: 12 s}}}}]
-""" for axis in ("+x", "+y", "+z")) + """\
-solve: {methods: [fft]}
-limits:
-  accelerometer: {scale_error: 0.05, misalignment: 0.05, bias: 0.5 m/s^2}
-  gyroscope: {scale_error: 0.05, misalignment: 0.05, bias: 0.05 rad/s}
-"""
+from test_runner import SHORT  # noqa: E402  (three mountings of stop-spin-stop, 12 s each)
 
 
 @pytest.fixture
@@ -179,3 +163,13 @@ def test_token_rule(tmp_path):
         assert client.get("/api/station", headers={"Authorization": f"Bearer {token}"}).status_code == 200
         assert client.get(f"/api/station?token={token}").status_code == 200  # EventSource cannot set headers
         assert client.get("/static/style.css").status_code == 200  # the assets are no secret
+
+
+def test_serve_refuses_a_wider_binding_without_the_flag_and_a_token(capsys, monkeypatch):
+    from benchctl.cli import main
+
+    monkeypatch.delenv("BENCHCTL_TOKEN", raising=False)
+    assert main(["serve", "--host", "0.0.0.0"]) == 2
+    assert "--allow-remote" in capsys.readouterr().err
+    assert main(["serve", "--host", "0.0.0.0", "--allow-remote"]) == 2
+    assert "--token" in capsys.readouterr().err

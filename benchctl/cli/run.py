@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import datetime as _dt
 import json
 import sys
 from pathlib import Path
@@ -18,7 +17,7 @@ from benchctl.errors import EXIT_ABORTED, EXIT_FAIL, EXIT_PASS, RunAborted
 from benchctl.interrupts import Interrupts
 from benchctl.operators import AutoOperator, ConsoleOperator, load_answers
 from benchctl.reporters import ConsoleReporter, JsonReporter
-from benchctl.runner import ResumeState, Runner, RunResult, resume_info
+from benchctl.runner import ResumeState, Runner, RunResult, new_run_dir, resume_info
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
@@ -42,13 +41,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
 
 # ============================================================================================== run
 def _default_run_dir(procedure_name: str) -> Path:
-    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
-    base = Path("runs") / f"{stamp}-{procedure_name}"
-    path, k = base, 1
-    while path.exists():
-        k += 1
-        path = Path(f"{base}-{k}")
-    return path
+    return new_run_dir("runs", procedure_name)
 
 
 def _print_result(result: RunResult, station, out) -> None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import datetime as _dt
 import logging
 import threading
 import time
@@ -10,6 +9,7 @@ from pathlib import Path
 
 import yaml
 
+from benchctl.runner import new_run_dir
 from benchctl.web.session import ABORT_SOURCE, WebOperator, WebReporter, WebRun
 
 log = logging.getLogger(__name__)
@@ -101,7 +101,7 @@ class StationService:
         with self._lock:
             if self.busy():
                 raise StationBusy(f"the station is running {self.current.id}; one run at a time")
-            run_dir = self._new_run_dir(procedure.name)
+            run_dir = new_run_dir(self.runs_dir, procedure.name, self.runs)
             run = WebRun(id=run_dir.name, procedure=procedure.name, dut=dut, operator=operator, run_dir=run_dir,
                          bench_total_s=procedure.bench_time_s(), total_mountings=len(procedure.mountings))
             thread = threading.Thread(target=self._run, args=(run, procedure), name=f"run-{run.id}", daemon=True)
@@ -109,15 +109,6 @@ class StationService:
             self._current = (run, thread)
             thread.start()
         return run
-
-    def _new_run_dir(self, procedure_name: str) -> Path:
-        stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
-        base = self.runs_dir / f"{stamp}-{procedure_name}"
-        path, k = base, 1
-        while path.exists() or path.name in self.runs:
-            k += 1
-            path = Path(f"{base}-{k}")
-        return path
 
     def _run(self, run: WebRun, procedure) -> None:
         from benchctl.runner import Runner
