@@ -23,6 +23,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "imu": ("benchctl.cli.imu", "talk to an IMU by hand: info, record"),
     "table": ("benchctl.cli.table", "drive the turntable by hand: status, spin, stop"),
     "serve": ("benchctl.cli.serve", "the operator's station in the browser, with its JSON API"),
+    "import": ("benchctl.cli.import_data", "import another tool's IMU data (imucal, imu_tk, CSV, ROS bag) as a run"),
+    "segment": ("benchctl.cli.segment", "find the poses and rotations of a run without segments (static detector)"),
 }
 
 
