@@ -286,10 +286,8 @@ def ekf_history_figure(history) -> Figure | None:
 # ============================================================================================== Allan deviation
 def allan_figure(recording, noise: tuple[float, float] | None) -> Figure | None:
     """Overlapping Allan deviation of the stops per channel (allantools), pooled over the stops."""
-    try:
-        import allantools
-    except ImportError:
-        return None
+    import allantools  # the report extra; without it the page names the missing module here
+
     plt = _pyplot()
     stops = [s for s in recording.segments if s.kind == "stop"]
     if not stops:

@@ -179,11 +179,7 @@ class WebRun:
         with self.cond:
             done = self.progress.get("bench_done_s") or 0.0
             total = self.progress.get("bench_total_s") or self.bench_total_s or 1.0
-            if self.status == "complete" or (self.status == "running" and self.events and
-                                              any(e.get("event") == "run_end" for e in self.events[-3:])):
-                fraction = 1.0
-            else:
-                fraction = min(1.0, done / total) if total else 0.0
+            fraction = 1.0 if self.status == "complete" else min(1.0, done / total) if total else 0.0
             prompt = None
             if self.prompt is not None:
                 prompt = {k: v for k, v in self.prompt.items() if k != "drawing" or live}
