@@ -19,8 +19,9 @@ class ImuRecorder:
 
     ``time_offset_s`` is added to the IMU's sample times (non-zero only when a resumed run's new IMU session
     started its clock before the recorded data ended; the journal says so). Gaps (packet counter jumps or a
-    sample interval over 1.5 periods) are reported through ``on_event``; a read error ends the thread and is
-    kept in ``error`` for the runner.
+    sample interval over 1.5 periods) are reported through ``on_event``, and so are the driver's own events
+    (``take_events``: a sample whose time was repaired, ...); a read error ends the thread and is kept in
+    ``error`` for the runner.
 
     ``pause()``: while the IMU is in a technician's hands between mountings its samples are read (the driver's
     buffers must not fill) but neither written nor kept, so a wait of an hour costs what a wait of a minute
@@ -79,6 +80,13 @@ class ImuRecorder:
             self._thread.join(timeout=5.0)
         self.flush()
 
+    def _driver_events(self) -> None:
+        """Journal what the driver reported (drivers.base.ImuDriver.take_events)."""
+        take = getattr(self.imu, "take_events", None)
+        for entry in take() if take is not None else ():
+            entry = dict(entry)
+            self.on_event(entry.pop("event", "imu_driver_event"), level=entry.pop("level", "info"), **entry)
+
     def pause(self) -> None:
         with self._lock:
             self.paused = True
@@ -99,6 +107,7 @@ class ImuRecorder:
             while not self._stop.is_set():
                 s = self.imu.read(self.read_timeout_s)
                 self._take(s)
+                self._driver_events()
                 if time.monotonic() - last_flush >= self.batch_wall_s:
                     self.flush()
                     last_flush = time.monotonic()
@@ -107,6 +116,7 @@ class ImuRecorder:
                 self.error = exc
         finally:
             self.flush()
+            self._driver_events()
             with self._cond:
                 self._cond.notify_all()
 
