@@ -132,10 +132,10 @@ class WebRun:
 
     def on_progress(self, state: dict) -> None:
         sample = None
-        runner = self.runner
-        recorder = getattr(runner, "recorder", None)
-        if recorder is not None:
-            sample = getattr(recorder, "last_sample", None)
+        try:
+            sample = self.runner.recorder.last_sample  # the (first) IMU's latest sample
+        except (AttributeError, IndexError):
+            pass
         with self.cond:
             self.progress = {k: state.get(k) for k in ("step", "rate_rad_s", "target_rad_s", "left_s",
                                                        "bench_done_s", "bench_total_s", "samples")}
