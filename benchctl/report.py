@@ -175,14 +175,16 @@ def write_run_report(path, cal: Calibration, recording, verdicts=(), overall=Non
 
 
 def earlier_results(store_path, cal: Calibration) -> list:
-    """The DUT's stored results (oldest first) from the results database, or [] (none, or unreadable: the
-    report goes on without them)."""
+    """The DUT's stored results (oldest first) from the results database at ``store_path`` (SQLite path or
+    PostgreSQL URL), or [] (none, or unreachable: the report goes on without them)."""
     serial = cal.imu.get("serial")
-    if store_path is None or not serial or not Path(store_path).exists():
+    if store_path is None or not serial:
         return []
     try:
-        from benchctl.store import ResultStore
+        from benchctl.store import ResultStore, is_url
 
+        if not is_url(store_path) and not Path(store_path).exists():
+            return []  # no database yet: nothing earlier (and none is created here)
         with ResultStore(store_path) as store:
             return list(store.history(str(serial)))
     except Exception:  # noqa: BLE001 - history is context; its absence must not cost the report

@@ -1,6 +1,6 @@
 """Turntable drivers against the emulated drives: rate accuracy, acceleration-limit adherence, stop times.
 
-Run: /work/venv/bin/python benchmarks/bench_table.py [--quick]
+Run: .venv/bin/python benchmarks/bench_table.py [--quick]
 Prints three tables (results go in benchmarks/README_table.md). Everything runs on python-can virtual buses in
 this process, except the last table (benchctl table spin in a subprocess over slcan on a pty, stopped by SIGINT).
 """
@@ -17,6 +17,7 @@ import uuid
 import can
 import numpy as np
 
+from drivers.base import TableLimits
 from drivers.cia402 import Cia402Table
 from drivers.odrive_can import ODriveCanTable
 from sim.cia402_device import EmulatedCia402Drive
@@ -25,17 +26,23 @@ from sim.slcan_adapter import SlcanAdapter
 
 
 
+# the bench's limits for these runs: rates up to 6 rad/s at any gear ratio (the ODrive's default follows its
+# firmware's 2 turn/s at the motor)
+LIMITS = TableLimits(max_rate_rad_s=6.0)
+
+
 def make(kind: str, gear_ratio: float = 1.0):
     ch = uuid.uuid4().hex
     bus = can.Bus(interface="virtual", channel=ch)
     if kind == "cia402":
         drive = EmulatedCia402Drive(bus, gear_ratio=gear_ratio).start()
-        table = Cia402Table(channel=ch, gear_ratio=gear_ratio)
+        table = Cia402Table(channel=ch, gear_ratio=gear_ratio, limits=LIMITS)
     else:
         endpoint = VEL_RAMP_RATE_ENDPOINT if kind == "odrive (drive ramps)" else None
+        firmware = "0.5.6" if "0.5" in kind else "0.6.11"
         drive = EmulatedODrive(bus, gear_ratio=gear_ratio, vel_ramp_rate_rev_s2=20.0 * gear_ratio,
-                               vel_ramp_rate_endpoint=endpoint).start()
-        table = ODriveCanTable(channel=ch, gear_ratio=gear_ratio, vel_ramp_rate_endpoint=endpoint)
+                               vel_ramp_rate_endpoint=endpoint, firmware=firmware).start()
+        table = ODriveCanTable(channel=ch, gear_ratio=gear_ratio, vel_ramp_rate_endpoint=endpoint, limits=LIMITS)
     table.connect()
     table.enable()
 
@@ -48,7 +55,33 @@ def make(kind: str, gear_ratio: float = 1.0):
     return table, drive, close
 
 
-KINDS = ["odrive (drive ramps)", "odrive (host ramp)", "cia402"]
+KINDS = ["odrive (drive ramps)", "odrive (host ramp)", "odrive 0.5 (host ramp)", "cia402"]
+
+
+def feedback_table(seconds):
+    """CiA 402 feedback by TPDO at every SYNC: the SYNC period achieved and the age of state()'s feedback."""
+    print(f"\n## CiA 402 PDO feedback ({seconds:g} s at 1 rad/s; SYNC every 0.010 s, TPDO1+2 at every SYNC)")
+    print("| SYNC period median / p99 / max, ms | TPDO2 per SYNC | state() feedback age median / max, ms |")
+    print("|---|---|---|")
+    table, drive, close = make("cia402")
+    sniffer = can.Bus(interface="virtual", channel=table.channel)
+    table.set_rate(1.0, 10.0)
+    time.sleep(0.3)
+    while sniffer.recv(0.0) is not None:
+        pass
+    ages, end = [], time.monotonic() + seconds
+    while time.monotonic() < end:
+        st = table.state()
+        ages.append(time.monotonic() - st.t)
+        time.sleep(0.003)
+    frames = list(iter(lambda: sniffer.recv(0.0), None))
+    syncs = np.array([m.timestamp for m in frames if m.arbitration_id == 0x080])
+    tpdo2 = sum(1 for m in frames if m.arbitration_id == 0x280 + table.node)
+    period = np.diff(syncs) * 1e3
+    print(f"| {np.median(period):.2f} / {np.percentile(period, 99):.2f} / {period.max():.2f} | "
+          f"{tpdo2 / len(syncs):.3f} | {1e3 * np.median(ages):.2f} / {1e3 * max(ages):.2f} |")
+    sniffer.shutdown()
+    close()
 
 
 def rate_table(rates, gear_ratios):
@@ -86,7 +119,7 @@ def accel_table(accels):
             t1 = clock.now()
             t = np.arange(t0, t1, 2.5e-4)
             _, rate, acc = drive.shaft.state(t)
-            w = 4 * getattr(table, "feed_period_s", getattr(table, "poll_period_s", 0.05))
+            w = 4 * table.cycle_period_s
             n = int(round(w / 2.5e-4))
             mean = np.abs(rate[n:] - rate[:-n]) / w
             print(f"| {kind} | {a:g} | {np.max(np.abs(acc)) / a:.3f} | {np.max(mean) / a:.3f} | "
@@ -150,6 +183,7 @@ def main() -> None:
     rate_table(rates, [1.0] if args.quick else [1.0, 36.0])
     accel_table([4.0] if args.quick else [1.0, 4.0, 20.0])
     stop_table(2 if args.quick else 5)
+    feedback_table(1.0 if args.quick else 5.0)
     sigint_table(2 if args.quick else 5)
 
 
