@@ -548,7 +548,7 @@ class Runner:
         if ch.recorder is not None and ch.recorder.paused:
             t_now = ch.recorder.imu_time_of(self.clock.now())  # samples measured before now are the pause's
             dropped = ch.recorder.resume(t_now)
-            self.event("recording_resumed", ch=ch, mounting=number, t=t_now, dropped_samples=dropped)
+            self.event("recording_resumed", ch=ch, mounting=number, t=t_now, dropped_samples=dropped, latest_t=ch.recorder.latest_t)
 
     def _steps(self, index: int, mounting: Mounting, participants: list[DutChannel]) -> None:
         number = index + 1
