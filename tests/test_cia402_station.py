@@ -16,38 +16,10 @@ from benchctl.recording import read_recording
 from benchctl.runner import Runner
 from benchctl.station import build_station, simulated_station_config
 
-RATE = 2.0
-PROCEDURE = """\
-format: benchctl-procedure/1
-name: cia402-short
-sample_rate: 100 Hz
-site: {gravity: 9.81, earth_rate: false}
-defaults: {accel: 2 rad/s^2, settle: 1 s}
-mountings:
-""" + "".join(f"""  - name: {axis}
-    axis: "{axis}"
-    prompt: "{axis} along the shaft"
-    steps: [{{stop: {{duration: 8 s}}}}, {{spin: {{rate: {RATE} rad/s, duration: 8 s}}}}, {{stop: {{duration: 8 s}}}}]
-""" for axis in ("+x", "+y", "+z")) + """\
-solve: {methods: [fft]}
-limits:
-  accelerometer: {scale_error: 0.05, misalignment: 0.05, bias: 0.5 m/s^2}
-  gyroscope: {scale_error: 0.05, misalignment: 0.05, bias: 0.05 rad/s}
-"""
+from test_runner import SHORT as PROCEDURE  # three mountings of stop, spin at 2 rad/s, stop
+from test_runner import Hook
 
-
-class Events:
-    def __init__(self):
-        self.events = []
-
-    def event(self, entry):
-        self.events.append(entry)
-
-    def progress(self, state):
-        pass
-
-    def close(self):
-        pass
+RATE = 2.0  # the procedure's spin rate, rad/s
 
 
 def test_a_run_on_the_cia402_table_records_the_tpdo_feedback(tmp_path):
@@ -58,7 +30,7 @@ def test_a_run_on_the_cia402_table_records_the_tpdo_feedback(tmp_path):
                             sample_rate_hz=procedure.sample_rate_hz)
     run = tmp_path / "run"
     with station:
-        result = Runner(procedure, station, run, operator=AutoOperator(), reporter=Events(),
+        result = Runner(procedure, station, run, operator=AutoOperator(), reporter=Hook(),
                         interrupts=Interrupts(), operator_name="test").run()
         drive = station.drive_emulator
         deadline = time.monotonic() + 2.0
