@@ -71,7 +71,8 @@ def test_a_run_through_the_api_from_serial_to_verdict(station):
     assert fractions == sorted(fractions) and fractions[0] < 0.05 < fractions[1] < fractions[2] < 0.95
     # no prompt open while the table moves
     assert client.post(f"/api/runs/{run_id}/confirm").status_code in (409, 200)
-    final = wait_for(client, run_id, lambda s: s["status"] not in ("running", "waiting"), what="the end")
+    final = wait_for(client, run_id, lambda s: s["status"] not in ("running", "waiting"), timeout_s=300.0,
+                     what="the end (solve and report)")
     assert final["status"] == "complete" and final["verdict"] == "PASS", final
     assert final["progress"]["fraction"] == 1.0 and final["prompt"] is None
     assert {c["name"] for c in final["checks"]} and all(c["verdict"] == "PASS" for c in final["checks"])

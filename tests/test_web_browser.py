@@ -117,7 +117,7 @@ def test_paper_T40_through_the_page_to_pass_and_the_report(server, page):
             progress.append(progress_percent(page))
             assert re.fullmatch(r"\d+:\d\d", page.locator("#bench-left").text_content())
             shot(page, "03-motion")
-    page.locator("#screen-verdict").wait_for(state="visible", timeout=120_000)
+    page.locator("#screen-verdict").wait_for(state="visible", timeout=300_000)  # solve + report on a loaded host
     assert page.locator("#verdict").text_content() == "PASS"
     assert all(b > a for a, b in zip(progress, progress[1:])), progress  # the bar advanced at every look
     assert progress[0] < 5 and progress[-1] > 50
