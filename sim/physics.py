@@ -19,7 +19,6 @@ import threading
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 EARTH_RATE_RAD_S = 7.292115e-5
 STANDARD_GRAVITY_M_S2 = 9.81
@@ -214,6 +213,8 @@ def true_signals(site: Site, C_ze: np.ndarray, theta, rate, accel, lever_arm_m=n
 
 def random_fixture_error(rng: np.random.Generator, sigma_deg: float = 2.0) -> np.ndarray:
     """A small rotation (1-sigma ``sigma_deg`` per axis) applied to the nominal mounting."""
+    from scipy.spatial.transform import Rotation  # here: commands that only name the grades import this module
+
     return Rotation.from_rotvec(np.radians(sigma_deg) * rng.standard_normal(3)).as_matrix()
 
 

@@ -35,7 +35,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from benchctl.calib.experiment import (  # noqa: F401  (stand_earth_rate, EARTH_RATE_RAD_S re-exported)
     EARTH_RATE_RAD_S, SiteGeometry, as_experiment, site_of, stand_earth_rate,
@@ -397,6 +396,8 @@ class BatchModel:
     # -- parameter updates ---------------------------------------------------------------------------------
     def retract(self, st: State, dx: np.ndarray) -> State:
         """The state moved by a step dx over the parameter columns (rotations multiplicatively)."""
+        from scipy.spatial.transform import Rotation  # here: the bound (benchctl check) never steps
+
         out = st.copy()
         out.K_f = out.K_f + (self.B @ dx[0:6]).reshape(3, 3)
         out.c_f = out.c_f + dx[6:9]

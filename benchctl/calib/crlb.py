@@ -279,9 +279,27 @@ def plan_geometry(procedure, harmonics: int = 0):
 def _start_angles(n_mountings: int, n_draws: int) -> np.ndarray:
     """(n_draws, n_mountings) start angles in [0, 2 pi), independent across mountings and evenly spread
     (a deterministic Halton sequence: the same plan always gives the same bound)."""
-    from scipy.stats import qmc
+    return 2 * np.pi * halton(n_draws + 1, max(n_mountings, 1))[1:, :n_mountings]
 
-    return 2 * np.pi * qmc.Halton(d=max(n_mountings, 1), scramble=False).random(n_draws + 1)[1:, :n_mountings]
+
+_PRIMES = (2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37, 41, 43, 47, 53, 59, 61, 67, 71, 73, 79, 83, 89, 97)
+
+
+def halton(n: int, d: int) -> np.ndarray:
+    """The first ``n`` points of the unscrambled Halton sequence in [0, 1)^d (point i: the radical inverse of i
+    in the d first primes), the points of ``scipy.stats.qmc.Halton(d, scramble=False).random(n)``. Written out
+    because importing scipy.stats costs half of ``benchctl crlb`` for 64 points (tests compare the two)."""
+    if d > len(_PRIMES):
+        raise ValueError(f"halton: at most {len(_PRIMES)} dimensions, got {d}")
+    out = np.zeros((n, d))
+    for j, base in enumerate(_PRIMES[:d]):
+        i = np.arange(n)
+        scale = 1.0
+        while np.any(i):
+            scale /= base
+            i, digit = np.divmod(i, base)
+            out[:, j] += digit * scale
+    return out
 
 
 def crlb_for_procedure(procedure, sigma_f: float = 1e-3, sigma_w: float = 1e-3, lever_arm: bool = False,

@@ -17,8 +17,6 @@ from pathlib import Path
 
 import numpy as np
 import yaml
-from scipy.linalg import polar
-from scipy.spatial.transform import Rotation
 
 FORMAT = "benchctl-calibration/1"
 MODEL = "f = S_f f' + b_f; w = S_w w' + b_w"
@@ -219,6 +217,8 @@ def gauge_rotation(S_f: np.ndarray, gauge: str) -> np.ndarray:
     """The rotation U that puts a calibration into ``gauge`` (S_f -> U S_f symmetric positive definite, or
     upper triangular with a positive diagonal)."""
     if gauge == "symmetric":
+        from scipy.linalg import polar  # imported here: every command reads this module, few need scipy
+
         U, _ = polar(S_f, side="right")  # S_f = U P
         return U.T
     if gauge == "upper-triangular":
@@ -255,6 +255,8 @@ def procrustes_rotation(estimate: Calibration, truth: Calibration) -> np.ndarray
     """The proper rotation U minimising ||U [S_f S_w]_est - [S_f S_w]_true||_F."""
     A = np.hstack([estimate.S_f, estimate.S_w])
     B = np.hstack([truth.S_f, truth.S_w])
+    from scipy.spatial.transform import Rotation
+
     rot, _ = Rotation.align_vectors(B.T, A.T)
     return rot.as_matrix()
 

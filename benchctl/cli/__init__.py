@@ -31,12 +31,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The parser with every command listed and only ``only``'s options configured (its module imported):
+    ``benchctl --help`` lists the commands from :data:`COMMANDS` and imports none of them."""
     parser = argparse.ArgumentParser(prog="benchctl", description="IMU calibration on a single-axis turntable.")
     parser.add_argument("--version", action="version", version=f"benchctl {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module_name, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
-        if only is None or only == name:
+        if only == name:
             module = importlib.import_module(module_name)
             module.configure_parser(p)
             p.set_defaults(_module=module)
