@@ -73,7 +73,7 @@ def turntable_misfit(recording) -> str | None:
     """Why a recording is not the turntable protocol of the spectral solver (None when it is): pose or rotation
     segments, a vertical shaft, no spins, or a spin shorter than the two revolutions the spectral rate needs."""
     from benchctl.calib.experiment import as_experiment
-    from benchctl.calib.fft import MIN_REVOLUTIONS
+    from benchctl.calib.experiment import MIN_REVOLUTIONS
 
     exp = as_experiment(recording)
     other = sorted({s.kind for s in exp.segments} - {"stop", "spin"})

@@ -28,6 +28,7 @@ import numpy as np
 EARTH_RATE_RAD_S = 7.292115e-5
 SEGMENT_KINDS = ("stop", "spin", "pose", "rotation")
 TURNTABLE_KINDS = ("stop", "spin")  # the turntable protocol of the spectral, Kalman and batch solvers
+MIN_REVOLUTIONS = 2.0  # the shortest spin (turns) whose rate the spectral method resolves against the DC term
 SHAFTS = ("horizontal", "vertical")
 
 

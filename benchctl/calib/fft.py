@@ -26,11 +26,10 @@ from scipy.optimize import least_squares
 
 
 from benchctl.calib.experiment import (  # noqa: F401  (shaft_nav, earth_rate_nav: re-exported for callers)
-    EARTH_RATE_RAD_S, NotObservable, as_experiment, earth_rate_nav, shaft_nav, stand_to_nav,
+    EARTH_RATE_RAD_S, MIN_REVOLUTIONS, NotObservable, as_experiment, earth_rate_nav, shaft_nav, stand_to_nav,
 )
 from benchctl.calib.model import Calibration
 
-MIN_REVOLUTIONS = 2.0
 SIGMA_FLOOR_F = 1e-9  # m/s^2
 SIGMA_FLOOR_W = 1e-10  # rad/s  # a spin shorter than this cannot resolve its rate against the DC term
 

@@ -13,7 +13,6 @@ import numpy as np
 
 from benchctl.calib.crlb import CrlbResult, procrustes_projection
 from benchctl.calib.experiment import NotObservable
-from benchctl.calib.multipos import _inverse_fisher, _rank_problems, fit, prepare, state_from_calibration
 
 _OFF = ~np.eye(3, dtype=bool)
 
@@ -37,6 +36,9 @@ def bound(recording, calibration=None, sigma=None, gauge: str = "symmetric", g_s
           prep=None) -> CrlbResult:
     """The bound of the multi-position model for a recording at ``calibration`` (default: the solver's estimate
     from the same data). sigma: (sigma_f, sigma_w) per sample (default: the poses' scatter)."""
+    # the solver's module (scipy.optimize, scipy.stats) only here: benchctl check imports this one for its misfit
+    from benchctl.calib.multipos import _inverse_fisher, _rank_problems, fit, prepare, state_from_calibration
+
     prep = prep or prepare(recording, gauge, g_sensitivity, sigma=sigma)
     model = prep.model
     if sigma is not None:
@@ -80,7 +82,7 @@ def procedure_misfit(procedure) -> str | None:
     """Why ``benchctl solve --method auto`` would solve a procedure's recording with the multi-position solver
     (a spin of fewer than two revolutions), None when it would use the turntable solvers."""
     from benchctl.calib.experiment import experiment_from_procedure
-    from benchctl.calib.fft import MIN_REVOLUTIONS
+    from benchctl.calib.experiment import MIN_REVOLUTIONS
 
     for seg in experiment_from_procedure(procedure).segments:
         if seg.kind == "spin" and abs(seg.rate or 0.0) * (seg.n - 1) / procedure.sample_rate_hz < \
