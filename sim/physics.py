@@ -7,8 +7,12 @@ A mounting is the fixed rotation C_ze (columns: e1, e2, e3 written in z). The tr
     f_z = C_zn (0, 0, g) - theta_dot^2 r_perp + theta_ddot (e1 x r)          (specific force, m/s^2)
     w_z = theta_dot e1 + C_zn Omega_n                                          (angular rate, rad/s)
 
-and the raw outputs invert the calibration model f = S_f f' + b_f, w = S_w w' + b_w (seed paper eq. 1):
-f' = S_f^-1 (f_z - b_f) + noise, w' = S_w^-1 (w_z - b_w) + noise.
+and the raw outputs invert the calibration model f = S_f f' + b_f, w = S_w w' + b_w + G f (seed paper eq. 1 with
+the gyro's g-sensitivity G, DESIGN.md section 8): f' = S_f^-1 (f_z - b_f(t)) + noise,
+w' = S_w^-1 (w_z - b_w(t) - G f_z) + noise. The biases may wander (a random walk per channel, intensity per
+sqrt(s)) and follow the IMU's temperature (b(T) = b + k (T - T_ref), the IMU self-heating from power-on as
+T = T_amb + dT (1 - exp(-t / tau))); a finite measurement range saturates the raw output and sets the MTi
+status word's clipping bits (protocols.md 1.7: bits 8..10 accelerometer x, y, z; 11..13 gyro x, y, z).
 
 Everything is vectorised over sample times and deterministic for a seed.
 """
@@ -72,8 +76,11 @@ class Site:
 # ----------------------------------------------------------------------------------------------- sensors
 @dataclass(frozen=True)
 class SensorErrors:
-    """True calibration: f = S_f f' + b_f, w = S_w w' + b_w; lever_arm_m: accelerometer offset from the shaft
-    axis, in z (m). Noise: white, per sample (m/s^2, rad/s)."""
+    """True calibration: f = S_f f' + b_f, w = S_w w' + b_w + G f; lever_arm_m: accelerometer offset from the
+    shaft axis, in z (m). Noise: white, per sample (m/s^2, rad/s). G: g-sensitivity, (rad/s)/(m/s^2).
+    bias_rw_f / bias_rw_w: bias random walk, m/s^2/sqrt(s) and rad/s/sqrt(s) per channel (batch simulation).
+    temp_coeff_f / temp_coeff_w: bias temperature coefficients (m/s^2/K, rad/s/K) about temp_ref_c.
+    accel_range_m_s2 / gyro_range_rad_s: measurement range of the raw output (None: unlimited)."""
 
     S_f: np.ndarray = field(default_factory=lambda: np.eye(3))
     b_f: np.ndarray = field(default_factory=lambda: np.zeros(3))
@@ -82,6 +89,14 @@ class SensorErrors:
     lever_arm_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
     sigma_f: float = 1e-3
     sigma_w: float = 1e-3
+    G: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
+    bias_rw_f: float = 0.0
+    bias_rw_w: float = 0.0
+    temp_coeff_f: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    temp_coeff_w: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    temp_ref_c: float = 25.0
+    accel_range_m_s2: float | None = None
+    gyro_range_rad_s: float | None = None
 
     # 1-sigma spreads of the true errors by grade: (matrix entries, accel bias m/s^2, gyro bias rad/s)
     GRADES = {
@@ -104,14 +119,29 @@ class SensorErrors:
         )
         return replace(errors, **overrides)
 
-    def raw(self, f_z: np.ndarray, w_z: np.ndarray, rng: np.random.Generator | None):
-        """Raw outputs (f', w') for true signals (N,3), with white noise when ``rng`` is given."""
-        f_raw = np.linalg.solve(self.S_f, (f_z - self.b_f).T).T
-        w_raw = np.linalg.solve(self.S_w, (w_z - self.b_w).T).T
+    def raw(self, f_z: np.ndarray, w_z: np.ndarray, rng: np.random.Generator | None, db_f=0.0, db_w=0.0):
+        """Raw outputs (f', w') for true signals (N,3), with white noise when ``rng`` is given. db_f, db_w: bias
+        changes (N,3) about b_f, b_w in calibrated units (drift, temperature), m/s^2 and rad/s."""
+        f_raw = np.linalg.solve(self.S_f, (f_z - self.b_f - db_f).T).T
+        w_raw = np.linalg.solve(self.S_w, (w_z - self.b_w - db_w - f_z @ np.asarray(self.G).T).T).T
         if rng is not None:
             f_raw = f_raw + self.sigma_f * rng.standard_normal(f_raw.shape)
             w_raw = w_raw + self.sigma_w * rng.standard_normal(w_raw.shape)
         return f_raw, w_raw
+
+    def saturate(self, f_raw: np.ndarray, w_raw: np.ndarray):
+        """(f', w', status) with the outputs held at the measurement range and the MTi status word's clipping
+        bits (8 + axis for the accelerometers, 11 + axis for the gyros) set where they are."""
+        status = np.zeros(len(f_raw), np.int64)
+        out = []
+        for y, limit, bit0 in ((f_raw, self.accel_range_m_s2, 8), (w_raw, self.gyro_range_rad_s, 11)):
+            if limit is None:
+                out.append(y)
+                continue
+            over = np.abs(y) >= limit
+            status |= (over.astype(np.int64) << (bit0 + np.arange(3))).sum(axis=1)
+            out.append(np.clip(y, -limit, limit))
+        return out[0], out[1], status
 
 
 # ----------------------------------------------------------------------------------------------- motion
@@ -279,7 +309,11 @@ class MountingPlan:
 
 @dataclass
 class SimulatedRun:
-    """A batch simulation: samples, steady segments (mounting, kind, start, end, rate) and the truth."""
+    """A batch simulation: samples, steady segments (mounting, kind, start, end, rate) and the truth.
+
+    status: the MTi status word per sample (clipping bits where the output saturated). bias_f / bias_w: the
+    true biases per sample (N,3), calibrated units, with drift and temperature; mean_b_f / mean_b_w: their
+    mean over the steady segments' samples (what a solver reports as the run's bias)."""
 
     t: np.ndarray
     accel: np.ndarray
@@ -289,20 +323,39 @@ class SimulatedRun:
     errors: SensorErrors
     site: Site
     mountings_C_ze: list[np.ndarray]
+    status: np.ndarray | None = None
+    bias_f: np.ndarray | None = None
+    bias_w: np.ndarray | None = None
+    mean_b_f: np.ndarray | None = None
+    mean_b_w: np.ndarray | None = None
+    mean_temperature_c: float | None = None
+
+
+def self_heating(t: np.ndarray, ambient_c: float = 25.0, rise_k: float = 0.0, tau_s: float = 300.0):
+    """IMU temperature (deg C) warming from power-on at t = 0: T = T_amb + dT (1 - exp(-t / tau))."""
+    return ambient_c + rise_k * (1.0 - np.exp(-np.asarray(t, float) / tau_s))
+
+
+def bias_random_walk(t: np.ndarray, intensity: float, rng: np.random.Generator) -> np.ndarray:
+    """A Wiener process (N,3) per channel sampled at times t (s), starting at 0 at t[0]; intensity per sqrt(s)."""
+    dt = np.diff(np.asarray(t, float), prepend=t[0])
+    return np.cumsum(intensity * np.sqrt(dt)[:, None] * rng.standard_normal((len(t), 3)), axis=0)
 
 
 def simulate_plan(mountings: list[MountingPlan], errors: SensorErrors, site: Site, sample_rate_hz: float,
                   rng: np.random.Generator, wobble_rad: float = 0.0, fixture_sigma_deg: float = 2.0,
-                  remount_gap_s: float = 20.0, noise: bool = True) -> SimulatedRun:
+                  remount_gap_s: float = 20.0, noise: bool = True, self_heating_k: float = 0.0,
+                  heating_tau_s: float = 300.0, ambient_c: float = 25.0) -> SimulatedRun:
     """Run a plan of mountings through the truth model.
 
     Each mounting starts at rest at a random table angle; a stop holds still for its settle time plus its
     duration; a spin ramps at its acceleration limit, settles, holds for its duration and ramps back to rest.
     Segments report only the steady parts. Samples are continuous within a mounting; mountings are separated
-    by ``remount_gap_s`` without samples. The IMU clock runs on the sample grid k / sample_rate_hz.
+    by ``remount_gap_s`` without samples. The IMU clock runs on the sample grid k / sample_rate_hz. The bias
+    random walks run on through the gaps; the temperature follows :func:`self_heating` from t = 0.
     """
     dt = 1.0 / sample_rate_hz
-    t_all, f_all, w_all, segments, Cs = [], [], [], [], []
+    t_all, fz_all, wz_all, segments, Cs = [], [], [], [], []
     k0 = 0  # index of the next sample on the IMU clock grid
     for m_index, mounting in enumerate(mountings, start=1):
         C_ze = random_fixture_error(rng, fixture_sigma_deg) @ nominal_mounting(mounting.axis)
@@ -326,8 +379,13 @@ def simulate_plan(mountings: list[MountingPlan], errors: SensorErrors, site: Sit
         tk = np.arange(k0, k1) * dt
         theta, rate, accel = shaft.state(tk)
         f_z, w_z = true_signals(site, C_ze, theta, rate, accel, errors.lever_arm_m)
-        f_raw, w_raw = errors.raw(f_z, w_z, rng if noise else None)
-        t_all.append(tk), f_all.append(f_raw), w_all.append(w_raw), Cs.append(C_ze)
+        if any(np.any(x) for x in (errors.G, errors.bias_rw_f, errors.bias_rw_w, errors.temp_coeff_f,
+                                   errors.temp_coeff_w, self_heating_k)) or errors.accel_range_m_s2 \
+                or errors.gyro_range_rad_s:
+            t_all.append(tk), fz_all.append(f_z), wz_all.append(w_z)  # raw outputs below, with the run's paths
+        else:  # the ideal sensor: drawn here, in the order of earlier versions (same recordings for a seed)
+            t_all.append(tk), fz_all.append(errors.raw(f_z, w_z, rng if noise else None)), wz_all.append(None)
+        Cs.append(C_ze)
         k0 = k1 + int(round(remount_gap_s / dt))
     t = np.concatenate(t_all)
     # Segments hold whole samples of steady motion: the first grid point at or after the start, the last one
@@ -335,6 +393,27 @@ def simulate_plan(mountings: list[MountingPlan], errors: SensorErrors, site: Sit
     for seg in segments:
         seg["start"] = float(np.ceil(seg["start"] / dt - 1e-9) * dt)
         seg["end"] = float((np.ceil(seg["end"] / dt - 1e-9) - 1) * dt)
-    return SimulatedRun(t=t, accel=np.concatenate(f_all), gyro=np.concatenate(w_all),
-                        temperature=np.full(t.shape, 25.0), segments=segments, errors=errors, site=site,
-                        mountings_C_ze=Cs)
+    temperature = self_heating(t, ambient_c, self_heating_k, heating_tau_s)
+    db_f = (temperature - errors.temp_ref_c)[:, None] * np.asarray(errors.temp_coeff_f)
+    db_w = (temperature - errors.temp_ref_c)[:, None] * np.asarray(errors.temp_coeff_w)
+    status = None
+    if wz_all[0] is None:
+        accel = np.concatenate([fw[0] for fw in fz_all])
+        gyro = np.concatenate([fw[1] for fw in fz_all])
+    else:
+        if errors.bias_rw_f:
+            db_f = db_f + bias_random_walk(t, errors.bias_rw_f, rng)
+        if errors.bias_rw_w:
+            db_w = db_w + bias_random_walk(t, errors.bias_rw_w, rng)
+        accel, gyro = errors.raw(np.concatenate(fz_all), np.concatenate(wz_all), rng if noise else None,
+                                 db_f, db_w)
+        accel, gyro, status = errors.saturate(accel, gyro)
+    steady = np.zeros(len(t), bool)
+    for seg in segments:
+        steady[(t >= seg["start"] - 1e-9) & (t <= seg["end"] + 1e-9)] = True
+    bias_f = errors.b_f + db_f
+    bias_w = errors.b_w + db_w
+    return SimulatedRun(t=t, accel=accel, gyro=gyro, temperature=temperature, segments=segments, errors=errors,
+                        site=site, mountings_C_ze=Cs, status=status, bias_f=bias_f, bias_w=bias_w,
+                        mean_b_f=bias_f[steady].mean(axis=0), mean_b_w=bias_w[steady].mean(axis=0),
+                        mean_temperature_c=float(temperature[steady].mean()))

@@ -123,7 +123,8 @@ def _human_names(model: BatchModel) -> list[str]:
         for b in _AXES:
             out.append(f"gyroscope scale factor {a}" if a == b else f"gyroscope misalignment {a}{b}")
     out += [f"gyroscope bias {a}" for a in _AXES]
-    out += model.names[21:]
+    out += [n.replace(" (raw)", "") for n in model.names[21:model.n_lin]]
+    out += model.names[model.n_lin:]
     return out
 
 

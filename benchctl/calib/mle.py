@@ -15,6 +15,14 @@ identifiable: the Fisher information with it stays full rank) and one more rate 
 extension with the lowest BIC and stops when none lowers it. An extension whose score test (the Gauss-Newton
 chi-square drop predicted at the current optimum) is below half its BIC penalty is rejected without a fit.
 
+Sensor-error extensions (issue 16; batch_model.py), each with a stated test:
+- g-sensitivity G (9): with ``g_sensitivity="auto"`` a likelihood-ratio test of the base optimum against the
+  model with G, LR = N sum_c ln(RSS_c,0 / RSS_c,G) (per-channel noise profiled out), against chi^2 with 9
+  degrees of freedom at level G_TEST_ALPHA (0.1 %: LR > 27.9);
+- drift: the stops' random-walk likelihood-ratio test of benchctl.calib.noise (level 1 % per triad) switches
+  on the per-segment biases with the random-walk prior of the intensity the stops show;
+- temperature: bias temperature coefficients when the samples span at least TEMPERATURE_SPAN_K.
+
 Noise levels are estimated from the data: third differences for the first pass, then the residual RMS of each
 of the six channels, with which the chosen model is refitted and its Fisher information evaluated.
 """
@@ -32,6 +40,8 @@ from benchctl.calib.batch_model import (
 from benchctl.calib.model import Calibration
 
 MAX_HARMONICS = 4
+G_TEST_ALPHA = 1e-3
+TEMPERATURE_SPAN_K = 2.0
 # floors on the estimated noise (m/s^2 x3, rad/s x3): noise-free (simulated) data stay solvable, far below
 # any real sensor's noise so that no real weighting is affected
 SIGMA_FLOOR = np.array([1e-9, 1e-9, 1e-9, 1e-10, 1e-10, 1e-10])
@@ -120,27 +130,72 @@ def nominal_calibration() -> Calibration:
     return Calibration(S_f=np.eye(3), b_f=np.zeros(3), S_w=np.eye(3), b_w=np.zeros(3), method="nominal")
 
 
+def drift_intensities(noise_analysis, drift) -> tuple | None:
+    """(q_f, q_w) of the drift model, or None: "auto" when the stops' drift test finds a random walk in either
+    triad (the other triad then gets its own estimate, floored), True always, False never."""
+    if drift is False or noise_analysis is None:
+        if drift is True:
+            raise NotObservable("the drift model needs stops to estimate the bias random walk from")
+        return None
+    sig = [noise_analysis.drift[t]["significant"] for t in ("accelerometer", "gyroscope")]
+    if drift == "auto" and not any(sig):
+        return None
+    floor = 1e-4 * noise_analysis.sigma.reshape(2, 3).min(axis=1)  # per sqrt(s): far below the white noise
+    return tuple(max(float(noise_analysis.drift[t]["intensity"]), float(fl))
+                 for t, fl in zip(("accelerometer", "gyroscope"), floor))
+
+
+def temperature_span(segments) -> float:
+    temps = [s.temp for s in segments if s.temp is not None]
+    if len(temps) < len(segments) or not temps:
+        return 0.0
+    allt = np.concatenate(temps)
+    return float(allt.max() - allt.min())
+
+
+def profile_lr(n: int, rss0: np.ndarray, rss1: np.ndarray) -> float:
+    """Likelihood ratio of two nested fits with each channel's noise profiled out: N sum_c ln(RSS_0 / RSS_1)."""
+    return float(n * np.sum(np.log(np.maximum(rss0, 1e-300) / np.maximum(rss1, 1e-300))))
+
+
 def solve_mle(recording, init: Calibration | None = None, gauge: str = "symmetric", lever_arm="auto",
-              harmonics="auto", max_harmonics: int = MAX_HARMONICS) -> Calibration:
+              harmonics="auto", max_harmonics: int = MAX_HARMONICS, g_sensitivity="auto", drift="auto",
+              temperature="auto", noise_analysis=None, usable=None) -> Calibration:
     """Maximum-likelihood calibration of a recording, started from ``init`` (e.g. the FFT solution; None:
     nominal values). Raises NotObservable when the plan cannot determine the calibration.
 
     lever_arm: True, False or "auto" (estimate when identifiable and BIC prefers it); harmonics: an int
     (rate harmonics per spin) or "auto" (BIC). Returns a Calibration in ``gauge`` with method "mle", the
     covariance over model.py's parameter vector from the inverse Fisher information, residual RMS, and the
-    model choice, noise levels, tilt, spin rates and wobble in ``extra``."""
+    model choice, noise levels, tilt, spin rates and wobble in ``extra``.
+
+    g_sensitivity, drift, temperature: True, False or "auto" (module docstring). noise_analysis: the stops'
+    (benchctl.calib.noise; computed here when None); usable: per-sample mask of the samples that may enter
+    (clipped ones excluded)."""
+    from benchctl.calib.noise import analyse_noise
+
     t_start = time.perf_counter()
-    if lever_arm not in (True, False, "auto"):
-        raise ValueError(f"lever_arm must be True, False or 'auto', got {lever_arm!r}")
+    for name, value in (("lever_arm", lever_arm), ("g_sensitivity", g_sensitivity), ("drift", drift),
+                        ("temperature", temperature)):
+        if value not in (True, False, "auto"):
+            raise ValueError(f"{name} must be True, False or 'auto', got {value!r}")
     if harmonics != "auto" and (not isinstance(harmonics, (int, np.integer)) or harmonics < 0):
         raise ValueError(f"harmonics must be a non-negative integer or 'auto', got {harmonics!r}")
-    segments = segments_from_recording(recording)
+    segments = segments_from_recording(recording, usable=usable)
     site = site_of(recording)
     start = (init if init is not None else nominal_calibration()).in_gauge(gauge)
     has_spin = any(s.kind == "spin" for s in segments)
     H0 = 0 if harmonics == "auto" else int(harmonics)
     lever0 = bool(lever_arm is True)
-    model = BatchModel(segments, site, gauge, lever_arm=lever0, harmonics=H0 if has_spin else 0)
+    if noise_analysis is None:
+        noise_analysis = analyse_noise(recording, usable)
+    q_drift = drift_intensities(noise_analysis, drift)
+    span = temperature_span(segments)
+    use_temp = bool(temperature is True or (temperature == "auto" and span >= TEMPERATURE_SPAN_K))
+    if use_temp and span == 0.0:
+        raise NotObservable("the temperature model needs a recording whose temperature varies (column temp)")
+    model = BatchModel(segments, site, gauge, lever_arm=lever0, harmonics=H0 if has_spin else 0,
+                       g_sensitivity=g_sensitivity is True, temperature=use_temp, drift=q_drift)
     st = initial_state(model, start.S_f, start.b_f, start.S_w, start.b_w,
                        start.lever_arm_m if lever0 else None)
     A_struct = model.normal_equations(st, np.ones(6))[0]
@@ -159,6 +214,23 @@ def solve_mle(recording, init: Calibration | None = None, gauge: str = "symmetri
     fit, sigma = reweighted(model, levenberg_marquardt(model, st, sigma), sigma, max_passes=2)
     penalty = np.log(6 * n)  # BIC cost of one parameter
     candidates = []
+    g_test = None
+    if g_sensitivity == "auto" and has_spin:
+        # likelihood-ratio test of the g-sensitivity at the base optimum (module docstring)
+        from scipy.stats import chi2
+
+        m_g = model.with_options(g_sensitivity=True)
+        st_g = m_g.adapt_state(fit.state)
+        if full_rank(m_g.normal_equations(st_g, np.ones(6))[0]):
+            fit_g, _ = reweighted(m_g, levenberg_marquardt(m_g, st_g, sigma), sigma, max_passes=1)
+            lr = profile_lr(n, fit.rss, fit_g.rss)
+            crit = float(chi2.isf(G_TEST_ALPHA, 9))
+            g_test = {"test": f"likelihood ratio against chi2(9) at level {G_TEST_ALPHA:g}", "lr": lr,
+                      "critical": crit, "added": bool(lr > crit)}
+            if lr > crit:
+                model, fit = m_g, fit_g
+        else:
+            g_test = {"test": "not identifiable from this plan", "added": False}
 
     def screen(m: BatchModel, base: tuple):
         """Score test of an extension ``m`` of the model of ``base``: (predicted BIC change, start state), or
@@ -214,7 +286,15 @@ def solve_mle(recording, init: Calibration | None = None, gauge: str = "symmetri
     _, best_model, best_fit = best
 
     final, sigma = reweighted(best_model, best_fit, sigma)
-    return _calibration(best_model, final, sigma, gauge, recording, candidates, time.perf_counter() - t_start)
+    selection = {"g_sensitivity": best_model.g_sensitivity, "g_sensitivity_test": g_test,
+                 "drift": None if q_drift is None else {"random_walk_prior": list(q_drift),
+                                                        "test": "stops' likelihood ratio (benchctl.calib.noise)"},
+                 "temperature": {"modelled": use_temp, "span_k": span, "threshold_k": TEMPERATURE_SPAN_K}}
+    cal = _calibration(best_model, final, sigma, gauge, recording, candidates, time.perf_counter() - t_start)
+    cal.extra["model_selection"].update(selection)
+    if noise_analysis is not None:
+        cal.noise = noise_analysis.to_dict()
+    return cal
 
 
 def covariance_of(model: BatchModel, st: State, A: np.ndarray):
@@ -230,6 +310,7 @@ def covariance_of(model: BatchModel, st: State, A: np.ndarray):
 def _calibration(model: BatchModel, fit: FitResult, sigma, gauge, recording, candidates, seconds) -> Calibration:
     st = fit.state
     S_f, b_f, S_w, b_w, r, cov, inv = covariance_of(model, st, fit.A)
+    extras = model.extras
     n = sum(s.n for s in model.segments)
     rms = np.sqrt(fit.rss / n)
     spins = [k for k, s in enumerate(model.segments) if s.kind == "spin"]
@@ -251,6 +332,9 @@ def _calibration(model: BatchModel, fit: FitResult, sigma, gauge, recording, can
             source["run"] = str(getattr(recording, key))
             break
     return Calibration(S_f=S_f, b_f=b_f, S_w=S_w, b_w=b_w, gauge=gauge, method="mle", lever_arm_m=r,
+                       G=extras.get("G"), temp_coeff_f=extras.get("k_f"), temp_coeff_w=extras.get("k_w"),
+                       temp_ref_c=model.temp_ref if model.temperature else None,
+                       bias_path=model.bias_path(st, inv),
                        covariance=cov,
                        residuals={"accel_rms": float(np.sqrt(np.mean(rms[:3] ** 2))),
                                   "gyro_rms": float(np.sqrt(np.mean(rms[3:] ** 2)))},

@@ -29,6 +29,30 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sigma-f", type=float, default=1e-3, help="accelerometer white noise per sample, m/s^2")
     p.add_argument("--sigma-w", type=float, default=1e-3, help="gyro white noise per sample, rad/s")
     p.add_argument("--fixture-deg", type=float, default=2.0, help="1-sigma fixture error per axis, deg")
+    p.add_argument("--g-sensitivity", type=float, default=0.0, metavar="X",
+                   help="gyro g-sensitivity G, entries ~ N(0, X) (rad/s)/(m/s^2) (0.1 deg/s/g is about 1.8e-4)")
+    p.add_argument("--bias-rw", type=_pair, default=(0.0, 0.0), metavar="F[,W]",
+                   help="bias random walk of the accelerometers (m/s^2/sqrt(s)) and gyros (rad/s/sqrt(s)); one "
+                   "number for both")
+    p.add_argument("--self-heating", type=float, default=0.0, metavar="K",
+                   help="the IMU warms by K kelvin from power-on (time constant 300 s); its biases follow with "
+                   "random temperature coefficients")
+    p.add_argument("--temp-coeff", type=_pair, default=None, metavar="F,W",
+                   help="1-sigma of the bias temperature coefficients, m/s^2/K and rad/s/K (default by grade)")
+    p.add_argument("--accel-range", type=float, default=None, metavar="M_S2",
+                   help="accelerometer measurement range, m/s^2 (outputs saturate, status bits 8-10 set)")
+    p.add_argument("--gyro-range", type=float, default=None, metavar="RAD_S",
+                   help="gyro measurement range, rad/s (outputs saturate, status bits 11-13 set)")
+
+
+def _pair(text: str) -> tuple[float, float]:
+    try:
+        values = [float(x) for x in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected F or F,W (numbers), got {text!r}") from None
+    if len(values) not in (1, 2) or any(v < 0 for v in values):
+        raise argparse.ArgumentTypeError(f"expected one or two non-negative numbers, got {text!r}")
+    return (values[0], values[-1])
 
 
 def run(args: argparse.Namespace) -> int:
@@ -37,7 +61,9 @@ def run(args: argparse.Namespace) -> int:
         recording, truth = simulate_procedure(
             procedure, seed=args.seed, grade=args.grade, earth_rate=args.earth_rate, tilt_deg=args.tilt_deg,
             lever_arm_m=args.lever_arm, wobble_rad=args.wobble, sigma_f=args.sigma_f, sigma_w=args.sigma_w,
-            fixture_deg=args.fixture_deg)
+            fixture_deg=args.fixture_deg, g_sensitivity=args.g_sensitivity, bias_rw=args.bias_rw,
+            self_heating_k=args.self_heating, temp_coeff=args.temp_coeff, accel_range=args.accel_range,
+            gyro_range=args.gyro_range)
     except (ProcedureError, ValueError) as exc:
         print(f"benchctl simulate: {exc}", file=sys.stderr)
         return 2
