@@ -2,32 +2,70 @@
 
 Methods: ``fft`` (spectral, closed form), ``ekf`` (generalized Kalman filter), ``mle`` (maximum likelihood,
 started from the FFT solution unless ``--init`` says otherwise) and ``auto`` (FFT, then maximum likelihood).
+
+Every method runs between the same checks (benchctl.calib.sanity): clipped samples are left out and counted (a
+segment ruined by clipping, or a spin beyond the gyro's range, is refused by name), data in the wrong units are
+refused naming the likely unit, the stops' noise is analysed (benchctl.calib.noise: Allan deviation, drift
+test) and goes into the result; a result that did not converge or whose residuals disagree with that noise is
+refused (:class:`benchctl.calib.sanity.ResultRejected`), never returned.
 """
 
 from __future__ import annotations
 
 from benchctl.calib.model import Calibration
+from benchctl.errors import BenchctlError
 
 METHODS = ("auto", "fft", "ekf", "mle")
+OPTION = {"auto": "auto", "on": True, "off": False, True: True, False: False}
 
 
-class SolveError(RuntimeError):
+class SolveError(BenchctlError, RuntimeError):
     """A solver could not produce a result (not observable, diverged); the message says what to try."""
 
 
 def solve_recording(recording, method: str = "auto", gauge: str = "symmetric", init: str | Calibration = "auto",
-                    lever_arm: bool | str = "auto", noise: tuple[float, float] | None = None) -> Calibration:
+                    lever_arm: bool | str = "auto", noise: tuple[float, float] | None = None,
+                    g_sensitivity: bool | str = "auto", drift: bool | str = "auto",
+                    temperature: bool | str = "auto", warn=None) -> Calibration:
     """Calibrate one recording. ``init``: 'nominal', 'fft', 'auto' (the method's own default) or a Calibration.
-    ``noise``: (sigma_f m/s^2, sigma_w rad/s) white noise per sample for the EKF (default: from the stops)."""
+    ``noise``: (sigma_f m/s^2, sigma_w rad/s) white noise per sample for the EKF (default: from the stops).
+    g_sensitivity, drift, temperature: True, False or "auto" (the ML solver's tests, benchctl.calib.mle).
+    ``warn``: called with a line for the console when the pipeline changes course (auto's fallback); the lines
+    are also kept in ``extra.warnings``."""
+    from benchctl.calib import sanity
     from benchctl.calib.fft import solve_fft
+    from benchctl.calib.noise import analyse_noise
 
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    g_sensitivity, drift, temperature = (OPTION[x] for x in (g_sensitivity, drift, temperature))
+    warnings: list[str] = []
+
+    def note(line: str) -> None:
+        warnings.append(line)
+        if warn is not None:
+            warn(line)
+
+    usable, clip_report = sanity.screen_clipping(recording)
+    full = recording
+    recording = sanity.without_samples(recording, usable)
+    if clip_report["samples"]:
+        note(f"{clip_report['samples']} clipped samples left out of the solve")
+    sanity.check_units(recording)
+    noise_analysis = analyse_noise(recording)
+    if method in ("fft", "ekf") and (g_sensitivity is True or drift is True):
+        raise ValueError(f"--g-sensitivity on and --drift on need --method mle or auto (the {method} solver "
+                         "does not model them)")
     if method == "fft":
         cal = solve_fft(recording, gauge=gauge, lever_arm=lever_arm)
     elif method == "ekf":
         from benchctl.calib.ekf import solve_ekf
 
+        sanity.check_motion(recording)
+        if not usable.all():
+            raise sanity.InputError(f"{full.path}: {clip_report['samples']} clipped samples: the Kalman filter "
+                                    "integrates the gyros through every mounting and cannot leave them out; use "
+                                    "--method mle")
         start = solve_fft(recording, lever_arm=False) if init == "fft" else (
             init if isinstance(init, Calibration) else None)
         cal = solve_ekf(recording, gauge=gauge, init=start, lever_arm=bool(lever_arm is True), noise=noise)
@@ -36,6 +74,7 @@ def solve_recording(recording, method: str = "auto", gauge: str = "symmetric", i
         from benchctl.calib.mle import solve_mle
 
         pipeline = "fft -> mle"
+        fft_refusal = None
         if isinstance(init, Calibration):
             start, pipeline = init, "given start -> mle"
         elif init == "nominal":
@@ -45,10 +84,26 @@ def solve_recording(recording, method: str = "auto", gauge: str = "symmetric", i
                 start = solve_fft(recording, lever_arm=lever_arm)
             except FftRefused as exc:
                 # e.g. a stop that is not at rest: the ML fit (which converges from nominal values on these
-                # plans) is still tried, and the result says so
-                start, pipeline = None, f"fft refused ({exc}) -> mle from nominal start"
-        cal = solve_mle(recording, init=start, gauge=gauge, lever_arm=lever_arm)
+                # plans) is still tried, and the console and the result say so
+                start, pipeline, fft_refusal = None, f"fft refused ({exc}) -> mle from nominal start", exc
+                note(f"{method}: the FFT refused this recording ({exc}); falling back to maximum likelihood "
+                     "from the nominal start")
+        try:
+            cal = solve_mle(recording, init=start, gauge=gauge, lever_arm=lever_arm, g_sensitivity=g_sensitivity,
+                            drift=drift, temperature=temperature, noise_analysis=noise_analysis)
+            cal.extra["result_check"] = sanity.check_result(cal, noise_analysis)
+        except (ValueError, RuntimeError) as exc:
+            if fft_refusal is None:
+                raise
+            raise SolveError(f"{method}: the FFT refused the recording ({fft_refusal}) and the fallback, maximum "
+                             f"likelihood from the nominal start, failed too: {exc}") from None
         cal.extra["pipeline"] = pipeline
+    cal.extra.setdefault("result_check", sanity.check_result(cal, noise_analysis))
+    if noise_analysis is not None:
+        cal.noise = noise_analysis.to_dict()
+    cal.extra["clipping"] = clip_report
+    if warnings:
+        cal.extra["warnings"] = warnings
     imu = recording.meta.get("imu") or {}
     cal.imu = {k: imu[k] for k in ("serial", "model") if k in imu}
     cal.source = {"run": str(recording.path), "created": recording.meta.get("created")}

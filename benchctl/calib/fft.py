@@ -495,7 +495,9 @@ def solve_fft(recording, gauge: str = "symmetric", lever_arm: bool | str = "auto
         sol = least_squares(model.residuals, x0, method="lm", x_scale="jac", xtol=1e-14, ftol=1e-14, gtol=1e-14,
                             max_nfev=100 * (model.n + 1))
         x, J, res = sol.x, sol.jac, sol.fun
+        converged = bool(sol.status > 0)
     else:
+        converged = None
         x = x0
         res = model.residuals(x)
         J = _numeric_jacobian(model.residuals, x)
@@ -523,7 +525,8 @@ def solve_fft(recording, gauge: str = "symmetric", lever_arm: bool | str = "auto
         residuals={"accel_rms": float(np.sqrt(np.mean(sigma_f**2))),
                    "gyro_rms": float(np.sqrt(np.mean(sigma_w**2)))},
         extra={"tilt_rad": float(np.arcsin(gsb / g)), "spin_rates_rad_s": [s.rate for s in spins],
-               "feature_chi2": chi2, "lever_arm_estimated": lever,
+               "feature_chi2": chi2, "lever_arm_estimated": lever, "converged": converged,
+               "residual_std": np.concatenate([sigma_f, sigma_w]).tolist(),
                "earth_rate_modelled": bool(getattr(site, "earth_rate", False))},
     )
     return cal if gauge == "symmetric" else cal.in_gauge(gauge)

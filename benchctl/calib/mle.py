@@ -212,6 +212,12 @@ def solve_mle(recording, init: Calibration | None = None, gauge: str = "symmetri
     # (candidate models get a pass or two: their weights only need to be near right for the comparison; the
     # chosen model is reweighted to convergence at the end)
     fit, sigma = reweighted(model, levenberg_marquardt(model, st, sigma), sigma, max_passes=2)
+    if not fit.converged:
+        # no extension is tried from a base fit that does not converge: a result is never made of it
+        from benchctl.calib.sanity import ResultRejected
+
+        raise ResultRejected(f"mle: the fit did not converge ({fit.iterations} iterations of Levenberg-Marquardt); "
+                             "no calibration written: check the segments and the units, or try another method")
     penalty = np.log(6 * n)  # BIC cost of one parameter
     candidates = []
     g_test = None
@@ -222,13 +228,21 @@ def solve_mle(recording, init: Calibration | None = None, gauge: str = "symmetri
         m_g = model.with_options(g_sensitivity=True)
         st_g = m_g.adapt_state(fit.state)
         if full_rank(m_g.normal_equations(st_g, np.ones(6))[0]):
-            fit_g, _ = reweighted(m_g, levenberg_marquardt(m_g, st_g, sigma), sigma, max_passes=1)
-            lr = profile_lr(n, fit.rss, fit_g.rss)
+            # the score form of the test first (the Gauss-Newton chi-square drop at the base optimum, the LR to
+            # first order): only a G that passes it is fitted, and the fitted LR decides
+            A, g, _, _ = m_g.normal_equations(st_g, sigma)
+            D = np.sqrt(np.diag(A))
+            D[D == 0] = 1.0
+            score = float((g / D) @ np.linalg.solve(A / np.outer(D, D) + 1e-12 * np.eye(len(D)), g / D))
             crit = float(chi2.isf(G_TEST_ALPHA, 9))
-            g_test = {"test": f"likelihood ratio against chi2(9) at level {G_TEST_ALPHA:g}", "lr": lr,
-                      "critical": crit, "added": bool(lr > crit)}
-            if lr > crit:
-                model, fit = m_g, fit_g
+            g_test = {"test": f"likelihood ratio against chi2(9) at level {G_TEST_ALPHA:g}", "score": score,
+                      "critical": crit, "added": False}
+            if score > 0.5 * crit:
+                fit_g, _ = reweighted(m_g, levenberg_marquardt(m_g, st_g, sigma), sigma, max_passes=1)
+                lr = profile_lr(n, fit.rss, fit_g.rss)
+                g_test.update(lr=lr, added=bool(lr > crit))
+                if lr > crit:
+                    model, fit = m_g, fit_g
         else:
             g_test = {"test": "not identifiable from this plan", "added": False}
 

@@ -195,10 +195,16 @@ def stop_pieces(recording, mask=None, with_temperature: bool = False):
     when ``mask`` (per sample, True = usable) is given; with_temperature: also each stop's temperatures."""
     temp = recording_temperature(recording) if with_temperature else None
     pieces, temps = [], []
+    t = np.asarray(recording.t, float)
     for seg in recording.segments:
-        if seg.kind != "stop":
+        kind = seg.get("kind") if isinstance(seg, dict) else seg.kind
+        if kind != "stop":
             continue
-        sl = recording.segment_samples(seg)
+        if hasattr(recording, "segment_samples"):
+            sl = recording.segment_samples(seg)
+        else:  # a simulator's run: segments as mappings
+            sl = slice(int(np.searchsorted(t, seg["start"] - 1e-9, "left")),
+                       int(np.searchsorted(t, seg["end"] + 1e-9, "right")))
         keep = np.ones(sl.stop - sl.start, bool) if mask is None else mask[sl]
         y = np.hstack([recording.accel[sl], recording.gyro[sl]])[keep]
         if len(y) >= MIN_STOP_SAMPLES:

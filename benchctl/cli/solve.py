@@ -24,6 +24,12 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", help="calibration file to write (default RUN/calibration.yaml, or "
                    "RUN/calibration-METHOD.yaml when the run already has one)")
     p.add_argument("--store", metavar="DB", help="also add the result to this results database (SQLite)")
+    p.add_argument("--g-sensitivity", choices=("auto", "on", "off"), default="auto",
+                   help="estimate the gyros' g-sensitivity G (auto: when a likelihood-ratio test finds it; mle/auto)")
+    p.add_argument("--drift", choices=("auto", "on", "off"), default="auto",
+                   help="model the biases' random walk (auto: when the stops' drift test finds it; mle/auto)")
+    p.add_argument("--temperature", choices=("auto", "on", "off"), default="auto",
+                   help="estimate bias temperature coefficients (auto: when the run spans 2 K or more; mle/auto)")
     p.add_argument("--noise", type=_noise_pair, metavar="SIGMA_F,SIGMA_W",
                    help="ekf: white noise per sample, m/s^2 and rad/s (default: estimated from the stops)")
 
@@ -52,7 +58,9 @@ def run(args: argparse.Namespace) -> int:
         if args.noise and args.method != "ekf":
             print(f"benchctl solve: --noise applies to --method ekf only (got {args.method})", file=sys.stderr)
             return 2
-        cal = solve_recording(recording, args.method, args.gauge, args.init, lever, noise=args.noise)
+        cal = solve_recording(recording, args.method, args.gauge, args.init, lever, noise=args.noise,
+                              g_sensitivity=args.g_sensitivity, drift=args.drift, temperature=args.temperature,
+                              warn=lambda line: print(f"benchctl solve: warning: {line}", file=sys.stderr))
     except (NotObservable, SolveError, RuntimeError, ValueError) as exc:
         print(f"benchctl solve: {args.method}: {exc}", file=sys.stderr)
         return 2
