@@ -1,0 +1,122 @@
+"""Every solver against the Cramer-Rao bound and its own sigma: a fast, seeded Monte Carlo per solver (issue 16).
+
+For each solver a short plan (the paper's three mountings, every stop and spin 10 s) is simulated with fresh
+truth per seed; the check fails when any J (J1-J3 of both triads, after the gauge is removed) is more than 30 %
+above the bound of the model the solver fits, or when the RMS of error / reported sigma over every parameter
+and seed leaves 0.8-1.2 (the sigma is then not honest). With n seeds and 3-6 entries per J the RMS of unbiased
+errors scatters by about 1/sqrt(6 n) to 1/sqrt(2 n) (6-10 % at n = 25): 1.3 is 3-5 of those sigmas above a
+solver that reaches the bound. Each check is shown to fail on a deliberately degraded solver (twice the noise
+at its input: J twice the bound; a sigma scaled by 1/2: RMS error/sigma about 2), so the suite no longer
+passes a 2x worse solver. The solvers never read sim-truth.yaml: the truth is held here only.
+"""
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from benchctl.calib.crlb import crlb_for_procedure
+from benchctl.calib.model import j_metrics, normalised_errors, parameter_errors
+from benchctl.procedure import load_procedure
+from benchctl.simulate import simulate_procedure
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = load_procedure(ROOT / "procedures" / "paper-T40.yaml")
+J_FACTOR = 1.3
+Z_BAND = (0.8, 1.2)
+KEYS = [(t, j) for t in ("accelerometer", "gyroscope") for j in ("J1", "J2", "J3")]
+
+
+def shortened(proc, seconds):
+    return replace(proc, mountings=tuple(
+        replace(m, steps=tuple(replace(s, duration_s=float(seconds)) for s in m.steps)) for m in proc.mountings))
+
+
+PLAN = shortened(PAPER, 10)
+
+
+def monte_carlo(solve, seeds, **sim):
+    """(J of the trials, RMS of error/sigma over all parameters and trials) of ``solve`` on simulated runs."""
+    errors, z = [], []
+    for seed in seeds:
+        rec, truth = simulate_procedure(PLAN, seed=seed, **sim)
+        cal = solve(rec)
+        errors.append(parameter_errors(cal, truth))
+        z.append(normalised_errors(cal, truth))
+    return j_metrics(errors), float(np.sqrt(np.mean(np.concatenate(z) ** 2)))
+
+
+def failures(J, z_rms, bound) -> list[str]:
+    """What the check refuses (empty: the solver is efficient and honest)."""
+    out = [f"{t} {j}: {J[t][j] / bound[t][j]:.2f}x the bound" for t, j in KEYS
+           if J[t][j] > J_FACTOR * bound[t][j]]
+    if not Z_BAND[0] <= z_rms <= Z_BAND[1]:
+        out.append(f"RMS error/sigma {z_rms:.2f} outside {Z_BAND}")
+    return out
+
+
+def doubled_noise(rec, seed=0):
+    """The same recording with as much white noise again times sqrt(3): twice the noise at the solver's input."""
+    rng = np.random.default_rng(seed)
+    sf, sw = rec.meta["simulation"]["sigma_f"], rec.meta["simulation"]["sigma_w"]
+    return replace(rec, accel=rec.accel + np.sqrt(3) * sf * rng.standard_normal(rec.accel.shape),
+                   gyro=rec.gyro + np.sqrt(3) * sw * rng.standard_normal(rec.gyro.shape))
+
+
+def halved_sigma(cal):
+    cal.covariance = cal.covariance / 4.0
+    cal._stds_from_covariance()
+    return cal
+
+
+def _fft(rec):
+    from benchctl.calib.fft import solve_fft
+
+    return solve_fft(rec, lever_arm=False)
+
+
+def _mle(rec, **kw):
+    from benchctl.calib.fft import solve_fft
+    from benchctl.calib.mle import solve_mle
+
+    kw = {"lever_arm": False, "harmonics": 0, "g_sensitivity": False, "drift": False, **kw}
+    return solve_mle(rec, solve_fft(rec, lever_arm=False), **kw)
+
+
+def _ekf(rec):
+    from benchctl.calib.ekf import solve_ekf
+
+    return solve_ekf(rec)
+
+
+SOLVERS = {"fft": (_fft, range(2000, 2030)), "mle": (_mle, range(2100, 2125)), "ekf": (_ekf, range(2200, 2220))}
+
+
+@pytest.mark.parametrize("name", sorted(SOLVERS))
+def test_solver_reaches_the_bound_with_an_honest_sigma_and_a_degraded_one_fails(name):
+    solve, seeds = SOLVERS[name]
+    bound = crlb_for_procedure(PLAN).J
+    J, z_rms = monte_carlo(solve, seeds)
+    assert not failures(J, z_rms, bound), (name, failures(J, z_rms, bound))
+    # the same check on a degraded solver: twice the noise at its input ...
+    few = list(seeds)[:8]
+    J2, z2 = monte_carlo(lambda rec: solve(doubled_noise(rec)), few)
+    assert any("the bound" in f for f in failures(J2, z2, bound)), (name, J2)
+    # ... and a sigma scaled by 1/2
+    _, z3 = monte_carlo(lambda rec: halved_sigma(solve(rec)), few)
+    assert any("error/sigma" in f for f in failures(J, z3, bound)), (name, z3)
+
+
+def test_mle_with_g_sensitivity_and_drift_reaches_the_extended_bound_with_an_honest_sigma():
+    """The ML solver with the sensor errors of issue 16 (G entries ~ N(0, 1e-4), bias random walk 2e-5 per
+    sqrt(s) on both triads), its model chosen by its own tests: J within 1.3x of the bound of the extended model
+    (same G, the random-walk prior the stops show), sigma honest; the white-noise model on the same data is not."""
+    sim = dict(g_sensitivity=1e-4, bias_rw=(2e-5, 2e-5))
+    seeds = range(2300, 2320)
+    J, z_rms = monte_carlo(lambda rec: _mle(rec, g_sensitivity="auto", drift="auto"), seeds, **sim)
+    bound = crlb_for_procedure(PLAN, g_sensitivity=True, drift=(2e-5, 2e-5)).J
+    assert not failures(J, z_rms, bound), failures(J, z_rms, bound)
+    # the model of the ideal sensor on the same data: its sigma is far too small
+    _, z_plain = monte_carlo(lambda rec: _mle(rec), list(seeds)[:8], **sim)
+    assert z_plain > 2 * Z_BAND[1]
