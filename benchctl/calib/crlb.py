@@ -31,6 +31,7 @@ import numpy as np
 from benchctl.calib.batch_model import (
     BatchModel, Segment, State, initial_state, noise_from_differences, segments_from_recording, site_of,
 )
+from benchctl.calib.experiment import experiment_from_procedure
 
 NULL_RTOL = 1e-10
 NULL_FRACTION = 1e-3  # share of a parameter (scaled) in the null space above which it is called unobservable
@@ -240,35 +241,30 @@ def _nominal_mounting(axis: str) -> np.ndarray:
 
 def plan_geometry(procedure, harmonics: int = 0):
     """Model segments and the nominal parameter point of a planned procedure: S = I, b = 0, nominal mounting
-    frames for the axes, the commanded rates, and table angles carried through every ramp, settle and hold
-    (each mounting starting at angle 0). Returns (segments, state)."""
-    fs = float(procedure.sample_rate_hz)
+    frames for the axes, the commanded rates, and the planned table angles of
+    ``experiment.experiment_from_procedure`` (carried through every ramp, settle and hold, each mounting
+    starting at angle 0). Returns (segments, state)."""
+    exp = experiment_from_procedure(procedure)
+    fs = exp.sample_rate_hz
     segments, C, phi, omega, theta = [], {}, {}, {}, {}
-    for p, mounting in enumerate(procedure.mountings):
-        axis = getattr(mounting, "axis", None)
+    mounting_index = {label: p for p, label in enumerate(exp.mountings)}
+    for label, p in mounting_index.items():
+        axis = exp.mounting_axes.get(label)
         if axis is None:
-            raise ValueError(f"mounting {p + 1} ({getattr(mounting, 'name', '')}): the bound needs the nominal IMU "
+            name = getattr(procedure.mountings[p], "name", "")
+            raise ValueError(f"mounting {p + 1} ({name}): the bound needs the nominal IMU "
                              "axis along the shaft (+x ... -z)")
         C[p] = _nominal_mounting(axis)
-        angle, rate, accel = 0.0, 0.0, 1.0
-        for step in mounting.steps:
-            kind = getattr(step, "kind", "spin" if hasattr(step, "rate_rad_s") else "stop")
-            target = float(step.rate_rad_s) if kind == "spin" else 0.0
-            if kind == "spin":
-                accel = float(getattr(step, "accel_rad_s2", accel))
-            if target != rate:
-                angle += 0.5 * (rate + target) * abs(target - rate) / accel  # constant-acceleration ramp
-            rate = target
-            angle += rate * float(getattr(step, "settle_s", 0.0))
-            n = int(round(float(step.duration_s) * fs))  # samples a recorder keeps of the hold
-            tau = (np.arange(n) - 0.5 * (n - 1)) / fs
-            k = len(segments)
-            segments.append(Segment(mounting=p, kind=kind, tau=tau, rate_cmd=rate, source_index=k))
-            if kind == "spin":
-                phi[k], omega[k] = angle + rate * 0.5 * (n - 1) / fs, rate
-            else:
-                theta[k] = angle
-            angle += rate * float(step.duration_s)
+    for seg in exp.segments:
+        p, n, rate, angle = mounting_index[seg.mounting], seg.n, seg.rate or 0.0, seg.table_angle
+        tau = (np.arange(n) - 0.5 * (n - 1)) / fs
+        k = len(segments)
+        segments.append(Segment(mounting=p, kind=seg.kind, tau=tau, rate_cmd=rate, source_index=k,
+                                t_start=float(seg.start), t_end=float(seg.start + (n - 1) / fs)))
+        if seg.kind == "spin":
+            phi[k], omega[k] = angle + rate * 0.5 * (n - 1) / fs, rate
+        else:
+            theta[k] = angle
     if not segments:
         raise ValueError("the procedure has no steps")
     st = State(K_f=np.eye(3), c_f=np.zeros(3), K_w=np.eye(3), c_w=np.zeros(3), beta=0.0, r=np.zeros(3),
@@ -292,18 +288,23 @@ def _start_angles(n_mountings: int, n_draws: int) -> np.ndarray:
 
 def crlb_for_procedure(procedure, sigma_f: float = 1e-3, sigma_w: float = 1e-3, lever_arm: bool = False,
                        harmonics: int = 0, gauge: str = "symmetric", earth_rate: bool | None = None,
-                       tilt_rad: float = 0.0) -> CrlbResult:
+                       tilt_rad: float = 0.0, g_sensitivity: bool = False,
+                       drift: tuple[float, float] | None = None) -> CrlbResult:
     """The bound on J1-J3 for a planned procedure (benchctl.procedure.Procedure or anything with
     sample_rate_hz, site and mountings of steps), before any bench time is spent. sigma_f (m/s^2) and
     sigma_w (rad/s): white noise per sample. lever_arm / harmonics: bound of the extended model that also
     estimates the lever arm / that many rate harmonics per spin. earth_rate: override the procedure's site;
-    tilt_rad: shaft elevation at which to evaluate (the plan does not know it; 0 by default)."""
+    tilt_rad: shaft elevation at which to evaluate (the plan does not know it; 0 by default).
+    g_sensitivity: the bound when G is estimated too; drift: (q_f, q_w) bias random-walk intensities (per
+    sqrt(s)): the bound of the drift model (per-segment biases with that random-walk prior, the bias being the
+    run's mean; batch_model.BatchModel), on the plan's own clock (ramps, settling and remounts as planned)."""
     segments, st = plan_geometry(procedure, harmonics)
     st.beta = float(tilt_rad)
     site = site_of(procedure)
     if earth_rate is not None:
         site.earth_rate = bool(earth_rate)
-    model = BatchModel(segments, site, gauge, lever_arm=lever_arm, harmonics=harmonics)
+    model = BatchModel(segments, site, gauge, lever_arm=lever_arm, harmonics=harmonics,
+                       g_sensitivity=g_sensitivity, drift=None if drift is None else tuple(map(float, drift)))
     sigma = np.concatenate([np.broadcast_to(np.asarray(sigma_f, float), 3),
                             np.broadcast_to(np.asarray(sigma_w, float), 3)])
     # The table angle at which a mounting starts is not planned; the stops' gravity directions in the IMU
