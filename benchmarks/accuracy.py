@@ -8,6 +8,13 @@ experiment (benchctl.calib.crlb, when present) and the simple sigma/sqrt(N) refe
 
     python benchmarks/accuracy.py --method fft --trials 50
     python benchmarks/accuracy.py --method fft,ekf,mle --trials 100 --variant earth-tilt
+    python benchmarks/accuracy.py --method auto --trials 50 --T 40,160 --variant gsens   # issue 16
+    python benchmarks/accuracy.py --method auto --trials 50 --T 40,160 --variant drift
+
+Variants gsens (gyro g-sensitivity, G entries ~ N(0, 1e-4) (rad/s)/(m/s^2)) and drift (bias random walk 2e-5
+per sqrt(s) on both triads): the bound is that of the extended model (G estimated; per-segment biases with the
+random-walk prior), and the `z RMS` column is the RMS of error / reported sigma over every parameter and trial
+(an honest sigma gives about 1).
 """
 
 from __future__ import annotations
@@ -24,7 +31,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchctl.calib.model import j_metrics, parameter_errors  # noqa: E402
+from benchctl.calib.model import j_metrics, normalised_errors, parameter_errors  # noqa: E402
 from benchctl.procedure import load_procedure  # noqa: E402
 from benchctl.simulate import simulate_procedure  # noqa: E402
 from benchctl.solve import solve_recording  # noqa: E402
@@ -42,7 +49,10 @@ VARIANTS = {  # simulate_procedure keywords, solver lever-arm setting
     "earth-tilt": (dict(earth_rate=True, tilt_deg=1.0), False),
     "lever": (dict(lever_arm_m=0.02), True),
     "wobble": (dict(wobble_rad=1e-3), False),
+    "gsens": (dict(g_sensitivity=1e-4), False),
+    "drift": (dict(bias_rw=(2e-5, 2e-5)), False),
 }
+BOUND_MODEL = {"gsens": dict(g_sensitivity=True), "drift": dict(drift=(2e-5, 2e-5))}
 KEYS = [("accelerometer", "J1"), ("accelerometer", "J2"), ("accelerometer", "J3"),
         ("gyroscope", "J1"), ("gyroscope", "J2"), ("gyroscope", "J3")]
 
@@ -61,9 +71,10 @@ def one_trial(args):
                 cal = solve_fft(recording, lever_arm=lever, refine=False)
             else:
                 cal = solve_recording(recording, method, lever_arm=lever)
-            out[method] = (parameter_errors(cal, truth), time.perf_counter() - t0)
+            z = normalised_errors(cal, truth)
+            out[method] = (parameter_errors(cal, truth), time.perf_counter() - t0, z)
         except Exception as exc:  # a failed trial is counted, not hidden
-            out[method] = (f"{type(exc).__name__}: {exc}", time.perf_counter() - t0)
+            out[method] = (f"{type(exc).__name__}: {exc}", time.perf_counter() - t0, None)
     return out
 
 
@@ -77,7 +88,7 @@ def crlb_row(T: int, variant: str):
     res = crlb_for_procedure(procedure, sigma_f=1e-3, sigma_w=1e-3, lever_arm=lever,
                              earth_rate=sim_kw.get("earth_rate", False),
                              tilt_rad=np.radians(sim_kw.get("tilt_deg", 0.0)),
-                             harmonics=1 if variant == "wobble" else 0)
+                             harmonics=1 if variant == "wobble" else 0, **BOUND_MODEL.get(variant, {}))
     return tuple(res.J[a][j] for a, j in KEYS)
 
 
@@ -122,8 +133,10 @@ def main(argv=None) -> int:
             J = j_metrics(good) if good else None
             row = tuple(J[a][j] for a, j in KEYS) if J else (None,) * 6
             measured[method][T] = row
-            print(f"{T:5d} {method + ' MC':<14} {fmt(row)}   median solve {np.median(times):.3f} s"
-                  + (f", {len(failed)} failed: {failed[0]}" if failed else ""))
+            zs = [r[method][2] for r in results if r[method][2] is not None]
+            z_rms = float(np.sqrt(np.mean(np.concatenate(zs) ** 2))) if zs else float("nan")
+            print(f"{T:5d} {method + ' MC':<14} {fmt(row)}   z RMS {z_rms:.2f}, median solve "
+                  f"{np.median(times):.3f} s" + (f", {len(failed)} failed: {failed[0]}" if failed else ""))
             if bound and J:
                 print(f"{T:5d} {method + ' J/CRLB':<14} " + " ".join(f"{r / b:9.2f}" for r, b in zip(row, bound)))
             if method in PAPER and args.variant == "paper":
