@@ -53,11 +53,11 @@ def solve_recording(recording, method: str = "auto", gauge: str = "symmetric", i
         note(f"{clip_report['samples']} clipped samples left out of the solve")
     sanity.check_units(recording)
     noise_analysis = analyse_noise(recording)
-    if method in ("fft", "ekf") and (g_sensitivity is True or drift is True):
-        raise ValueError(f"--g-sensitivity on and --drift on need --method mle or auto (the {method} solver "
-                         "does not model them)")
+    if (method == "ekf" and g_sensitivity is True) or (method in ("fft", "ekf") and drift is True):
+        raise ValueError(f"the {method} solver does not model {'the drift' if drift is True else 'G'}: use "
+                         "--method mle or auto")
     if method == "fft":
-        cal = solve_fft(recording, gauge=gauge, lever_arm=lever_arm)
+        cal = solve_fft(recording, gauge=gauge, lever_arm=lever_arm, g_sensitivity=g_sensitivity)
     elif method == "ekf":
         from benchctl.calib.ekf import solve_ekf
 

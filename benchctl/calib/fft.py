@@ -341,17 +341,22 @@ def _body_up_and_earth(S_f, b_f, stop, a, C_ns, omega_n):
 # ----------------------------------------------------------------------------------------------- polish
 class _FeatureModel:
     """Feature-level ML (algorithms.md 5.1): unknowns are S_f (6, symmetric gauge), b_f, g sin(beta), [r],
-    S_w (9), b_w, each mounting's shaft axis (2 tangent angles), each spin's phase, each stop's angle."""
+    S_w (9), b_w, [G (9)], each mounting's shaft axis (2 tangent angles), each spin's phase, each stop's angle.
 
-    def __init__(self, feats: Features, g, sigma_f, sigma_w, axes0, lever_arm, C_ns_fn, omega_n):
-        self.f, self.g, self.lever = feats, g, lever_arm
+    With the g-sensitivity G (w = S_w w' + b_w + G f): the spins' gyro DC carries G f_dc, the stops' gyro
+    means G f_stop, and the gyros' first harmonic (F4) is S_w^-1 (Omega_perp harmonic - G g_perp (u, v)), with
+    the Earth rate across the shaft (components a, b along s2, s3) turning like gravity: R_Omega = a u - s b v,
+    I_Omega = s b u + a v (s: the spin's direction)."""
+
+    def __init__(self, feats: Features, g, sigma_f, sigma_w, axes0, lever_arm, C_ns_fn, omega_n, g_sens=False):
+        self.f, self.g, self.lever, self.g_sens = feats, g, lever_arm, g_sens
         self.sf, self.sw = sigma_f, sigma_w
         self.mountings = sorted(axes0)
         self.axes0 = axes0
         self.tangent = {m: _perp_basis(axes0[m]) for m in self.mountings}
         self.ref = {m: self.tangent[m][0] for m in self.mountings}
         self.C_ns_fn, self.omega_n = C_ns_fn, omega_n
-        self.n_global = 6 + 3 + 1 + (3 if lever_arm else 0) + 9 + 3
+        self.n_global = 6 + 3 + 1 + (3 if lever_arm else 0) + 9 + 3 + (9 if g_sens else 0)
         self.n = self.n_global + 2 * len(self.mountings) + len(feats.spins) + len(feats.stops)
 
     def unpack(self, x):
@@ -363,6 +368,10 @@ class _FeatureModel:
         i += 3 if self.lever else 0
         S_w = x[i:i + 9].reshape(3, 3); i += 9
         b_w = x[i:i + 3]; i += 3
+        G = np.zeros((3, 3))
+        if self.g_sens:
+            G = x[i:i + 9].reshape(3, 3); i += 9
+        self.G = G
         axes = {}
         for m in self.mountings:
             t1, t2 = self.tangent[m]
@@ -375,8 +384,10 @@ class _FeatureModel:
         S_f, b_f, gsb, r, S_w, b_w, axes, phases, angles = self.unpack(x)
         g_perp = np.sqrt(max(self.g**2 - gsb**2, 1e-12))
         Sf_inv, Sw_inv = np.linalg.inv(S_f), np.linalg.inv(S_w)
+        G = self.G
         C_ns = self.C_ns_fn(gsb / self.g)
         u_along = C_ns[:, 0] @ self.omega_n
+        u_a, u_b = C_ns[:, 1] @ self.omega_n, C_ns[:, 2] @ self.omega_n
         out = []
         for s, ph in zip(self.f.spins, phases):
             a = axes[s.mounting]
@@ -386,9 +397,16 @@ class _FeatureModel:
             r_perp = r - a * (a @ r)
             k_h = np.sqrt(s.n / 2.0) / self.sf
             k_0 = np.sqrt(s.n) / self.sf
+            f_dc = gsb * a - s.rate**2 * r_perp
             out += [(s.R - Sf_inv @ (g_perp * u)) * k_h, (s.I - Sf_inv @ (g_perp * v)) * k_h,
-                    (s.A - Sf_inv @ (gsb * a - s.rate**2 * r_perp - b_f)) * k_0,
-                    (s.W - Sw_inv @ ((s.direction * s.rate + u_along) * a - b_w)) * np.sqrt(s.n) / self.sw]
+                    (s.A - Sf_inv @ (f_dc - b_f)) * k_0,
+                    (s.W - Sw_inv @ ((s.direction * s.rate + u_along) * a - b_w - G @ f_dc)) * np.sqrt(s.n) / self.sw]
+            if self.g_sens:
+                k_hw = np.sqrt(s.n / 2.0) / self.sw
+                R_om = u_a * u - s.direction * u_b * v
+                I_om = s.direction * u_b * u + u_a * v
+                out += [(s.Rw - Sw_inv @ (R_om - G @ (g_perp * u))) * k_hw,
+                        (s.Iw - Sw_inv @ (I_om - G @ (g_perp * v))) * k_hw]
         for s, th in zip(self.f.stops, angles):
             a = axes[s.mounting]
             m2, m3 = _perp_basis(a, self.ref[s.mounting])
@@ -396,7 +414,7 @@ class _FeatureModel:
             C_zs = np.column_stack([a, m2, m3]) @ _rot_x(th).T
             w_z = C_zs @ C_ns.T @ self.omega_n
             out += [(s.f - Sf_inv @ (f_z - b_f)) * np.sqrt(s.n) / self.sf,
-                    (s.w - Sw_inv @ (w_z - b_w)) * np.sqrt(s.n) / self.sw]
+                    (s.w - Sw_inv @ (w_z - b_w - G @ f_z)) * np.sqrt(s.n) / self.sw]
         return np.concatenate(out)
 
 
@@ -420,12 +438,28 @@ def _initial_phases(model: _FeatureModel, S_f, gsb, axes):
 
 
 # ----------------------------------------------------------------------------------------------- entry point
+G_TEST_ALPHA = 1e-3
+
+
+def _polish(model: _FeatureModel, x0: np.ndarray, refine: bool):
+    """(x, J, residuals, converged) of the feature-level weighted least squares from x0 (refine False: x0)."""
+    if not refine:
+        return x0, _numeric_jacobian(model.residuals, x0), model.residuals(x0), None
+    # Started from the closed form, this converges in a few iterations; the cap bounds a bad recording.
+    sol = least_squares(model.residuals, x0, method="lm", x_scale="jac", xtol=1e-14, ftol=1e-14, gtol=1e-14,
+                        max_nfev=100 * (model.n + 1))
+    return sol.x, sol.jac, sol.fun, bool(sol.status > 0)
+
+
 def solve_fft(recording, gauge: str = "symmetric", lever_arm: bool | str = "auto", refine: bool = True,
-              features: Features | None = None) -> Calibration:
+              features: Features | None = None, g_sensitivity: bool | str = False) -> Calibration:
     """Calibrate a recording with the spectral method; returns a Calibration with 1-sigma uncertainties.
 
     lever_arm: True, False or "auto" (estimate it when the plan separates it from the bias and the tilt).
     refine: follow the closed form with the feature-level weighted least squares (default).
+    g_sensitivity: True, False or "auto": the gyros' G from the gyro first harmonics of the spins and the
+    stops' angles (:class:`_FeatureModel`), started at G = 0; "auto" keeps it when the feature chi-square drops
+    by more than the chi^2(9) critical value at G_TEST_ALPHA (a likelihood-ratio test on the features).
     """
     exp = as_experiment(recording)
     site = exp.site
@@ -463,48 +497,57 @@ def solve_fft(recording, gauge: str = "symmetric", lever_arm: bool | str = "auto
     S_w, b_w = fit_gyro(spins, stops, axes, C_ns[:, 0] @ omega_n, earth_stops)
 
     sigma_f, sigma_w = feats.noise()
-    model = _FeatureModel(feats, g, sigma_f, sigma_w, axes, lever, lambda sb: stand_to_nav(azimuth, sb), omega_n)
+    C_ns_fn = lambda sb: stand_to_nav(azimuth, sb)  # noqa: E731
+    model = _FeatureModel(feats, g, sigma_f, sigma_w, axes, lever, C_ns_fn, omega_n)
     phases, angles = _initial_phases(model, S_f, gsb, axes)
     x0 = np.concatenate([[S_f[0, 0], S_f[1, 1], S_f[2, 2], S_f[0, 1], S_f[0, 2], S_f[1, 2]], b_f, [gsb],
                          r if lever else [], S_w.ravel(), b_w, np.zeros(2 * len(model.mountings)), phases, angles])
-    if refine:
-        # Started from the closed form, this converges in a few iterations; the cap bounds a bad recording.
-        sol = least_squares(model.residuals, x0, method="lm", x_scale="jac", xtol=1e-14, ftol=1e-14, gtol=1e-14,
-                            max_nfev=100 * (model.n + 1))
-        x, J, res = sol.x, sol.jac, sol.fun
-        converged = bool(sol.status > 0)
-    else:
-        converged = None
-        x = x0
-        res = model.residuals(x)
-        J = _numeric_jacobian(model.residuals, x)
+    x, J, res, converged = _polish(model, x0, refine)
+    off = 10 + (3 if lever else 0)
+    g_test = None
+    if g_sensitivity is not False:
+        from scipy.stats import chi2 as chi2_dist
+
+        model_g = _FeatureModel(feats, g, sigma_f, sigma_w, axes, lever, C_ns_fn, omega_n, g_sens=True)
+        with_g = lambda v: np.insert(v, off + 12, np.zeros(9))  # noqa: E731  (G = 0 after b_w)
+        xg, Jg, resg, conv_g = _polish(model_g, with_g(x), refine)
+        chi_0 = float(np.sum(model_g.residuals(with_g(x)) ** 2))  # the model without G on the same features
+        lr = chi_0 - float(resg @ resg)
+        crit = float(chi2_dist.isf(G_TEST_ALPHA, 9))
+        keep = g_sensitivity is True or lr > crit
+        g_test = {"test": f"feature chi-square drop against chi2(9) at level {G_TEST_ALPHA:g}", "lr": lr,
+                  "critical": crit, "added": bool(keep)}
+        if keep:
+            model, x, J, res, converged = model_g, xg, Jg, resg, conv_g
     cov_x = _covariance(J, model.n, feats)
     S_f, b_f, gsb, r, S_w, b_w, axes, phases, angles = model.unpack(x)
+    G = model.G.copy() if model.g_sens else None
 
-    # covariance of the file's parameter vector (S_f 9, b_f, S_w 9, b_w, [r]) from the solver's unknowns
-    n_out = 27 if lever else 24
+    # covariance of the file's parameter vector (S_f 9, b_f, S_w 9, b_w, [r], [G]) from the solver's unknowns
+    n_out = 24 + (3 if lever else 0) + (9 if model.g_sens else 0)
     D = np.zeros((n_out, model.n))
     sym_index = [[0, 3, 4], [3, 1, 5], [4, 5, 2]]
     for i in range(3):
         for j in range(3):
             D[3 * i + j, sym_index[i][j]] = 1.0
     D[9:12, 6:9] = np.eye(3)
-    off = 10 + (3 if lever else 0)
     D[12:24, off:off + 12] = np.eye(12)
     if lever:
         D[24:27, 10:13] = np.eye(3)
+    if model.g_sens:
+        D[n_out - 9:, off + 12:off + 21] = np.eye(9)
     cov = D @ cov_x @ D.T
 
     chi2 = float(res @ res) / max(res.size - model.n, 1)
     cal = Calibration(
         S_f=S_f, b_f=b_f, S_w=S_w, b_w=b_w, gauge="symmetric", method="fft",
-        lever_arm_m=r if lever else None, covariance=cov,
+        lever_arm_m=r if lever else None, G=G, covariance=cov,
         residuals={"accel_rms": float(np.sqrt(np.mean(sigma_f**2))),
                    "gyro_rms": float(np.sqrt(np.mean(sigma_w**2)))},
         extra={"tilt_rad": float(np.arcsin(gsb / g)), "spin_rates_rad_s": [s.rate for s in spins],
                "feature_chi2": chi2, "lever_arm_estimated": lever, "converged": converged,
                "residual_std": np.concatenate([sigma_f, sigma_w]).tolist(),
-               "earth_rate_modelled": bool(getattr(site, "earth_rate", False))},
+               "earth_rate_modelled": bool(getattr(site, "earth_rate", False)), "g_sensitivity_test": g_test},
     )
     return cal if gauge == "symmetric" else cal.in_gauge(gauge)
 
