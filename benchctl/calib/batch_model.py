@@ -487,19 +487,22 @@ class BatchModel:
         W2 = wt**2
         nn = slice(L, L + m)
         for X, P, idx, ch0 in ((X_f, Pf, self.idx_f, 0), (X_w, Pw, self.idx_w, 3)):
+            w2 = W2[ch0:ch0 + 3]
+            p = X.shape[1]
             XtX = X.T @ X
+            Pw2 = P * w2[None, :, None]
+            XtP = (X.T @ Pw2.reshape(n, 3 * m)).reshape(p, 3, m)  # channel i's block: [:, i, :] (weighted)
+            A[nn, nn] += P.reshape(-1, m).T @ Pw2.reshape(-1, m)
+            if res is not None:
+                rw = res[:, ch0:ch0 + 3] * w2  # (N,3)
+                XtR = X.T @ rw
+                gvec[nn] += rw.ravel() @ P.reshape(-1, m)
             for i in range(3):
-                w2 = W2[ch0 + i]
-                Pi = P[:, i, :]
-                XtP = X.T @ Pi
-                A[np.ix_(idx[i], idx[i])] += w2 * XtX
-                A[idx[i], nn] += w2 * XtP
-                A[nn, idx[i]] += w2 * XtP.T
-                A[nn, nn] += w2 * (Pi.T @ Pi)
+                A[np.ix_(idx[i], idx[i])] += w2[i] * XtX
+                A[idx[i], nn] += XtP[:, i, :]
+                A[nn, idx[i]] += XtP[:, i, :].T
                 if res is not None:
-                    rw = res[:, ch0 + i] * w2
-                    gvec[idx[i]] += X.T @ rw
-                    gvec[nn] += Pi.T @ rw
+                    gvec[idx[i]] += XtR[:, i]
         Tfull = np.zeros((L + m, self.n_lin + m))
         Tfull[:L, :self.n_lin] = self.T_lin
         Tfull[L:, self.n_lin:] = np.eye(m)
