@@ -124,3 +124,21 @@ def test_mle_with_g_sensitivity_and_drift_reaches_the_extended_bound_with_an_hon
     # the model of the ideal sensor on the same data: its sigma is far too small
     _, z_plain = monte_carlo(lambda rec: _mle(rec), list(seeds)[:4], plan=PAPER, **sim)
     assert rms(z_plain) > 2 * Z_BAND[1]
+
+
+@pytest.mark.parametrize("method", ["fft", "ekf", "mle"])
+def test_no_solver_reads_the_truth_a_decoy_changes_nothing(tmp_path, capsys, method):
+    from benchctl.calib.model import Calibration
+    from benchctl.cli import main
+    from benchctl.recording import write_recording
+
+    rec, truth = simulate_procedure(PLAN, seed=2400)
+    run = tmp_path / "run"
+    write_recording(run, rec.meta, rec.t, rec.accel, rec.gyro, rec.segments, extra=rec.extra)
+    assert main(["solve", str(run), "--method", method, "--out", str(tmp_path / "a.yaml")]) == 0
+    decoy = replace(truth, S_f=2 * truth.S_f, b_w=truth.b_w + 1.0, covariance=None)
+    decoy.write(run / "sim-truth.yaml")
+    assert main(["solve", str(run), "--method", method, "--out", str(tmp_path / "b.yaml")]) == 0
+    capsys.readouterr()
+    a, b = Calibration.read(tmp_path / "a.yaml"), Calibration.read(tmp_path / "b.yaml")
+    assert np.array_equal(a.vector(), b.vector()) and np.array_equal(a.S_f_std, b.S_f_std)
