@@ -129,13 +129,16 @@ def imucal_as_turntable_run(tmp_path, unit_rad: bool = True) -> Path:
 
 def test_a_fit_that_does_not_match_the_noise_is_never_written(tmp_path, capsys):
     """imucal's real Ferraris session, laid out as a turntable run, is not a turntable run: the fallback fit
-    used to write an accelerometer scale of +13 980 565 ppm and exit 0."""
+    used to write an accelerometer scale of +13 980 565 ppm and exit 0. ``auto`` now takes it to the
+    multi-position solver (its spins are single turns); the turntable model, asked for by name, refuses it."""
     run = imucal_as_turntable_run(tmp_path)
-    code, text = solve(run, capsys)
+    code, text = solve(run, capsys, "--method", "mle")
     assert code == EXIT_ABORTED
     assert "falling back to maximum likelihood" in text  # the fallback says so on the console
     assert "failed too" in text and ("residuals do not match the noise" in text or "did not converge" in text)
     assert not (run / "calibration.yaml").exists()
+    code, text = solve(run, capsys)
+    assert code == 0 and "multipos" in (run / "calibration.yaml").read_text()
     # as recorded (gyro in deg/s), the unit is named first
     raw = imucal_as_turntable_run(tmp_path / "degrees", unit_rad=False)
     code, text = solve(raw, capsys)

@@ -13,9 +13,12 @@ from benchctl.solve import METHODS, SolveError, solve_recording, trace_record
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
-    p.add_argument("run", help="run directory (benchctl-recording/1)")
+    p.add_argument("run", help="run directory (benchctl-recording/1, or a several-DUT run: each RUN/<serial>/ is "
+                               "solved)")
     p.add_argument("--method", choices=METHODS, default="auto",
-                   help="solver (default: auto = FFT, then maximum likelihood from it)")
+                   help="solver (default: auto = FFT, then maximum likelihood from it, on a turntable recording; "
+                   "multipos, the multi-position solver, on any other: poses and rotations, a vertical shaft, "
+                   "short spins)")
     p.add_argument("--gauge", choices=GAUGES, default="symmetric", help="frame convention of the result")
     p.add_argument("--init", choices=("auto", "nominal", "fft"), default="auto",
                    help="starting point of the iterative solvers (ekf default: nominal; mle: fft)")
@@ -23,7 +26,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                    help="estimate the accelerometer offset from the shaft (auto: when the plan separates it)")
     p.add_argument("--out", help="calibration file to write (default RUN/calibration.yaml, or "
                    "RUN/calibration-METHOD.yaml when the run already has one)")
-    p.add_argument("--store", metavar="DB", help="also add the result to this results database (SQLite)")
+    p.add_argument("--store", metavar="DB", help="also add the result to this results database (SQLite file or "
+                   "postgresql:// URL)")
     p.add_argument("--g-sensitivity", choices=("auto", "on", "off"), default="auto",
                    help="estimate the gyros' g-sensitivity G (auto: when a likelihood-ratio test finds it; mle/auto)")
     p.add_argument("--drift", choices=("auto", "on", "off"), default="auto",
@@ -46,10 +50,34 @@ def _noise_pair(text: str) -> tuple[float, float]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from benchctl.run_layout import dut_dirs, is_multi_run
+
+    if not is_multi_run(args.run):
+        return _solve_one(args, Path(args.run))
+    if args.out:
+        print(f"benchctl solve: {args.run} holds several DUTs; --out names one file (each DUT's result goes into "
+              "its own directory)", file=sys.stderr)
+        return 2
+    try:
+        duts = dut_dirs(args.run)
+    except RecordingError as exc:
+        print(f"benchctl solve: {exc}", file=sys.stderr)
+        return 2
+    if not duts:
+        print(f"benchctl solve: {args.run}: no DUT has a recording yet", file=sys.stderr)
+        return 2
+    codes = []
+    for position, path in duts:
+        print(f"== {position}: {path}")
+        codes.append(_solve_one(args, path))
+    return max(codes)
+
+
+def _solve_one(args: argparse.Namespace, run_dir: Path) -> int:
     from benchctl.calib.fft import NotObservable
 
     try:
-        recording = read_recording(args.run)
+        recording = read_recording(run_dir)
     except (RecordingError, OSError) as exc:
         print(f"benchctl solve: {exc}", file=sys.stderr)
         return 2
@@ -64,30 +92,50 @@ def run(args: argparse.Namespace) -> int:
     except (NotObservable, SolveError, RuntimeError, ValueError) as exc:
         print(f"benchctl solve: {args.method}: {exc}", file=sys.stderr)
         return 2
-    out = Path(args.out) if args.out else Path(args.run) / "calibration.yaml"
+    out = Path(args.out) if args.out else run_dir / "calibration.yaml"
     if not args.out and out.exists():
         # the run already has its result (the runner's, with the verdict in run.yaml): a re-solve goes beside
         # it under the runner's name for comparisons instead of replacing it
         out = out.with_name(f"calibration-{args.method}.yaml")
-        print(f"benchctl solve: {args.run} already has calibration.yaml; writing {out.name} beside it "
+        print(f"benchctl solve: {run_dir} already has calibration.yaml; writing {out.name} beside it "
               "(--out to choose)", file=sys.stderr)
     cal.write(out)
     report_path = out.with_name("report.html") if out.name == "calibration.yaml" else out.with_suffix(".html")
-    truth_path = Path(args.run) / "sim-truth.yaml"
+    truth_path = run_dir / "sim-truth.yaml"
     truth = Calibration.read(truth_path) if truth_path.exists() else None
     report = write_report(report_path, cal, recording=recording, trace=trace_record(recording), truth=truth)
-    print(f"IMU {cal.imu.get('serial', '?')}, run {args.run}")
+    print(f"IMU {cal.imu.get('serial', '?')}, run {run_dir}")
+    if cal.extra.get("pipeline"):
+        print(f"solved with {cal.extra['pipeline']}")
     print(cal.summary())
+    if cal.method == "multipos":
+        _print_multipos(cal, recording)
     if truth is not None:  # a simulated run: how far the result is from the truth, in its own sigma
         from benchctl.calib.model import truth_comparison
 
         print(truth_comparison(cal, truth))
     print(f"wrote {out} and {report}")
     if args.store:
-        from benchctl.store import ResultStore
+        from benchctl.errors import BenchctlError
+        from benchctl.store import ResultStore, describe
 
-        with ResultStore(args.store) as store:
-            print(f"stored as result {store.add(cal, run_dir=str(args.run))} in {args.store}")
+        try:
+            with ResultStore(args.store) as store:
+                print(f"stored as result {store.add(cal, run_dir=str(run_dir))} in {describe(args.store)}")
+        except BenchctlError as exc:
+            print(f"benchctl solve: {exc}", file=sys.stderr)
+            return exc.exit_code
     return 0
 
 
+def _print_multipos(cal, recording) -> None:
+    """What the multi-position solver decided (frame, gyros, g-sensitivity, motions left out) and the consistency
+    scores on the recording's own poses and motions."""
+    from benchctl.calib.consistency import consistency_scores, format_scores
+
+    if not cal.extra.get("gyroscope_calibrated", True):
+        print("ACCELEROMETER ONLY: the motions of this recording do not determine the gyros; the gyroscope "
+              "section of the file is the identity and is not a calibration")
+    for note in cal.extra.get("notes", []):
+        print(f"note: {note}")
+    print(format_scores(consistency_scores(recording, cal)))
