@@ -124,7 +124,8 @@ def _human_names(model: BatchModel) -> list[str]:
         for b in _AXES:
             out.append(f"gyroscope scale factor {a}" if a == b else f"gyroscope misalignment {a}{b}")
     out += [f"gyroscope bias {a}" for a in _AXES]
-    out += model.names[21:]
+    out += [n.replace(" (raw)", "") for n in model.names[21:model.n_lin]]
+    out += model.names[model.n_lin:]
     return out
 
 
@@ -258,7 +259,8 @@ def plan_geometry(procedure, harmonics: int = 0):
         p, n, rate, angle = mounting_index[seg.mounting], seg.n, seg.rate or 0.0, seg.table_angle
         tau = (np.arange(n) - 0.5 * (n - 1)) / fs
         k = len(segments)
-        segments.append(Segment(mounting=p, kind=seg.kind, tau=tau, rate_cmd=rate, source_index=k))
+        segments.append(Segment(mounting=p, kind=seg.kind, tau=tau, rate_cmd=rate, source_index=k,
+                                t_start=float(seg.start), t_end=float(seg.start + (n - 1) / fs)))
         if seg.kind == "spin":
             phi[k], omega[k] = angle + rate * 0.5 * (n - 1) / fs, rate
         else:
@@ -304,18 +306,23 @@ def halton(n: int, d: int) -> np.ndarray:
 
 def crlb_for_procedure(procedure, sigma_f: float = 1e-3, sigma_w: float = 1e-3, lever_arm: bool = False,
                        harmonics: int = 0, gauge: str = "symmetric", earth_rate: bool | None = None,
-                       tilt_rad: float = 0.0) -> CrlbResult:
+                       tilt_rad: float = 0.0, g_sensitivity: bool = False,
+                       drift: tuple[float, float] | None = None) -> CrlbResult:
     """The bound on J1-J3 for a planned procedure (benchctl.procedure.Procedure or anything with
     sample_rate_hz, site and mountings of steps), before any bench time is spent. sigma_f (m/s^2) and
     sigma_w (rad/s): white noise per sample. lever_arm / harmonics: bound of the extended model that also
     estimates the lever arm / that many rate harmonics per spin. earth_rate: override the procedure's site;
-    tilt_rad: shaft elevation at which to evaluate (the plan does not know it; 0 by default)."""
+    tilt_rad: shaft elevation at which to evaluate (the plan does not know it; 0 by default).
+    g_sensitivity: the bound when G is estimated too; drift: (q_f, q_w) bias random-walk intensities (per
+    sqrt(s)): the bound of the drift model (per-segment biases with that random-walk prior, the bias being the
+    run's mean; batch_model.BatchModel), on the plan's own clock (ramps, settling and remounts as planned)."""
     segments, st = plan_geometry(procedure, harmonics)
     st.beta = float(tilt_rad)
     site = site_of(procedure)
     if earth_rate is not None:
         site.earth_rate = bool(earth_rate)
-    model = BatchModel(segments, site, gauge, lever_arm=lever_arm, harmonics=harmonics)
+    model = BatchModel(segments, site, gauge, lever_arm=lever_arm, harmonics=harmonics,
+                       g_sensitivity=g_sensitivity, drift=None if drift is None else tuple(map(float, drift)))
     sigma = np.concatenate([np.broadcast_to(np.asarray(sigma_f, float), 3),
                             np.broadcast_to(np.asarray(sigma_w, float), 3)])
     # The table angle at which a mounting starts is not planned; the stops' gravity directions in the IMU
