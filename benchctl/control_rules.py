@@ -41,8 +41,6 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-from scipy.optimize import brentq
-from scipy.special import ndtr
 
 D2 = 1.128  # E[moving range of 2] / sigma for a normal variable
 RULES = ("beyond", "2of3", "4of5", "run", "trend")
@@ -90,12 +88,16 @@ def _credible_ratio(m: int) -> float:
 
 def _beyond(k: float, delta: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """P(z > k), P(z < -k) given the baseline's errors."""
+    from scipy.special import ndtr
+
     return ndtr(-(delta + k * r)), ndtr(delta - k * r)
 
 
 def rule_probability(rule: str, threshold: float, m: int, floored: bool = False) -> float:
     """The probability that ``rule`` with ``threshold`` signals at a point of an in-control series whose limits
     come from a baseline of ``m`` results (0: known limits)."""
+    from scipy.special import ndtr  # here: benchctl results list and --help need no scipy
+
     delta, r = baseline_errors(m, floored)
     if rule == "trend":
         return 2.0 / math.factorial(int(threshold))
@@ -116,6 +118,8 @@ def rule_probability(rule: str, threshold: float, m: int, floored: bool = False)
 def rule_set(a: float, m: int = 0, floored: bool = False) -> RuleSet:
     """The thresholds whose per-rule false-alarm probability is ``a`` (at most ``a`` for the integer ones), to
     1e-4 in z (brentq on the log of the probability: it falls steadily as the threshold rises)."""
+    from scipy.optimize import brentq
+
     if not 0 < a < 0.5:
         raise ValueError(f"false-alarm probability per rule: expected 0 < a < 0.5, got {a}")
     ks = []
