@@ -191,8 +191,13 @@ class ImuRecorder:
             return host_t - self._min_arrival_offset
 
     def wait_after(self, t_mark: float | None, timeout_wall_s: float, check: Callable[[], None]) -> float:
-        """The time of the first sample after ``t_mark`` (any sample if None), waiting for it if need be."""
+        """The time of the first sample after ``t_mark`` (any sample if None), waiting for it if need be.
+
+        Raises RunAborted when no sample at all arrives for ``timeout_wall_s`` of wall time (the IMU went silent);
+        an IMU whose samples still arrive, only late (a loaded host behind a fast virtual clock), is waited for:
+        the deadline restarts with every sample that arrives."""
         deadline = time.monotonic() + timeout_wall_s
+        seen = self.n_samples
         while True:
             with self._cond:
                 if self.latest_t is not None and (t_mark is None or self.latest_t > t_mark):
@@ -202,9 +207,12 @@ class ImuRecorder:
                         if t > t_mark:
                             return t
                 self._cond.wait(0.02)
+                if self.n_samples != seen:
+                    seen, deadline = self.n_samples, time.monotonic() + timeout_wall_s
             check()
             if time.monotonic() > deadline:
-                raise RunAborted(f"no IMU sample after t = {t_mark} s within {timeout_wall_s} s of wall time")
+                raise RunAborted(f"no IMU sample after t = {t_mark} s: none arrived for {timeout_wall_s} s of wall "
+                                 "time")
 
     def mean_rate(self, t0: float, t1: float) -> float | None:
         """Mean |gyro| (rad/s) of the recent samples with t0 <= t <= t1, or None if there are none."""
