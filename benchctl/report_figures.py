@@ -285,8 +285,9 @@ def ekf_history_figure(history) -> Figure | None:
 
 # ============================================================================================== Allan deviation
 def allan_figure(recording, noise: tuple[float, float] | None) -> Figure | None:
-    """Overlapping Allan deviation of the stops per channel (allantools), pooled over the stops."""
-    import allantools  # the report extra; without it the page names the missing module here
+    """Overlapping Allan deviation of the stops per channel, pooled over the stops (the estimator of
+    ``calib.noise``, the one the result's noise section comes from)."""
+    from .calib.noise import pooled_allan_deviation
 
     plt = _pyplot()
     stops = [s for s in recording.segments if s.kind == "stop"]
@@ -294,22 +295,18 @@ def allan_figure(recording, noise: tuple[float, float] | None) -> Figure | None:
         return None
     rate = float(getattr(recording, "sample_rate_hz", 0.0) or 1.0 / np.median(np.diff(recording.t)))
     shortest = min(recording.segment_samples(s).stop - recording.segment_samples(s).start for s in stops)
-    taus = np.unique(np.round(np.logspace(0, np.log10(max(2, shortest // 3)), 10)).astype(int)) / rate
+    ms = np.unique(np.round(np.logspace(0, np.log10(max(2, shortest // 3)), 10)).astype(int))
+    taus = ms / rate
     fig, axes = plt.subplots(1, 2, figsize=(9.5, 3.4))
-    for k, (data, unit, scale, label) in enumerate(((recording.accel, "m/s²", 1.0, "accelerometer"),
-                                                   (recording.gyro, "rad/s", 1.0, "gyro"))):
+    for k, (data, unit, label) in enumerate(((recording.accel, "m/s²", "accelerometer"),
+                                            (recording.gyro, "rad/s", "gyro"))):
         ax = axes[k]
+        pieces = [data[recording.segment_samples(s)] for s in stops]
+        pieces = [p - p.mean(axis=0) for p in pieces if len(p)]
+        adev, counts = pooled_allan_deviation(pieces, rate, ms)
+        ok = counts > 0
         for i, name in enumerate("xyz"):
-            var_sum, count = np.zeros(len(taus)), np.zeros(len(taus))
-            for s in stops:
-                x = data[recording.segment_samples(s), i]
-                t2, ad, _, n = allantools.oadev(x - x.mean(), rate=rate, data_type="freq", taus=taus)
-                idx = np.searchsorted(taus, t2 - 1e-12)
-                var_sum[idx] += ad ** 2 * n
-                count[idx] += n
-            ok = count > 0
-            ax.loglog(taus[ok], scale * np.sqrt(var_sum[ok] / count[ok]), "o-", ms=3, color=AXIS_COLOURS[i],
-                      label=f"{name}")
+            ax.loglog(taus[ok], adev[ok, i], "o-", ms=3, color=AXIS_COLOURS[i], label=f"{name}")
         if noise is not None:
             ax.loglog(taus, noise[k] / np.sqrt(taus * rate), "k--", lw=1,
                       label=f"white noise {noise[k]:.2g} {unit}/sample")
@@ -319,9 +316,10 @@ def allan_figure(recording, noise: tuple[float, float] | None) -> Figure | None:
         ax.legend(fontsize=7)
     return Figure("Allan deviation of the stops", _svg(fig),
                   "Overlapping Allan deviation of every stop's samples per channel, pooled over the stops "
-                  "(allantools). White noise falls as τ^-1/2 along the dashed line of the noise the solver "
-                  "assumed; a flattening is bias instability, a rise a random walk or drift, both beyond the "
-                  "white-noise model the uncertainties rest on. The longest τ is a third of the shortest stop.")
+                  "(the estimator of the result's noise section). White noise falls as τ^-1/2 along the dashed "
+                  "line of the noise the solver assumed; a flattening is bias instability, a rise a random walk "
+                  "or drift, both beyond the white-noise model the uncertainties rest on. The longest τ is a "
+                  "third of the shortest stop.")
 
 
 # ============================================================================================== limits
