@@ -28,6 +28,9 @@ Schema (``format: benchctl-procedure/1``)::
       accelerometer: {scale_error: 0.05, misalignment: 0.05, bias: 0.5 m/s^2, bias_std: 1e-3 m/s^2}
       gyroscope:     {scale_error: 0.05, misalignment: 0.05, bias: 0.05 rad/s, bias_std: 1e-4 rad/s}
       residual:      {accel_rms: 0.01 m/s^2, gyro_rms: 0.01 rad/s}
+    planned: {noise: {...}, targets: {...}, model: {...}, remount: 60 s}   # optional; written by benchctl plan:
+                                                  # the noise, targets and remount time it was planned for
+                                                  # (benchctl/planner/spec.py), which check predicts with
 
 Numbers are SI unless written with a unit. Unknown keys are refused (a misspelt ``duraton`` must not be
 silently ignored).
@@ -247,6 +250,7 @@ class Procedure:
     limits: Limits
     sha256: str
     path: Path | None = None
+    planned: Any = None  # benchctl.planner.spec.Planned: what ``benchctl plan`` planned it for, when it did
 
     def plan(self) -> list[dict]:
         """The timed plan: one entry per step with mounting index, step, ramp_s, settle_s, duration_s and the
@@ -327,7 +331,8 @@ def _show(value: Any) -> str:
     return repr(value) if not isinstance(value, (dict, list)) else type(value).__name__.replace("dict", "a mapping").replace("list", "a list")
 
 
-_TOP_KEYS = ("format", "name", "description", "sample_rate", "site", "defaults", "mountings", "solve", "limits")
+_TOP_KEYS = ("format", "name", "description", "sample_rate", "site", "defaults", "mountings", "solve", "limits",
+             "planned")
 _SITE_KEYS = ("gravity", "latitude_deg", "shaft_azimuth_deg", "earth_rate")
 _TRIAD_KEYS = ("scale_error", "misalignment", "bias", "bias_std")
 
@@ -408,9 +413,14 @@ def parse_procedure(doc: YamlDocument) -> Procedure:
         raise v.fail(("solve", "gauge"), f"expected one of {', '.join(GAUGES)}, got {_show(gauge)}")
 
     limits = _parse_limits(v, data.get("limits"))
+    planned = None
+    if data.get("planned") is not None:
+        from benchctl.planner.spec import parse_planned  # the plan spec's own parsers (it imports this module)
+
+        planned = parse_planned(v, data["planned"])
     return Procedure(name=name, description=description, sample_rate_hz=sample_rate, site=site,
                      mountings=tuple(mountings), methods=tuple(methods), gauge=gauge, limits=limits, sha256="",
-                     path=None)
+                     path=None, planned=planned)
 
 
 def _parse_site(v: _Validator, raw: Any) -> dict:

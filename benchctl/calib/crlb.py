@@ -284,6 +284,29 @@ def _start_angles(n_mountings: int, n_draws: int) -> np.ndarray:
     return 2 * np.pi * qmc.Halton(d=max(n_mountings, 1), scramble=False).random(n_draws + 1)[1:, :n_mountings]
 
 
+def stop_jacobians(model: BatchModel, st: State, k: int, angles: np.ndarray) -> np.ndarray:
+    """The raw-model Jacobian of stop ``k`` (one sample, (len(angles), 6, len(columns(k)))) with the table at
+    each of ``angles`` (rad; for a stop-only mounting the gravity direction of that angle in the nominal frame)."""
+    seg = model.segments[k]
+    if k in st.d:  # stop-only mounting: the direction parameterisation is not linear in the angle
+        rows = []
+        for a in angles:
+            st_a = st.copy()
+            st_a.d[k] = st.C[seg.mounting] @ np.array([0.0, np.cos(a), -np.sin(a)])
+            rows.append(model.jacobian(k, st_a)[0])
+        return np.array(rows)
+
+    # a stop's Jacobian row is exactly linear in (1, cos theta, sin theta): three evaluations suffice
+    def at(a):
+        st_a = st.copy()
+        st_a.theta[k] = a
+        return model.jacobian(k, st_a)[0]
+    J0, Jpi, Jhalf = at(0.0), at(np.pi), at(0.5 * np.pi)
+    Ja, Jb = 0.5 * (J0 + Jpi), 0.5 * (J0 - Jpi)
+    Jc = Jhalf - Ja
+    return Ja + np.cos(angles)[:, None, None] * Jb + np.sin(angles)[:, None, None] * Jc
+
+
 def crlb_for_procedure(procedure, sigma_f: float = 1e-3, sigma_w: float = 1e-3, lever_arm: bool = False,
                        harmonics: int = 0, gauge: str = "symmetric", earth_rate: bool | None = None,
                        tilt_rad: float = 0.0) -> CrlbResult:
@@ -311,24 +334,7 @@ def crlb_for_procedure(procedure, sigma_f: float = 1e-3, sigma_w: float = 1e-3, 
         if seg.kind != "stop":
             continue
         cols = model.columns(k)
-        angles = st.theta[k] + draws[:, seg.mounting]
-        if k in st.d:  # stop-only mounting: the direction parameterisation is not linear in the angle
-            rows = []
-            for a in angles:
-                st_a = st.copy()
-                st_a.d[k] = st.C[seg.mounting] @ np.array([0.0, np.cos(a), -np.sin(a)])
-                rows.append(model.jacobian(k, st_a)[0])
-            J = np.array(rows)
-        else:
-            # a stop's Jacobian row is exactly linear in (1, cos theta, sin theta): three evaluations suffice
-            def at(a):
-                st_a = st.copy()
-                st_a.theta[k] = a
-                return model.jacobian(k, st_a)[0]
-            J0, Jpi, Jhalf = at(0.0), at(np.pi), at(0.5 * np.pi)
-            Ja, Jb = 0.5 * (J0 + Jpi), 0.5 * (J0 - Jpi)
-            Jc = Jhalf - Ja
-            J = Ja + np.cos(angles)[:, None, None] * Jb + np.sin(angles)[:, None, None] * Jc
+        J = stop_jacobians(model, st, k, st.theta[k] + draws[:, seg.mounting])
         Jw = J * wt[None, :, None]
         fishers[np.ix_(np.arange(START_ANGLE_DRAWS), cols, cols)] += seg.n * np.einsum("dri,drj->dij", Jw, Jw)
     return bound_from_fisher(model, st, fishers[0], sigma, list(fishers[1:]))
@@ -364,11 +370,12 @@ def crlb_for_recording(recording, sigma_f: float | None = None, sigma_w: float |
     return bound_from_model(model, st, sigma)
 
 
-def check_plan(procedure, sigma_f: float = 1e-3, sigma_w: float = 1e-3) -> CrlbResult:
+def check_plan(procedure, sigma_f: float = 1e-3, sigma_w: float = 1e-3, **options) -> CrlbResult:
     """The bound of a procedure for ``benchctl check``: ``result.ok`` False means the plan cannot calibrate
     (``result.problems`` says why in words); predicted bias 1-sigma above the procedure's ``bias_std``
-    limits is added to the problems too (and makes ``ok`` False)."""
-    result = crlb_for_procedure(procedure, sigma_f=sigma_f, sigma_w=sigma_w)
+    limits is added to the problems too (and makes ``ok`` False). ``options``: of :func:`crlb_for_procedure`
+    (the model a planned procedure was planned for: lever_arm, ...)."""
+    result = crlb_for_procedure(procedure, sigma_f=sigma_f, sigma_w=sigma_w, **options)
     limits = getattr(procedure, "limits", None)
     for triad, unit in (("accelerometer", "m/s^2"), ("gyroscope", "rad/s")):
         limit = getattr(getattr(limits, triad, None), "bias_std", None) if limits is not None else None

@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("benchctl.cli.simulate", "simulate a procedure into a recording, with the truth beside it"),
     "solve": ("benchctl.cli.solve", "solve a recording into a calibration file"),
     "crlb": ("benchctl.cli.crlb", "Cramer-Rao lower bound of J1-J3 for a procedure or a recording"),
+    "plan": ("benchctl.cli.plan", "the shortest procedure whose bound meets a calibration spec (plan spec)"),
     "imu": ("benchctl.cli.imu", "talk to an IMU by hand: info, record"),
     "table": ("benchctl.cli.table", "drive the turntable by hand: status, spin, stop"),
     "results": ("benchctl.cli.results", "the results database: list, show, history, export, chart, selfcheck, sync"),

@@ -17,6 +17,8 @@ import yaml
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", help="procedure file (benchctl-procedure/1) or station file (benchctl-station/1)")
+    p.add_argument("--json", action="store_true", help="print the procedure's bench time, predicted J's and "
+                   "problems as JSON (format benchctl-check/1, benchctl/planner/predict.py) instead of the text")
 
 
 def _fmt_s(seconds: float) -> str:
@@ -57,22 +59,32 @@ def describe_procedure(proc) -> str:
 
 
 def predicted_accuracy(proc) -> tuple[str, list[str]]:
-    """(text, problems): the Cramer-Rao bound of the plan (benchctl.calib.crlb.check_plan) with the paper's
-    noise (1e-3 per sample), and why the plan cannot calibrate, if it cannot."""
+    """(text, problems): the Cramer-Rao bound of the plan (benchctl.planner.predict: with the noise and model a
+    planned procedure says, else the paper's noise of 1e-3 per sample), and why the plan cannot calibrate, if it
+    cannot (a missed planned target among them)."""
     try:
-        from benchctl.calib.crlb import check_plan
+        from benchctl.planner.predict import predict
     except ImportError:
         return "  predicted accuracy: not available (the Cramer-Rao module is not installed)", []
     try:
-        result = check_plan(proc)
+        report, result = predict(proc)
     except Exception as exc:  # noqa: BLE001 - the plan is still worth printing
         return f"  predicted accuracy: could not be computed ({type(exc).__name__}: {exc})", []
     units = {"accelerometer": ("", "rad", "m/s^2"), "gyroscope": ("", "rad", "rad/s")}
-    lines = ["  predicted accuracy (Cramer-Rao bound, RMS 1-sigma, noise 1e-3 per sample):"]
+    noise = report["noise"]
+    lines = [f"  predicted accuracy (Cramer-Rao bound, RMS 1-sigma, noise per sample accelerometer "
+             f"{max(noise['accelerometer']):.3g} m/s^2, gyroscope {max(noise['gyroscope']):.3g} rad/s; "
+             f"{noise['source']}):"]
     for triad, values in result.J.items():
         u = units.get(triad, ("", "", ""))
         lines.append(f"    {triad}: " + ", ".join(f"{k} {v:.3g}{' ' + unit if unit else ''}"
                                              for (k, v), unit in zip(values.items(), u)))
+    for t in report["targets"]:
+        lines.append(f"    target {t['label']}: predicted {t['predicted']:.3g} against {t['target']:.3g} "
+                     f"{t['unit']} {'met' if t['met'] else 'MISSED'}".rstrip())
+    if report["remount_s"] is not None:
+        lines.append(f"  bench time with remounting ({report['mountings']} x {report['remount_s']:g} s): "
+                     f"{_fmt_s(report['bench_time_s'])}")
     for problem in result.problems:
         lines.append(f"    ! {problem}")
     return "\n".join(lines), (list(result.problems) if not result.ok else [])
@@ -88,6 +100,17 @@ def describe_station(cfg) -> str:
     if cfg.site:
         lines.append("  site: " + ", ".join(f"{k} {v}" for k, v in cfg.site.items()))
     return "\n".join(lines)
+
+
+def _print_json(proc) -> int:
+    """``check --json``: the prediction report; exit 2 (and ``ok`` false) when the plan cannot calibrate."""
+    import json
+
+    from benchctl.planner.predict import predict
+
+    report, result = predict(proc)
+    print(json.dumps(report, indent=2))
+    return 0 if result.ok else 2
 
 
 def run(args: argparse.Namespace) -> int:
@@ -107,6 +130,8 @@ def run(args: argparse.Namespace) -> int:
             print(describe_station(load_station(path)))
         else:
             proc = load_procedure(path)
+            if getattr(args, "json", False):
+                return _print_json(proc)
             print(describe_procedure(proc))
             text, problems = predicted_accuracy(proc)
             print(text)
