@@ -42,9 +42,13 @@ def _fmt_s(seconds: float) -> str:
 
 def _limits_of(station_path: str):
     """The station's table limits (None when this build's station files carry none)."""
+    from benchctl.errors import InputError
     from benchctl.station import load_station
 
-    cfg = load_station(station_path)
+    try:
+        cfg = load_station(station_path)
+    except ValueError as exc:  # StationError: file, line and key in the message
+        raise InputError(str(exc)) from None
     return cfg, getattr(cfg, "table_limits", None)
 
 

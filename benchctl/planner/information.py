@@ -131,10 +131,11 @@ def overhead_s(shape: Shape, motion: Motion) -> float:
     return build_procedure(shape, np.zeros(sum(len(m.steps) for m in shape)), motion, {}).bench_time_s()
 
 
-def snap_stop_angles(shape: Shape, durations, motion: Motion) -> np.ndarray:
+def snap_stop_angles(shape: Shape, durations, motion: Motion, relative_rad: float = math.pi) -> np.ndarray:
     """Durations lengthened (each spin by less than one revolution) so that every stop with a spin between it
-    and the stop before it in the same mounting is at the table angle opposite that stop's. The information the
-    planner assumes for a stop depends on its angle; this makes it the same for any durations."""
+    and the stop before it in the same mounting is at ``relative_rad`` (default: opposite) from that stop's
+    table angle. The information the planner assumes for a stop depends on its angle; this makes it the same
+    for any durations."""
     t = np.array(durations, float)
     offset = 0
     for m_index, m in enumerate(shape):
@@ -146,8 +147,8 @@ def snap_stop_angles(shape: Shape, durations, motion: Motion) -> np.ndarray:
             spins = [i for i in range(prev[-1] + 1 if prev else 0, j) if m.steps[i].kind == "spin"]
             if not prev or not spins:
                 continue
-            angles = _table_angles(m, t[idx], motion)
-            delta = (angles[prev[-1]] + math.pi - angles[j]) % (2 * math.pi)
+            angles = table_angles(m, t[idx], motion)
+            delta = (angles[prev[-1]] + relative_rad - angles[j]) % (2 * math.pi)
             last = m.steps[spins[-1]]
             if last.direction < 0:
                 delta = (-delta) % (2 * math.pi)
@@ -156,7 +157,7 @@ def snap_stop_angles(shape: Shape, durations, motion: Motion) -> np.ndarray:
     return t
 
 
-def _table_angles(m: MountingShape, durations, motion: Motion) -> list[float]:
+def table_angles(m: MountingShape, durations, motion: Motion) -> list[float]:
     """Planned table angle (rad) at the first recorded sample of each step, from the mounting's start."""
     exp = experiment_from_procedure(build_procedure((m,), durations, motion, {}))
     return [s.table_angle for s in exp.segments]
@@ -192,11 +193,13 @@ class AssembledInformation:
 class InformationModel:
     """Per-second information of the steps of any shape, for one bench, site, noise and model (cached per
     mounting). sigma: white noise per sample (accelerometer 3 m/s^2, gyroscope 3 rad/s); lever_arm,
-    g_sensitivity: the bound of the model that also estimates them."""
+    g_sensitivity: the bound of the model that also estimates them; stop_angle_rad: the table angle of a stop
+    after a spin from the stop before it (:func:`snap_stop_angles`)."""
 
     def __init__(self, motion: Motion, site: dict, sigma, lever_arm: bool = False, g_sensitivity: bool = False,
-                 gauge: str = "symmetric", draws: int = START_ANGLE_DRAWS):
+                 gauge: str = "symmetric", draws: int = START_ANGLE_DRAWS, stop_angle_rad: float = math.pi):
         self.motion, self.site, self.gauge = motion, dict(site), gauge
+        self.stop_angle_rad = float(stop_angle_rad)
         self.sigma = np.asarray(sigma, float)
         self.options = {"lever_arm": lever_arm}
         if g_sensitivity:
@@ -221,7 +224,7 @@ class InformationModel:
         if key in self._cache:
             return self._cache[key]
         ref = [REFERENCE_STOP_S if s.kind == "stop" else REFERENCE_SPIN_S for s in m.steps]
-        ref = snap_stop_angles((m,), ref, self.motion)
+        ref = snap_stop_angles((m,), ref, self.motion, self.stop_angle_rad)
         proc = build_procedure((m,), ref, self.motion, self.site)
         model, st = self._model(proc)
         if self._n_global is None:

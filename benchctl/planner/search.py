@@ -31,7 +31,7 @@ from benchctl.calib.crlb import START_ANGLE_DRAWS, crlb_for_procedure
 from benchctl.errors import InputError
 from benchctl.planner.information import (
     SPIN_NEG, SPIN_POS, STOP, DurationProgram, InformationModel, Motion, MountingShape, Shape, build_procedure,
-    overhead_s, snap_stop_angles, target_weights,
+    overhead_s, snap_stop_angles, table_angles, target_weights,
 )
 from benchctl.planner.spec import Bench, PlanSpec
 
@@ -40,6 +40,9 @@ MAX_STEPS_PER_MOUNTING = 6
 MAX_DESCENT_STEPS = 12
 IMPROVEMENT_S = 0.5  # a move must save at least this much bench time to be taken
 PAPER_RATE_RAD_S = 2.0  # the seed paper's spin rate (DESIGN.md section 7)
+PAPER_ANGLES = 24  # angles between a paper-shaped mounting's two stops at which its information is taken
+PAPER_REFERENCE_S = 100.0
+PAPER_TOLERANCE = 0.005  # of T: the linearised T_min's error (the spins' rate uncertainty), checked exactly
 RATE_SEARCH_LOW = 0.25  # of max_rate
 DURATION_STEP_S = 0.01  # written durations are rounded up to this
 
@@ -289,32 +292,50 @@ def final_plan(planner: Planner, cand: Candidate, write) -> tuple:
 def paper_shaped(spec: PlanSpec, bench: Bench, sigma) -> PaperPlan | None:
     """The shortest paper-shaped plan that meets the spec: three mountings (one per axis), stop, spin at 2 rad/s
     (the bench's max_rate if lower) and stop, all of the same T, on the spec's bench. None when the bench cannot
-    spin about three axes."""
+    spin about three axes.
+
+    The bound of this shape is not monotonic in T: the angle between a mounting's two stops turns with T. At a
+    fixed angle alpha the information scales with T, so T_min(alpha) comes from one evaluation of the duration
+    program per alpha (PAPER_ANGLES of them); the shortest integer T with T >= T_min(alpha(T)) is then checked
+    against the exact bound (and lengthened a second at a time if the linearisation left it short)."""
     axes = base_axes(bench.orientations)
     if len(axes) < 3:
         return None
     motion = Motion(min(PAPER_RATE_RAD_S, bench.max_rate_rad_s), bench.max_accel_rad_s2, bench.settle_s,
                     bench.sample_rate_hz)
     shape = tuple(MountingShape(a, (STOP, SPIN_POS, STOP)) for a in axes)
+    weights = target_weights(spec.targets)
+    alphas = 2 * math.pi * np.arange(PAPER_ANGLES) / PAPER_ANGLES
+    need = []
+    for alpha in alphas:
+        im = InformationModel(motion, spec.site, sigma, lever_arm=spec.model.lever_arm,
+                              g_sensitivity=spec.model.g_sensitivity, gauge=spec.gauge, stop_angle_rad=alpha)
+        prog = DurationProgram(im.assemble(shape), weights, np.zeros(9), np.full(9, np.inf))
+        t_ref = np.full(9, PAPER_REFERENCE_S)
+        if not prog.observable(t_ref):
+            return None
+        need.append(PAPER_REFERENCE_S * float(np.max(prog.evaluate(t_ref)[0])))
+    need = np.array(need)
+
+    def alpha_of(T):
+        angles = table_angles(shape[0], [T] * 3, motion)
+        return (angles[2] - angles[0]) % (2 * math.pi)
 
     def at(T):
-        proc = build_procedure(shape, [T] * 9, motion, spec.site, name="paper-shaped")
+        proc = build_procedure(shape, [float(T)] * 9, motion, spec.site, name="paper-shaped")
         return proc, _bound(spec, proc, sigma)
 
-    T = 100.0
-    for _ in range(6):  # J ~ T^-1/2: T (bound/target)^2 is the answer to within the stops' angle effects
-        proc, bound = at(T)
-        r = float(np.max(_ratios(spec, bound)))
-        if not math.isfinite(r):
-            return None
-        if r <= 1.0 and r > 0.995:
-            break
-        T = math.ceil(T * r**2 * (1.0005 if r > 1 else 1.0))
-    while r > 1.0:
-        T += 1.0
-        proc, bound = at(T)
-        r = float(np.max(_ratios(spec, bound)))
-    return PaperPlan(T_s=T, bench_time_s=proc.bench_time_s() + bench.remount_s * len(shape), procedure=proc,
+    # the first T whose linearised T_min it reaches to within PAPER_TOLERANCE is tried against the exact bound;
+    # failing that the next such T, and so on (a second at a time once past the largest T_min)
+    T = max(math.floor(float(need.min())), 1)
+    while True:
+        t_min = float(np.interp(alpha_of(T), alphas, need, period=2 * math.pi))
+        if T >= t_min * (1 - PAPER_TOLERANCE) or T > need.max():
+            proc, bound = at(T)
+            if float(np.max(_ratios(spec, bound))) <= 1.0:
+                break
+        T += 1
+    return PaperPlan(T_s=float(T), bench_time_s=proc.bench_time_s() + bench.remount_s * len(shape), procedure=proc,
                      bound=bound)
 
 

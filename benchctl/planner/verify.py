@@ -124,13 +124,13 @@ def _map_local(setup: TrialSetup, seeds, jobs: int):
         return list(pool.map(_run_pair, [(setup, s) for s in seeds]))
 
 
-def _map_dask(setup: TrialSetup, seeds, scheduler: str):
+def _map_dask(setup: TrialSetup, seeds, scheduler: str, connect_timeout_s: float):
     try:
         from distributed import Client
     except ImportError:
         raise InputError("--scheduler needs the Dask client: pip install 'benchctl[dask]'") from None
     try:
-        client = Client(scheduler, timeout="20s")
+        client = Client(scheduler, timeout=f"{connect_timeout_s}s")
     except (OSError, TimeoutError) as exc:
         raise InputError(f"--scheduler {scheduler}: cannot reach the Dask scheduler ({exc})") from None
     try:
@@ -142,11 +142,11 @@ def _map_dask(setup: TrialSetup, seeds, scheduler: str):
 
 def monte_carlo(procedure, targets, sigma_f, sigma_w, bound=None, trials: int = 50, seed0: int = 1,
                 jobs: int | None = None, scheduler: str | None = None, lever_arm: bool = False,
-                earth_rate: bool | None = None) -> MonteCarlo:
+                earth_rate: bool | None = None, connect_timeout_s: float = 20.0) -> MonteCarlo:
     """Simulate and solve ``trials`` runs of ``procedure`` (seeds seed0 ...) and check each target (spec.Target)
     against the Monte Carlo J within its sampling error. ``bound``: the plan's CrlbResult, reported beside it.
     sigma_f, sigma_w: white noise per sample (3 each). jobs: local processes (default: every core);
-    scheduler: a Dask scheduler address instead."""
+    scheduler: a Dask scheduler address instead (connect_timeout_s: how long to try reaching it)."""
     if trials < 2:
         raise InputError(f"--verify: expected at least 2 trials for a sampling error, got {trials}")
     earth = bool(procedure.site.get("earth_rate")) if earth_rate is None else earth_rate
@@ -156,7 +156,7 @@ def monte_carlo(procedure, targets, sigma_f, sigma_w, bound=None, trials: int = 
     seeds = tuple(range(seed0, seed0 + trials))
     t0 = time.perf_counter()
     if scheduler:
-        results, where = _map_dask(setup, seeds, scheduler), f"dask {scheduler}"
+        results, where = _map_dask(setup, seeds, scheduler, connect_timeout_s), f"dask {scheduler}"
     else:
         jobs = jobs or os.cpu_count() or 1
         results, where = _map_local(setup, seeds, min(jobs, trials)), f"local, {min(jobs, trials)} process(es)"
