@@ -4,7 +4,7 @@ For given mountings, steps and rate the durations come from the convex program o
 :mod:`benchctl.planner.information`; what remains discrete is searched around it:
 
 1. the mountings: one per IMU axis (the gyro matrix needs spins about three independent axes), each axis in the
-   first orientation the fixture allows (``+`` before ``-``); more mountings (the other orientations) are moves;
+   first orientation the fixture allows (``+`` before ``-``); more mountings (the flipped orientations) are moves;
 2. each mounting's steps: seeds ``spin+ spin-`` (both directions: the gyro bias from every spin sample),
    ``stop spin+ spin- stop`` and the paper's ``stop spin+ stop``, then steepest descent over the moves: drop a
    step, add a stop at either end, add a spin in either direction, add or drop a mounting;
@@ -37,6 +37,7 @@ from benchctl.planner.spec import Bench, PlanSpec
 
 SEARCH_DRAWS = 16
 MAX_STEPS_PER_MOUNTING = 6
+MAX_MOUNTINGS_PLANNED = 6
 MAX_DESCENT_STEPS = 12
 IMPROVEMENT_S = 0.5  # a move must save at least this much bench time to be taken
 PAPER_RATE_RAD_S = 2.0  # the seed paper's spin rate (DESIGN.md section 7)
@@ -44,6 +45,7 @@ PAPER_ANGLES = 24  # angles between a paper-shaped mounting's two stops at which
 PAPER_REFERENCE_S = 100.0
 PAPER_TOLERANCE = 0.005  # of T: the linearised T_min's error (the spins' rate uncertainty), checked exactly
 RATE_SEARCH_LOW = 0.25  # of max_rate
+GOLDEN_STEPS = 6  # the rate to within 0.618^8 of the range: the bench time is flat there to about a second
 DURATION_STEP_S = 0.01  # written durations are rounded up to this
 
 
@@ -194,8 +196,11 @@ class Planner:
                 yield with_steps(m.steps + (SPIN_NEG,))
             if len(shape) > 3:
                 yield shape[:p] + shape[p + 1:]
-        if len(shape) < 2 * len(self.bench.orientations):
-            for axis in self.bench.orientations:
+        # another mounting: the flipped orientation of an axis already used (flipped mountings separate the
+        # lever arm and the shaft tilt from the accelerometer bias)
+        used = {m.axis for m in shape}
+        for axis in dict.fromkeys(("-" if a[0] == "+" else "+") + a[1] for a in used):
+            if axis in self.bench.orientations and len(shape) < MAX_MOUNTINGS_PLANNED:
                 for steps in ((SPIN_POS, SPIN_NEG), (STOP, SPIN_POS)):
                     yield shape + (MountingShape(axis, steps),)
 
@@ -229,7 +234,7 @@ class Planner:
         a, b = lo, hi
         x1, x2 = b - g * (b - a), a + g * (b - a)
         f1, f2 = at(x1), at(x2)
-        for _ in range(8):
+        for _ in range(GOLDEN_STEPS):
             if f1.bench_time_s <= f2.bench_time_s:
                 b, x2, f2 = x2, x1, f1
                 x1 = b - g * (b - a)
