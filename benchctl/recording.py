@@ -329,7 +329,8 @@ def _check_segments_in_data(doc: YamlDocument, segments: list[Segment], t: np.nd
 
 
 def _read_csv(path: Path, required: Sequence[str]) -> tuple[list[str], np.ndarray, dict[str, np.ndarray]]:
-    """Header check, then numpy's C parser for the body; a Python scan runs only to explain a failure."""
+    """Header check, then pyarrow's parser for the body (numpy's C parser without it, or when pyarrow refuses the
+    body); a Python scan runs only to explain a failure."""
     with open(path, "rb") as fh:
         header_line = fh.readline().decode("utf-8", errors="replace")
     columns = [c.strip() for c in header_line.rstrip("\r\n").split(",")]
@@ -348,15 +349,17 @@ def _read_csv(path: Path, required: Sequence[str]) -> tuple[list[str], np.ndarra
     if dupes:
         raise RecordingError(f"{path}:1: duplicate column {dupes[0]!r}; expected each column once")
     ncol = len(columns)
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # "input contained no data" for a header-only file
-            data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2, comments=None, dtype=np.float64)
-        text_columns: dict[str, np.ndarray] = {}
-        if data.shape[0] and data.shape[1] != ncol:
-            raise ValueError("column count")
-    except ValueError:
-        data, text_columns = _scan_csv(path, columns, len(required))
+    text_columns: dict[str, np.ndarray] = {}
+    data = _read_numbers_arrow(path, ncol)
+    if data is None:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)  # "input contained no data" for a header-only file
+                data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2, comments=None, dtype=np.float64)
+            if data.shape[0] and data.shape[1] != ncol:
+                raise ValueError("column count")
+        except ValueError:
+            data, text_columns = _scan_csv(path, columns, len(required))
     if data.shape[0] == 0:
         data = np.empty((0, ncol))
     bad = ~np.isfinite(data[:, : len(required)])
@@ -365,6 +368,33 @@ def _read_csv(path: Path, required: Sequence[str]) -> tuple[list[str], np.ndarra
         raise RecordingError(f"{path}:{_line_of_row(path, int(row))}, column {col + 1} ({columns[col]}): expected "
                              f"a finite number, got {float(data[row, col])!r}")
     return columns, data, text_columns
+
+
+def _read_numbers_arrow(path: Path, ncol: int) -> np.ndarray | None:
+    """The body as (N, ncol) float64 by pyarrow's CSV reader (extra ``fast``; several threads, correctly rounded
+    like numpy's parser: the same bits), or None when pyarrow is not installed or the body is anything but
+    ``ncol`` plain numbers on every non-empty line. numpy's path then reads it as it always did, and locates what
+    is wrong, so the errors (and the text columns) do not depend on pyarrow. Quoting is off (numpy has none) and
+    no string is read as a null: a quoted or empty field fails here and goes to numpy's path."""
+    try:
+        import pyarrow as pa
+        import pyarrow.csv as pacsv
+    except ImportError:
+        return None
+    names = [f"c{j}" for j in range(ncol)]  # the header was checked by the caller
+    try:
+        table = pacsv.read_csv(
+            path,
+            read_options=pacsv.ReadOptions(skip_rows=1, column_names=names),
+            parse_options=pacsv.ParseOptions(quote_char=False, escape_char=False, ignore_empty_lines=True),
+            convert_options=pacsv.ConvertOptions(column_types=dict.fromkeys(names, pa.float64()), null_values=[],
+                                                 strings_can_be_null=False, quoted_strings_can_be_null=False))
+    except (pa.ArrowException, ValueError, OSError):
+        return None
+    data = np.empty((table.num_rows, ncol))
+    for j, column in enumerate(table.columns):
+        data[:, j] = column.to_numpy()
+    return data
 
 
 def _scan_csv(path: Path, columns: list[str], n_required: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
