@@ -830,12 +830,13 @@ class Runner:
     # ------------------------------------------------------------------ solve and verdict
     def _solve(self, ch: DutChannel) -> RunResult:
         """Solve one DUT's recording, judge it, write its report and store it."""
-        from benchctl.solve import solve_recording
+        from benchctl.solve import SharedWork, solve_recording
 
         proc = self.procedure
+        shared = SharedWork()  # auto's FFT start is the fft comparison's, the noise analysis every method's
         try:
             recording = read_recording(ch.run_dir)
-            cal = solve_recording(recording, method=proc.methods[0], gauge=proc.gauge)
+            cal = solve_recording(recording, method=proc.methods[0], gauge=proc.gauge, shared=shared)
             path = ch.run_dir / "calibration.yaml"
             cal.write(path)
             self.event("solved", ch=ch, method=proc.methods[0], file=str(path), residuals=dict(cal.residuals))
@@ -848,7 +849,7 @@ class Runner:
         comparisons = []
         for method in proc.methods[1:]:
             try:
-                other = solve_recording(recording, method=method, gauge=proc.gauge)
+                other = solve_recording(recording, method=method, gauge=proc.gauge, shared=shared)
                 path = ch.run_dir / f"calibration-{method}.yaml"
                 other.write(path)
                 comparisons.append(other)

@@ -15,6 +15,8 @@ refused (:class:`benchctl.calib.sanity.ResultRejected`), never returned.
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 
 from benchctl.calib.model import Calibration
@@ -28,18 +30,47 @@ class SolveError(BenchctlError, RuntimeError):
     """A solver could not produce a result (not observable, diverged); the message says what to try."""
 
 
+class SharedWork:
+    """What several solves of one recording share, each computed once: the sample screen, the noise analysis,
+    the FFT features and every FFT solution (the runner solves ``auto``, whose start is the FFT, then ``fft``
+    and ``ekf`` for comparison). Pass one instance to every :func:`solve_recording` of the same recording; a
+    failure is kept and raised again to the next caller."""
+
+    def __init__(self):
+        self._memo: dict = {}
+
+    def get(self, key, compute, fresh_copy: bool = False):
+        if key not in self._memo:
+            try:
+                self._memo[key] = (compute(), None)
+            except Exception as exc:  # noqa: BLE001 - the same refusal for the next method
+                self._memo[key] = (None, exc)
+        value, exc = self._memo[key]
+        if exc is not None:
+            raise exc
+        return copy.deepcopy(value) if fresh_copy else value  # a Calibration is annotated by its caller
+
+
 def solve_recording(recording, method: str = "auto", gauge: str = "symmetric", init: str | Calibration = "auto",
                     lever_arm: bool | str = "auto", noise: tuple[float, float] | None = None,
                     g_sensitivity: bool | str = "auto", drift: bool | str = "auto",
-                    temperature: bool | str = "auto", warn=None) -> Calibration:
+                    temperature: bool | str = "auto", warn=None, shared: SharedWork | None = None) -> Calibration:
     """Calibrate one recording. ``init``: 'nominal', 'fft', 'auto' (the method's own default) or a Calibration.
     ``noise``: (sigma_f m/s^2, sigma_w rad/s) white noise per sample for the EKF (default: from the stops).
     g_sensitivity, drift, temperature: True, False or "auto" (the ML solver's tests, benchctl.calib.mle).
     ``warn``: called with a line for the console when the pipeline changes course (auto's fallback); the lines
-    are also kept in ``extra.warnings``."""
+    are also kept in ``extra.warnings``. ``shared``: the :class:`SharedWork` of other solves of this recording."""
     from benchctl.calib import sanity
-    from benchctl.calib.fft import solve_fft
+    from benchctl.calib.fft import extract_features
+    from benchctl.calib.fft import solve_fft as _solve_fft
     from benchctl.calib.noise import analyse_noise
+
+    shared = shared if shared is not None else SharedWork()
+
+    def solve_fft(rec, **kw):
+        features = shared.get("features", lambda: extract_features(rec))
+        return shared.get(("fft", tuple(sorted(kw.items()))), lambda: _solve_fft(rec, features=features, **kw),
+                          fresh_copy=True)
 
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
@@ -51,13 +82,17 @@ def solve_recording(recording, method: str = "auto", gauge: str = "symmetric", i
         if warn is not None:
             warn(line)
 
-    usable, clip_report = sanity.screen_clipping(recording)
+    def screen():
+        usable, clip_report = sanity.screen_clipping(recording)
+        return usable, clip_report, sanity.without_samples(recording, usable)
+
     full = recording
-    recording = sanity.without_samples(recording, usable)
+    usable, clip_report, recording = shared.get("screen", screen)
+    clip_report = copy.deepcopy(clip_report)  # it goes into this result's extra
     if clip_report["samples"]:
         note(f"{clip_report['samples']} clipped samples left out of the solve")
     sanity.check_units(recording)
-    noise_analysis = analyse_noise(recording)
+    noise_analysis = shared.get("noise", lambda: analyse_noise(recording))
     if (method == "ekf" and g_sensitivity is True) or (method in ("fft", "ekf") and drift is True):
         raise ValueError(f"the {method} solver does not model {'the drift' if drift is True else 'G'}: use "
                          "--method mle or auto")

@@ -87,3 +87,34 @@ def test_reader_errors_do_not_depend_on_pyarrow(tmp_path, monkeypatch, line, mes
     with pytest.raises(RecordingError) as err:
         read_recording(tmp_path)
     assert message in str(err.value)
+
+
+# ------------------------------------------------------------------------------------------ once per run
+def test_a_runs_methods_share_the_fft_and_give_what_they_give_alone(monkeypatch):
+    """The runner's auto + fft (SharedWork): the same bits as two separate solves, with one FFT feature
+    extraction, one noise analysis and one G-free polish instead of two each."""
+    from pathlib import Path
+
+    from benchctl.calib import fft, noise
+    from benchctl.procedure import load_procedure
+    from benchctl.simulate import simulate_procedure
+    from benchctl.solve import SharedWork, solve_recording
+
+    proc = load_procedure(Path(__file__).resolve().parents[1] / "procedures" / "paper-T40.yaml")
+    recording, _ = simulate_procedure(proc, seed=3)
+    alone = [solve_recording(recording, m) for m in ("auto", "fft")]
+    calls = {"polish": 0, "features": 0, "noise": 0}
+    for name, module, attr in (("polish", fft, "_polish"), ("features", fft, "extract_features"),
+                               ("noise", noise, "analyse_noise")):
+        def counted(*a, _f=getattr(module, attr), _n=name, **k):
+            calls[_n] += 1
+            return _f(*a, **k)
+        monkeypatch.setattr(module, attr, counted)
+    shared = SharedWork()
+    together = [solve_recording(recording, m, shared=shared) for m in ("auto", "fft")]
+    assert calls == {"polish": 2, "features": 1, "noise": 1}  # alone: 3, 2 and 2
+    for a, b in zip(alone, together):
+        for name in ("S_f", "b_f", "S_w", "b_w", "covariance"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), name
+        assert a.extra["pipeline" if "pipeline" in a.extra else "feature_chi2"] == \
+            b.extra["pipeline" if "pipeline" in b.extra else "feature_chi2"]

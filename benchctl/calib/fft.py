@@ -69,6 +69,9 @@ class StopFeatures:
 class Features:
     spins: list[SpinFeatures] = field(default_factory=list)
     stops: list[StopFeatures] = field(default_factory=list)
+    # the G-free polish of these features by (lever arm, refine): auto's start and the fft comparison of a run
+    # (g_sensitivity False and "auto") share it when they share the features (benchctl.solve.SharedWork)
+    polished: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def mountings(self) -> list[int]:
@@ -239,7 +242,15 @@ def _sqrtm_sym(Q: np.ndarray) -> np.ndarray:
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.linalg.norm(v)
+    return v / np.sqrt(v @ v)  # np.linalg.norm's own sum for a vector, without its checks (the polish's hot path)
+
+
+def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b of two 3-vectors, the same products and differences as ``np.cross`` (the same bits) at a tenth of
+    its cost: the polish forms ~2 000 of them per solve."""
+    a1, a2, a3 = a.tolist()
+    b1, b2, b3 = b.tolist()
+    return np.array([a2 * b3 - a3 * b2, a3 * b1 - a1 * b3, a1 * b2 - a2 * b1])
 
 
 def shaft_axes(S_f: np.ndarray, spins: list[SpinFeatures]) -> dict[int, np.ndarray]:
@@ -322,7 +333,7 @@ def _perp_basis(a: np.ndarray, ref: np.ndarray | None = None):
     if ref is None:
         ref = np.eye(3)[np.argmin(np.abs(a))]
     m2 = _unit(ref - a * (a @ ref))
-    return m2, np.cross(a, m2)
+    return m2, _cross3(a, m2)
 
 
 def _body_up_and_earth(S_f, b_f, stop, a, C_ns, omega_n):
@@ -384,7 +395,9 @@ class _FeatureModel:
         g_perp = np.sqrt(max(self.g**2 - gsb**2, 1e-12))
         Sf_inv, Sw_inv = np.linalg.inv(S_f), np.linalg.inv(S_w)
         G = self.G
-        C_ns = self.C_ns_fn(gsb / self.g)
+        if getattr(self, "_C_ns_at", None) != gsb:  # the finite differences move gsb in one column of 40
+            self._C_ns, self._C_ns_at = self.C_ns_fn(gsb / self.g), gsb
+        C_ns = self._C_ns
         u_along = C_ns[:, 0] @ self.omega_n
         u_a, u_b = C_ns[:, 1] @ self.omega_n, C_ns[:, 2] @ self.omega_n
         out = []
@@ -501,7 +514,10 @@ def solve_fft(recording, gauge: str = "symmetric", lever_arm: bool | str = "auto
     phases, angles = _initial_phases(model, S_f, gsb, axes)
     x0 = np.concatenate([[S_f[0, 0], S_f[1, 1], S_f[2, 2], S_f[0, 1], S_f[0, 2], S_f[1, 2]], b_f, [gsb],
                          r if lever else [], S_w.ravel(), b_w, np.zeros(2 * len(model.mountings)), phases, angles])
-    x, J, res, converged = _polish(model, x0, refine)
+    key = (lever, refine)
+    if key not in feats.polished:
+        feats.polished[key] = _polish(model, x0, refine)
+    x, J, res, converged = (v.copy() if isinstance(v, np.ndarray) else v for v in feats.polished[key])
     off = 10 + (3 if lever else 0)
     g_test = None
     if g_sensitivity is not False:
