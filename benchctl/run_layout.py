@@ -134,3 +134,22 @@ def dut_dirs(run_dir: str | os.PathLike) -> list[tuple[str, Path]]:
     meta = read_run_index(run_dir)
     return [(str(d["position"]), run_dir / d["dir"]) for d in meta["duts"]
             if d.get("dir") and (run_dir / d["dir"] / "imu.csv").exists()]
+
+
+def run_exit_code(status: str, dut_exit_codes: list[int]) -> int:
+    """A several-DUT run's exit code (DESIGN.md section 8): the worst of its DUTs' (3 bench fault > 2 aborted >
+    1 FAIL > 0 PASS or MARGINAL), and 2 at least when the run itself did not complete. One DUT aborted while the
+    others passed therefore exits 2: the run needs a ``--resume``; each DUT's own code and verdict are in
+    run.yaml and in ``--json``'s result, so a line script releases the units that passed."""
+    from benchctl.errors import EXIT_ABORTED, EXIT_PASS
+
+    worst = max(dut_exit_codes, default=EXIT_PASS)
+    return max(worst, EXIT_ABORTED) if status != "complete" else worst
+
+
+def run_verdict(dut_verdicts: list[str | None]) -> str | None:
+    """A several-DUT run's verdict: None while some DUT has none (aborted, not solved), else the worst of theirs
+    (FAIL > MARGINAL > PASS)."""
+    if not dut_verdicts or None in dut_verdicts:
+        return None
+    return "FAIL" if "FAIL" in dut_verdicts else "MARGINAL" if "MARGINAL" in dut_verdicts else "PASS"

@@ -41,7 +41,7 @@ from benchctl.operators import Operator
 from benchctl.procedure import Mounting, Procedure, SpinStep, Verdict, overall_verdict
 from benchctl.reporters import NullReporter, Reporter
 from benchctl.recording import RecordingWriter, Segment, read_recording, utc_now_iso
-from benchctl.run_layout import RUN_FORMAT, RunIndexWriter, read_run_index
+from benchctl.run_layout import RUN_FORMAT, RunIndexWriter, read_run_index, run_exit_code, run_verdict
 from drivers.base import DriverError, TableFault, table_safe_state
 
 log = logging.getLogger(__name__)
@@ -359,13 +359,9 @@ class Runner:
         self.event("run_verdict", duts=[{"position": r.position, "serial": r.serial, "status": r.status,
                                          "verdict": r.verdict, "exit_code": r.exit_code} for r in results])
         self.writer.close()
-        codes = [r.exit_code for r in results]
-        code = EXIT_BENCH_FAULT if EXIT_BENCH_FAULT in codes else (
-            EXIT_ABORTED if status != "complete" or EXIT_ABORTED in codes else max(codes))
-        verdicts = [r.verdict for r in results]
-        verdict = None if None in verdicts else "FAIL" if "FAIL" in verdicts else (
-            "MARGINAL" if "MARGINAL" in verdicts else "PASS")
-        return RunResult(code, status, verdict, run_dir=self.run_dir, message=message, duts=results)
+        return RunResult(run_exit_code(status, [r.exit_code for r in results]), status,
+                         run_verdict([r.verdict for r in results]), run_dir=self.run_dir, message=message,
+                         duts=results)
 
     def _fault(self, kind: str, message: str) -> None:
         self.interrupts.armed = False  # the bookkeeping below must not be cut short by another signal

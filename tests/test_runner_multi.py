@@ -5,21 +5,22 @@ RUN/<serial>/ calibrated against its own sim-truth; one IMU disconnected mid-run
 from __future__ import annotations
 
 import json
+import time
 
 import numpy as np
 import pytest
 import yaml
 
 from benchctl.calib.model import Calibration, normalised_errors
-from benchctl.errors import EXIT_ABORTED, EXIT_PASS
+from benchctl.errors import EXIT_ABORTED, EXIT_BENCH_FAULT, EXIT_FAIL, EXIT_PASS
 from benchctl.interrupts import Interrupts
 from benchctl.operators import AutoOperator
 from benchctl.recording import read_recording
-from benchctl.run_layout import dut_dirs, is_multi_run
+from benchctl.run_layout import dut_dirs, is_multi_run, run_exit_code, run_verdict
 from benchctl.runner import ResumeState, Runner, resume_info
 from benchctl.station import build_station, load_station, simulated_station_config, StationError
 
-from test_runner import Hook, _wait_at_rest, short_procedure  # noqa: F401 - the fixture
+from test_runner import Hook, short_procedure  # noqa: F401 - the fixture
 
 N_IMUS = 4
 
@@ -34,8 +35,19 @@ def _run_multi(procedure, run_dir, *, hook=None, resume=None, **sim):
         runner = Runner(procedure, station, run_dir, operator=AutoOperator(), reporter=hook,
                         interrupts=Interrupts(), operator_name="test", resume=resume)
         result = runner.run()
-        snapshot = _wait_at_rest(station)
+        snapshot = _at_rest(station)
     return result, snapshot, hook
+
+
+def _at_rest(station, wall_s=60.0):
+    """The emulated drive's state once the shaft is at rest and the drive unpowered, or its state after a generous
+    ``wall_s`` of wall time (a loaded host stretches the virtual seconds the coasting takes)."""
+    deadline = time.monotonic() + wall_s
+    snap = station.drive_emulator.snapshot()
+    while not (snap.idle and snap.rate_rad_s == 0.0) and time.monotonic() < deadline:
+        time.sleep(0.02)
+        snap = station.drive_emulator.snapshot()
+    return snap
 
 
 def _assert_within_own_sigma(dut_dir):
@@ -147,3 +159,56 @@ def test_cli_run_with_two_imus_json_then_solve_each_dut(tmp_path, capsys):
     for d in result["duts"]:
         assert f"== {d['position']}: {run / d['serial']}" in text
         _assert_within_own_sigma(run / d["serial"])
+
+
+@pytest.mark.parametrize("status, codes, verdicts, code, verdict", [
+    ("complete", [0, 0, 0], ["PASS", "MARGINAL", "PASS"], EXIT_PASS, "MARGINAL"),
+    ("complete", [0, 1, 0], ["PASS", "FAIL", "PASS"], EXIT_FAIL, "FAIL"),
+    ("aborted", [0, 2, 0], ["PASS", None, "PASS"], EXIT_ABORTED, None),   # one DUT aborted, the others pass
+    ("aborted", [1, 2], ["FAIL", None], EXIT_ABORTED, None),             # aborted outranks FAIL: resume first
+    ("complete", [0, 3], ["PASS", None], EXIT_BENCH_FAULT, None),        # a result nowhere kept: the bench's fault
+    ("aborted", [0, 0], [None, None], EXIT_ABORTED, None),               # the run stopped (table fault, Ctrl-C)
+])
+def test_run_exit_code_is_the_worst_duts(status, codes, verdicts, code, verdict):
+    assert run_exit_code(status, codes) == code and run_verdict(verdicts) == verdict
+
+
+def test_cli_one_dut_aborted_others_pass_exits_2_with_each_duts_code(tmp_path, capsys, monkeypatch):
+    """What a line script sees when one IMU of a fixture is pulled mid-run: exit 2 (resume the run), and in
+    --json's result the DUT that passed with exit_code 0 and its verdict, the aborted one with 2 and why."""
+    import benchctl.cli.run as cli_run
+    import benchctl.station
+    from benchctl.cli import main
+    from test_runner import SHORT
+
+    stations = []
+    real_build = benchctl.station.build_station
+
+    def build(*a, **k):
+        stations.append(real_build(*a, **k))
+        return stations[-1]
+
+    class PullingReporter(cli_run.JsonReporter):  # pulls P2's cable once the table spins in mounting 2
+        hook = Hook(2, lambda st: st.imus[1].emulator.disconnect())
+
+        def event(self, entry):
+            super().event(entry)
+            self.hook.station = stations[0]
+            self.hook.event(entry)
+
+    monkeypatch.setattr(benchctl.station, "build_station", build)
+    monkeypatch.setattr(cli_run, "JsonReporter", PullingReporter)
+    proc = tmp_path / "short-3.yaml"
+    proc.write_text(SHORT)
+    run = tmp_path / "run"
+    code = main(["run", str(proc), "--imus", "2", "--speed", "25", "--yes", "--json", "--out", str(run),
+                 "--store", "none"])
+    result = json.loads(capsys.readouterr().out.splitlines()[-1])
+    assert PullingReporter.hook.fired
+    assert code == EXIT_ABORTED and result["exit_code"] == EXIT_ABORTED and result["status"] == "aborted"
+    p1, p2 = result["duts"]
+    assert (p1["position"], p1["status"], p1["verdict"], p1["exit_code"]) == ("P1", "complete", "PASS", EXIT_PASS)
+    assert (p2["position"], p2["status"], p2["verdict"], p2["exit_code"]) == ("P2", "aborted", None, EXIT_ABORTED)
+    assert "IMU" in p2["message"]
+    index = yaml.safe_load((run / "run.yaml").read_text())
+    assert [(d["status"], d["verdict"]) for d in index["duts"]] == [("complete", "PASS"), ("aborted", None)]

@@ -50,7 +50,7 @@ def _noise_pair(text: str) -> tuple[float, float]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from benchctl.run_layout import dut_dirs, is_multi_run
+    from benchctl.run_layout import dut_dirs, is_multi_run, run_exit_code
 
     if not is_multi_run(args.run):
         return _solve_one(args, Path(args.run))
@@ -70,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
     for position, path in duts:
         print(f"== {position}: {path}")
         codes.append(_solve_one(args, path))
-    return max(codes)
+    return run_exit_code("complete", codes)
 
 
 def _solve_one(args: argparse.Namespace, run_dir: Path) -> int:
