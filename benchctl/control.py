@@ -298,8 +298,9 @@ def chart_page(results, *, title: str = "benchctl control charts", baseline: int
                 f"limits from its first {reference_baseline} calibrations (sigma at least the solver's own "
                 f"1-sigma); all its parameters judged at once: a false alarm in at most {100 * false_alarm:g} % "
                 "of in-control calibrations"))
-    rows = yields(results)
-    parts.append("<h2>Yield per procedure and station</h2>")
+    rows = yields(fleet)  # the reference IMU's calibrations are the station's check, not production
+    parts.append("<h2>Yield per procedure and station</h2>" + (
+        f"<p>The DUTs only (not the reference IMU {html.escape(reference)}).</p>" if reference else ""))
     if rows:
         fig, ax = plt.subplots(figsize=(max(4.0, 1.2 * len(rows)), 2.8))
         labels = [f"{r['procedure']}\n{r['station']}" for r in rows]

@@ -139,7 +139,7 @@ def main(argv=None) -> int:
             print("no chromium: apt-get install chromium for the screenshot")
             return 1
         subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
-                        "--window-size=1400,2400", f"--screenshot={Path(args.screenshot).resolve()}",
+                        "--window-size=1400,3500", f"--screenshot={Path(args.screenshot).resolve()}",
                         Path(args.out).resolve().as_uri()], check=True, capture_output=True, timeout=120)
         print(f"wrote {args.screenshot}")
     return 0

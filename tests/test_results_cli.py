@@ -98,8 +98,8 @@ def test_chart_flags_the_shifted_parameter_and_shows_yield(line_db, tmp_path, ca
     assert "accelerometer.bias_z [m/s^2]  2 signalled" in reference
     assert "accelerometer.bias_z [m/s^2]" in station_a and "bias_z [m/s^2]  " not in station_a.replace(
         "gyroscope.bias_z [rad/s]", "")
-    # yield of station A: its 24 DUTs and the 6 reference calibrations, one FAIL
-    assert "<td>A</td><td>30</td><td>29</td><td>0</td><td>1</td><td>96.7%</td>" in text
+    # yield of station A: its 24 DUTs, one FAIL (the reference IMU's 6 calibrations are not production)
+    assert "<td>A</td><td>24</td><td>23</td><td>0</td><td>1</td><td>95.8%</td>" in text
 
 
 def test_selfcheck_flags_drift_and_a_missed_schedule(line_db, tmp_path, capsys):
