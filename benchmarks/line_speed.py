@@ -1,7 +1,7 @@
 """Several IMUs per run on the simulated station: bench time per IMU for N = 1, 2, 4, 8, and what 8 IMUs at
 400 Hz cost (process CPU) and whether they stream at 400 Hz.
 
-    .venv/bin/python benchmarks/line_speed.py                  # all three parts (about 10 min on a quiet machine)
+    .venv/bin/python benchmarks/line_speed.py --repeats 2      # all three parts (about 20 min on a loaded machine)
     .venv/bin/python benchmarks/line_speed.py --part bench     # one of: bench, rate400, driver400
 
 ``bench``: ``benchctl run`` of procedures/eol-short.yaml (6 mountings, 100 Hz) through the Runner on the
@@ -132,7 +132,8 @@ def simulated_run(procedure, n_imus: int, speed: float | None, seed: int, out_di
                         store_path=None)
         with LagWatch(runner) as watch:
             result = runner.run()
-        virtual_s = virtual["table_disabled"] - virtual["run_start"]
+        # an aborted run (a host that cannot keep up) still says how far it came
+        virtual_s = virtual.get("table_disabled", station.clock.now()) - virtual["run_start"]
     wall = time.perf_counter() - t0
     cpu = time.process_time() - cpu0
     from benchctl.control import parse_time
@@ -143,7 +144,7 @@ def simulated_run(procedure, n_imus: int, speed: float | None, seed: int, out_di
     first = {}
     for e in events:
         first.setdefault(e["event"], at(e))
-    recorded_s = first["table_disabled"] - first["run_start"]
+    recorded_s = first.get("table_disabled", first["run_end"]) - first["run_start"]
     # after the table: each DUT solved (its first method), then its report.html written (the operator's figures)
     solve_s = report_s = 0.0
     mark = first["table_disabled"]
@@ -163,6 +164,7 @@ def simulated_run(procedure, n_imus: int, speed: float | None, seed: int, out_di
         for seg in rec.segments:
             sl = rec.segment_samples(seg)
             rates.append((sl.stop - sl.start - 1) / (seg.end - seg.start))
+    rates = rates or [float("nan")]
     baud = sorted({e["baudrate"] for e in events if e["event"] == "imu_baudrate"})
     return {"wall_s": wall, "recorded_wall_s": recorded_s, "solve_wall_s": solve_s, "report_wall_s": report_s,
             "virtual_s": virtual_s,
@@ -170,7 +172,8 @@ def simulated_run(procedure, n_imus: int, speed: float | None, seed: int, out_di
             "lost": lost, "retries": sum(e["event"] == "segment_retry" for e in events),
             "lag_warnings": sum(e["event"] == "imu_lag" for e in events), "rate_min_hz": min(rates),
             "rate_median_hz": statistics.median(rates), "baudrates": baud, "status": result.status,
-            "verdicts": [d.verdict for d in result.duts] if result.duts else [result.verdict]}
+            "verdicts": [d.verdict for d in result.duts] if result.duts else [result.verdict],
+            "message": result.message}
 
 
 # ---------------------------------------------------------------------------------------------- parts
@@ -195,6 +198,9 @@ def part_bench(args) -> None:
               f"{med['virtual_s'] / n:.0f} | {med['max_lag_s']:.1f} | {sum(r['lag_warnings'] for r in rows)} | "
               f"{sum(r['lost'] for r in rows)} | {sum(r['retries'] for r in rows)} | "
               f"{verdicts.count('PASS')}/{len(verdicts)} PASS |")
+        for row in rows:
+            if row["status"] != "complete":
+                print(f"    N = {n}: run {row['status']}: {row['message']}")
         sys.stdout.flush()
 
 
@@ -218,6 +224,8 @@ def part_rate400(args) -> None:
                   f"{share.get('emulated MTis', 0):.0f} | "
                   f"{share.get('recorders (driver read, recording write)', 0):.0f} | "
                   f"{share.get('runner, table and the rest', 0):.0f} |")
+            if row["status"] != "complete":
+                print(f"    run {row['status']}: {row['message']}")
             sys.stdout.flush()
 
 
@@ -279,7 +287,7 @@ def main(argv=None) -> int:
     p.add_argument("--part", choices=("bench", "rate400", "driver400"), action="append")
     p.add_argument("--imus", type=int, nargs="+", default=[1, 2, 4, 8])
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--speed", type=float, default=25.0, help="bench: virtual clock speed-up")
+    p.add_argument("--speed", type=float, default=10.0, help="bench: virtual clock speed-up")
     p.add_argument("--speeds-400", type=float, nargs="+", default=[1, 2, 5], help="rate400: clock speed-ups")
     p.add_argument("--seconds", type=float, default=20.0, help="driver400: seconds measured")
     args = p.parse_args(argv)
