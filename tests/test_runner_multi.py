@@ -143,8 +143,8 @@ def test_cli_run_with_two_imus_json_then_solve_each_dut(tmp_path, capsys):
     proc = tmp_path / "short-3.yaml"
     proc.write_text(SHORT)
     run = tmp_path / "run"
-    code = main(["run", str(proc), "--imus", "2", "--yes", "--json", "--no-solve", "--out", str(run),
-                 "--store", "none"])
+    code = main(["run", str(proc), "--imus", "2", "--speed", "25", "--yes", "--json", "--no-solve", "--out",
+                 str(run), "--store", "none"])
     out = capsys.readouterr().out.splitlines()
     assert code == EXIT_PASS, out[-1]
     events = [json.loads(line) for line in out]
@@ -154,7 +154,7 @@ def test_cli_run_with_two_imus_json_then_solve_each_dut(tmp_path, capsys):
     # every DUT's events carry its serial and position (the console and --json show each DUT's progress)
     steps = [e for e in events if e["event"] == "step_end"]
     assert {(e["position"], e["dut"]) for e in steps} == {(d["position"], d["serial"]) for d in result["duts"]}
-    assert main(["solve", str(run)]) == 0
+    assert main(["solve", str(run), "--method", "fft"]) == 0  # each DUT (FFT: auto adds the slower ML solve)
     text = capsys.readouterr().out
     for d in result["duts"]:
         assert f"== {d['position']}: {run / d['serial']}" in text
