@@ -12,6 +12,8 @@ Schema (``format: benchctl-procedure/1``)::
     description: "..."                   # optional
     sample_rate: 100 Hz                  # required (frequency)
     site: {gravity: 9.81, latitude_deg: 55.7, shaft_azimuth_deg: 0.0, earth_rate: false}   # optional
+    imu: {gyro_range: 500 deg/s, accel_range: 16 g}   # optional: the IMU's measurement range (check refuses a
+                                                      # spin at or beyond the gyro's)
     defaults: {accel: 1 rad/s^2, settle: 2 s}     # optional; per-step values override them
     mountings:                           # required, at least one
       - name: x-along-shaft              # required, unique
@@ -247,6 +249,7 @@ class Procedure:
     limits: Limits
     sha256: str
     path: Path | None = None
+    imu_range: dict = field(default_factory=dict)  # {gyroscope_rad_s, accelerometer_m_s2} as stated (imu:)
 
     def plan(self) -> list[dict]:
         """The timed plan: one entry per step with mounting index, step, ramp_s, settle_s, duration_s and the
@@ -327,7 +330,8 @@ def _show(value: Any) -> str:
     return repr(value) if not isinstance(value, (dict, list)) else type(value).__name__.replace("dict", "a mapping").replace("list", "a list")
 
 
-_TOP_KEYS = ("format", "name", "description", "sample_rate", "site", "defaults", "mountings", "solve", "limits")
+_TOP_KEYS = ("format", "name", "description", "sample_rate", "site", "imu", "defaults", "mountings", "solve",
+             "limits")
 _SITE_KEYS = ("gravity", "latitude_deg", "shaft_azimuth_deg", "earth_rate")
 _TRIAD_KEYS = ("scale_error", "misalignment", "bias", "bias_std")
 
@@ -362,6 +366,12 @@ def parse_procedure(doc: YamlDocument) -> Procedure:
         raise v.fail(("sample_rate",), "expected a frequency such as '100 Hz', got None")
 
     site = _parse_site(v, data.get("site"))
+    imu = v.mapping(data.get("imu") or {}, ("imu",), ("gyro_range", "accel_range"))
+    imu_range = {name: value for name, value in (
+        ("gyroscope_rad_s", v.quantity(imu, ("imu", "gyro_range"), "rate", check=lambda x: x > 0,
+                                       check_text="a range > 0 such as '500 deg/s'")),
+        ("accelerometer_m_s2", v.quantity(imu, ("imu", "accel_range"), "acceleration", check=lambda x: x > 0,
+                                          check_text="a range > 0 such as '16 g'"))) if value is not None}
 
     defaults = v.mapping(data.get("defaults") or {}, ("defaults",), ("accel", "settle"))
     default_accel = v.quantity(defaults, ("defaults", "accel"), "accel", default=DEFAULT_ACCEL_RAD_S2,
@@ -410,7 +420,7 @@ def parse_procedure(doc: YamlDocument) -> Procedure:
     limits = _parse_limits(v, data.get("limits"))
     return Procedure(name=name, description=description, sample_rate_hz=sample_rate, site=site,
                      mountings=tuple(mountings), methods=tuple(methods), gauge=gauge, limits=limits, sha256="",
-                     path=None)
+                     path=None, imu_range=imu_range)
 
 
 def _parse_site(v: _Validator, raw: Any) -> dict:

@@ -58,9 +58,6 @@ def solve_recording(recording, method: str = "auto", gauge: str = "symmetric", i
         note(f"{clip_report['samples']} clipped samples left out of the solve")
     sanity.check_units(recording)
     noise_analysis = analyse_noise(recording)
-    if (method == "ekf" and g_sensitivity is True) or (method in ("fft", "ekf") and drift is True):
-        raise ValueError(f"the {method} solver does not model {'the drift' if drift is True else 'G'}: use "
-                         "--method mle or auto")
     misfit = turntable_misfit(recording) if method == "auto" else None
     if method == "multipos" or misfit:
         from benchctl.calib.multipos import solve_multipos
@@ -68,18 +65,41 @@ def solve_recording(recording, method: str = "auto", gauge: str = "symmetric", i
         cal = solve_multipos(recording, gauge=gauge)
         cal.extra["pipeline"] = f"multipos ({misfit})" if misfit else "multipos"
     elif method == "fft":
-        cal = solve_fft(recording, gauge=gauge, lever_arm=lever_arm, g_sensitivity=g_sensitivity)
+        from benchctl.calib.mle import drift_intensities
+
+        cal = solve_fft(recording, gauge=gauge, lever_arm=lever_arm, g_sensitivity=g_sensitivity,
+                        drift=drift_intensities(noise_analysis, drift))
     elif method == "ekf":
         from benchctl.calib.ekf import solve_ekf
+        from benchctl.calib.mle import drift_intensities
 
         sanity.check_motion(recording)
         if not usable.all():
             raise sanity.InputError(f"{full.path}: {clip_report['samples']} clipped samples: the Kalman filter "
                                     "integrates the gyros through every mounting and cannot leave them out; use "
                                     "--method mle")
-        start = solve_fft(recording, lever_arm=False) if init == "fft" else (
-            init if isinstance(init, Calibration) else None)
-        cal = solve_ekf(recording, gauge=gauge, init=start, lever_arm=bool(lever_arm is True), noise=noise)
+        # the sensor-error model as the ML solver chooses it: drift from the stops' random-walk test, G by the
+        # likelihood-ratio test at level 0.1 % (on the spectral features, whose FFT runs in a fraction of the
+        # filter's time; the filter's own innovations cannot compare two models)
+        q_drift = drift_intensities(noise_analysis, drift)
+        fft_start, g_test = None, None
+        if g_sensitivity == "auto" or init == "fft":
+            from benchctl.calib.fft import NotObservable as FftRefused
+
+            try:
+                fft_start = solve_fft(recording, lever_arm=False, g_sensitivity=g_sensitivity, drift=q_drift)
+                g_test = fft_start.extra.get("g_sensitivity_test")
+            except FftRefused as exc:
+                if init == "fft":
+                    raise
+                note(f"ekf: the FFT refused this recording ({exc}), so its test cannot choose G: the filter runs "
+                     "without G (--g-sensitivity on to estimate it)")
+        use_g = bool(g_test["added"]) if g_sensitivity == "auto" and g_test else g_sensitivity is True
+        start = fft_start if init == "fft" else (init if isinstance(init, Calibration) else None)
+        cal = solve_ekf(recording, gauge=gauge, init=start, lever_arm=bool(lever_arm is True), noise=noise,
+                        g_sensitivity=use_g, drift=q_drift)
+        if g_test is not None:
+            cal.extra["g_sensitivity_test"] = {**g_test, "by": "fft features"}
     else:  # mle, auto
         from benchctl.calib.fft import NotObservable as FftRefused
         from benchctl.calib.mle import solve_mle

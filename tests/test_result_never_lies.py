@@ -50,6 +50,23 @@ def test_a_spin_faster_than_the_gyro_range_is_refused_by_name(tmp_path, capsys):
     assert not (run / "calibration.yaml").exists()
 
 
+def test_check_refuses_a_spin_beyond_the_stated_gyro_range_before_the_run(tmp_path, capsys):
+    text = (ROOT / "procedures" / "paper-T40.yaml").read_text()
+    fast = tmp_path / "fast.yaml"
+    fast.write_text(text.replace("\nmountings:", "\nimu: {gyro_range: 100 deg/s}\nmountings:", 1))  # 1.75 rad/s
+    assert main(["check", str(fast)]) == EXIT_ABORTED
+    out = capsys.readouterr()
+    assert "the plan cannot calibrate" in out.err
+    assert "mounting 1 (x-along-shaft) step 2: the spin at 2 rad/s is at or beyond the gyroscope's range" in out.out
+    wide = tmp_path / "wide.yaml"
+    wide.write_text(text.replace("\nmountings:", "\nimu: {gyro_range: 500 deg/s}\nmountings:", 1))
+    assert main(["check", str(wide)]) == 0
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(text.replace("\nmountings:", "\nimu: {gyro_range: 3 m/s}\nmountings:", 1))
+    assert main(["check", str(bad)]) == EXIT_ABORTED
+    assert "imu.gyro_range: expected a rate" in capsys.readouterr().err
+
+
 def test_a_segment_ruined_by_clipping_is_named_and_a_few_clipped_samples_are_left_out(tmp_path, capsys):
     # the accelerometer range at 9.5 m/s^2 clips the peaks of every axis that turns through gravity
     rec, _ = simulate_procedure(shortened(PAPER, 10), seed=2, accel_range=9.5)

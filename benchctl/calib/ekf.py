@@ -96,13 +96,14 @@ class Prior:
     """1-sigma of the initial parameter errors around the starting point (a datasheet-level MEMS prior).
 
     matrix: entries of S_f and S_w (scale factors and misalignments, dimensionless); accel_bias m/s^2;
-    gyro_bias rad/s; lever_arm m.
+    gyro_bias rad/s; lever_arm m; g_sensitivity (rad/s)/(m/s^2).
     """
 
     matrix: float = 0.05
     accel_bias_m_s2: float = 0.5
     gyro_bias_rad_s: float = 0.05
     lever_arm_m: float = 0.1
+    g_sensitivity: float = 2e-3  # (rad/s)/(m/s^2) per entry of G: about 1 deg/s per g, ten times a consumer part
 
 
 @dataclass(frozen=True)
@@ -231,19 +232,28 @@ def _rodrigues(p0, p1, p2, out):
 
 
 @njit(cache=True)
-def _linearise_block(k, e, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, a_ref, S_f, b_f, S_w, b_w, r, L, D,
-                     lever, g, sigma_w, omega_n, H, Phi_end, L_end):
+def _linearise_block(k, e, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, a_ref, S_f, b_f, S_w, b_w, G, r, L, D,
+                     lever, i_lev, gsens, g, sigma_w, omega_n, stop, H, Phi_end, L_end, z_out):
     """Propagate the attitude L from sample k through e (Poisson's equation with the corrected rate: exact
-    rotation of the trapezoidal increment plus coning) and linearise the block-mean measurement
+    rotation of the trapezoidal rate increment plus coning) and linearise the block-mean measurement
     Z_f = L~ (S_f f' + b_f) + g_n about the estimate, with the Jacobians on the mounting's fixed references.
 
+    The corrected rate is w~ = S_w w' + b_w [+ G f~] (gsens: the g-sensitivity acting on the calibrated specific
+    force f~ = S_f f' + b_f of the same sample), so that d beta / dt = -L (dS_w w' + db_w + dG f) + L n_w; the
+    Jacobian of dG uses the calibrated accelerometer reference S_f f_reg + b_f.
     The Jacobians are evaluated at the reference attitude L_ref (see :class:`_Reference`). omega_n: the Earth
     rate in the level frame (rad/s, zeros when neglected), taken out of the corrected rate in body axes with the
     running attitude (the level frame turns with the Earth).
-    Fills H (3,n) w.r.t. the state at sample k, Phi_end (3,12) (beta at e from the gyro errors) and L_end;
-    returns (z0, z1, z2, Q_end, s_cross, s_mean, azimuth): the innovation in the reference level frame, the
-    attitude random walk's variance over the block, its covariance with the block mean and the block mean's
-    own variance (rad^2 per axis), and the running attitude's azimuth relative to the reference.
+    stop: the block lies in a stop segment, where the table is at rest: the attitude is held (no propagation,
+    no attitude random walk) and the gyro's block mean is a second measurement, Z_w = mean(w~) - L~^T omega_n
+    ~ -(dS_w w' + db_w + dG f) + v_w (a zero-rate update; rows 3-5 of H): the gyro samples of a stop then tell
+    the gyro bias directly, its vertical part too, which the tilt alone cannot (the azimuth is a sink), as the
+    stops' gyro means do in the FFT and ML solvers.
+    Fills H (6,n) w.r.t. the state at sample k (rows 3-5 only at a stop), Phi_end (3, 12 [+ 9]) (beta at e from
+    the gyro errors S_w, b_w [, G]), L_end and z_out (6: the innovations, the accelerometer's in the reference
+    level frame); i_lev: index of the lever arm in the state. Returns (Q_end, s_cross, s_mean, azimuth): the
+    attitude random walk's variance over the block, its covariance with the block mean and the block mean's own
+    variance (rad^2 per axis), and the running attitude's azimuth relative to the reference.
     """
     M = e - k
     # azimuth of the running attitude relative to the reference (see _Filter.block)
@@ -260,8 +270,8 @@ def _linearise_block(k, e, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, a_ref, S
 
     z = np.zeros(3)
     F4 = np.zeros((3, 3, 4))
-    G0 = np.zeros((3, 3, 4))
-    G1 = np.zeros((3, 3, 4))
+    G0 = np.zeros((3, 3, 7))  # columns: w' (3), 1 (bias), f (3, g-sensitivity)
+    G1 = np.zeros((3, 3, 7))
     A = np.zeros((3, 3))
     R = np.empty((3, 3))
     Lc = L.copy()
@@ -271,9 +281,19 @@ def _linearise_block(k, e, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, a_ref, S
     wp = np.empty(3)
     wc = np.empty(3)
     fc = np.empty(3)
+    fp_reg = np.zeros(3)  # calibrated accelerometer reference at sample i-1 (g-sensitivity Jacobian)
+    fc_reg = np.zeros(3)
+    zw = np.zeros(3)  # at a stop: sums of the corrected rate, of the gyro and accelerometer references
+    wr_sum = np.zeros(3)
+    fr_sum = np.zeros(3)
+    for a in range(3):
+        fc[a] = b_f[a] + S_f[a, 0] * f_raw[k, 0] + S_f[a, 1] * f_raw[k, 1] + S_f[a, 2] * f_raw[k, 2]
+        fp_reg[a] = b_f[a] + S_f[a, 0] * f_reg[k, 0] + S_f[a, 1] * f_reg[k, 1] + S_f[a, 2] * f_reg[k, 2]
     for a in range(3):
         wp[a] = (b_w[a] + S_w[a, 0] * w_raw[k, 0] + S_w[a, 1] * w_raw[k, 1] + S_w[a, 2] * w_raw[k, 2]
                  - L[0, a] * omega_n[0] - L[1, a] * omega_n[1] - L[2, a] * omega_n[2])
+        if gsens:
+            wp[a] += G[a, 0] * fc[0] + G[a, 1] * fc[1] + G[a, 2] * fc[2]
     q_end = 0.0
     s_cross = 0.0
     s_mean = 0.0
@@ -281,23 +301,26 @@ def _linearise_block(k, e, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, a_ref, S
         i = k + j
         dt = t[i] - t[i - 1]
         for a in range(3):
+            fc[a] = b_f[a] + S_f[a, 0] * f_raw[i, 0] + S_f[a, 1] * f_raw[i, 1] + S_f[a, 2] * f_raw[i, 2]
+        for a in range(3):
             wc[a] = (b_w[a] + S_w[a, 0] * w_raw[i, 0] + S_w[a, 1] * w_raw[i, 1] + S_w[a, 2] * w_raw[i, 2]
                      - Lc[0, a] * omega_n[0] - Lc[1, a] * omega_n[1] - Lc[2, a] * omega_n[2])
-        h = dt * dt / 12.0
-        p0 = 0.5 * (wp[0] + wc[0]) * dt + (wp[1] * wc[2] - wp[2] * wc[1]) * h
-        p1 = 0.5 * (wp[1] + wc[1]) * dt + (wp[2] * wc[0] - wp[0] * wc[2]) * h
-        p2 = 0.5 * (wp[2] + wc[2]) * dt + (wp[0] * wc[1] - wp[1] * wc[0]) * h
-        _rodrigues(p0, p1, p2, R)
-        for a in range(3):
-            for b in range(3):
-                Lt[a, b] = Lc[a, 0] * R[0, b] + Lc[a, 1] * R[1, b] + Lc[a, 2] * R[2, b]
-        Lc[:, :] = Lt
+            if gsens:
+                wc[a] += G[a, 0] * fc[0] + G[a, 1] * fc[1] + G[a, 2] * fc[2]
+        if not stop:
+            h = dt * dt / 12.0
+            p0 = 0.5 * (wp[0] + wc[0]) * dt + (wp[1] * wc[2] - wp[2] * wc[1]) * h
+            p1 = 0.5 * (wp[1] + wc[1]) * dt + (wp[2] * wc[0] - wp[0] * wc[2]) * h
+            p2 = 0.5 * (wp[2] + wc[2]) * dt + (wp[0] * wc[1] - wp[1] * wc[0]) * h
+            _rodrigues(p0, p1, p2, R)
+            for a in range(3):
+                for b in range(3):
+                    Lt[a, b] = Lc[a, 0] * R[0, b] + Lc[a, 1] * R[1, b] + Lc[a, 2] * R[2, b]
+            Lc[:, :] = Lt
         for a in range(3):
             for b in range(3):
                 Lj[a, b] = L_ref[i, a, b]
                 Lmid[a, b] = 0.5 * (L_ref[i - 1, a, b] + L_ref[i, a, b])
-        for a in range(3):
-            fc[a] = b_f[a] + S_f[a, 0] * f_raw[i, 0] + S_f[a, 1] * f_raw[i, 1] + S_f[a, 2] * f_raw[i, 2]
         if lever:  # remove the lever-arm terms of the current estimate: f - [w x]^2 r - [w_dot x] r
             wr_dot = wc[0] * r[0] + wc[1] * r[1] + wc[2] * r[2]
             w2 = wc[0] * wc[0] + wc[1] * wc[1] + wc[2] * wc[2]
@@ -309,6 +332,14 @@ def _linearise_block(k, e, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, a_ref, S
             fc[2] -= a_ref[i, 0] * r[1] - a_ref[i, 1] * r[0]
         for a in range(3):
             z[a] += Lc[a, 0] * fc[0] + Lc[a, 1] * fc[1] + Lc[a, 2] * fc[2]
+        if gsens:
+            for a in range(3):
+                fc_reg[a] = b_f[a] + S_f[a, 0] * f_reg[i, 0] + S_f[a, 1] * f_reg[i, 1] + S_f[a, 2] * f_reg[i, 2]
+        if stop:
+            for a in range(3):
+                zw[a] += wc[a]
+                wr_sum[a] += w_reg[i, a]
+                fr_sum[a] += fc_reg[a]
         # Jacobians on the references
         ci = (M - j + 1) / M  # weight of this increment in the block mean of beta
         for nn in range(3):
@@ -317,6 +348,8 @@ def _linearise_block(k, e, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, a_ref, S
                 for c in range(3):
                     F4[nn, a, c] += lr * f_reg[i, c]
                 F4[nn, a, 3] += lr
+                if stop:
+                    continue
                 lg = Lmid[nn, a] * dt
                 for c in range(3):
                     v = lg * 0.5 * (w_reg[i - 1, c] + w_reg[i, c])
@@ -324,6 +357,11 @@ def _linearise_block(k, e, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, a_ref, S
                     G1[nn, a, c] += ci * v
                 G0[nn, a, 3] += lg
                 G1[nn, a, 3] += ci * lg
+                if gsens:
+                    for c in range(3):
+                        v = lg * 0.5 * (fp_reg[c] + fc_reg[c])
+                        G0[nn, a, 4 + c] += v
+                        G1[nn, a, 4 + c] += ci * v
         if lever:
             w2 = w_ref[i, 0] ** 2 + w_ref[i, 1] ** 2 + w_ref[i, 2] ** 2
             for nn in range(3):
@@ -334,11 +372,12 @@ def _linearise_block(k, e, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, a_ref, S
                 A[nn, 0] += Lj[nn, 1] * a_ref[i, 2] - Lj[nn, 2] * a_ref[i, 1]
                 A[nn, 1] += Lj[nn, 2] * a_ref[i, 0] - Lj[nn, 0] * a_ref[i, 2]
                 A[nn, 2] += Lj[nn, 0] * a_ref[i, 1] - Lj[nn, 1] * a_ref[i, 0]
-        q = (sigma_w * dt) ** 2
+        q = 0.0 if stop else (sigma_w * dt) ** 2
         q_end += q
         s_cross += q * ci
         s_mean += q * ci * ci
         wp[:] = wc
+        fp_reg[:] = fc_reg
     L_end[:, :] = Lc
     ca = np.cos(az)
     sa = np.sin(az)
@@ -346,13 +385,22 @@ def _linearise_block(k, e, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, a_ref, S
     z1 = z[1] / M
     z2 = z[2] / M - g
     # innovation back into the reference level frame (rotation by -az about the vertical)
-    zr0 = ca * z0 + sa * z1
-    zr1 = -sa * z0 + ca * z1
+    z_out[0] = ca * z0 + sa * z1
+    z_out[1] = -sa * z0 + ca * z1
+    z_out[2] = z2
 
     n = H.shape[1]
-    for a in range(3):
+    for a in range(6):
+        z_out[a] = z_out[a] if a < 3 else zw[a - 3] / M
         for b in range(n):
             H[a, b] = 0.0
+    if stop:  # the zero-rate rows
+        for a in range(3):
+            for c in range(3):
+                H[3 + a, 12 + 3 * a + c] = -wr_sum[c] / M
+                if gsens:
+                    H[3 + a, 24 + 3 * a + c] = -fr_sum[c] / M
+            H[3 + a, 21 + a] = -1.0
     H[0, 1] = g  # [g_n x], g_n = (0, 0, -g)
     H[1, 0] = -g
     for nn in range(3):
@@ -367,29 +415,46 @@ def _linearise_block(k, e, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, a_ref, S
         for a in range(3):
             for c in range(3):
                 Phi_end[nn, 3 * a + c] = -G0[nn, a, c]
+                if gsens:
+                    Phi_end[nn, 12 + 3 * a + c] = -G0[nn, a, 4 + c]
             Phi_end[nn, 9 + a] = -G0[nn, a, 3]
     # H_beta @ Phi_mean: row 0 = g * Phi_mean[1], row 1 = -g * Phi_mean[0]
     for a in range(3):
         for c in range(3):
             H[0, 12 + 3 * a + c] = -g * G1[1, a, c]
             H[1, 12 + 3 * a + c] = g * G1[0, a, c]
+            if gsens:
+                H[0, 24 + 3 * a + c] = -g * G1[1, a, 4 + c]
+                H[1, 24 + 3 * a + c] = g * G1[0, a, 4 + c]
         H[0, 21 + a] = -g * G1[1, a, 3]
         H[1, 21 + a] = g * G1[0, a, 3]
     if lever:
         for nn in range(3):
             for b in range(3):
-                H[nn, 24 + b] = A[nn, b] / M
-    return zr0, zr1, z2, q_end, s_cross, s_mean, az
+                H[nn, i_lev + b] = A[nn, b] / M
+    return q_end, s_cross, s_mean, az
 
 
 @njit(cache=True)
-def _run_blocks(ends, update, k_start, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, a_ref, S_f, b_f, S_w, b_w, r, L,
-                P, D, lever, g, sigma_f, sigma_w, innovation_limit, m0, nis_out, znorm_out, linear, track_var,
-                omega_n, hist_m, hist_var):
+def _run_blocks(ends, update, stop_block, k_start, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, a_ref, S_f, b_f, S_w, b_w, G,
+                r, L, P, D, lever, i_lev, gsens, g, sigma_f, sigma_w, innovation_limit, m0, nis_out, znorm_out,
+                linear, track_var, omega_n, hist_m, hist_var, i_acc, q_bias, mean_weight, acc):
     """The filter over one mounting's blocks (end indices ``ends``, from sample k_start); updates the state
-    (S_f, b_f, S_w, b_w, r, L, P) in place. m0: the error state's mean at the start (zero, except when the
+    (S_f, b_f, S_w, b_w, G, r, L, P) in place. m0: the error state's mean at the start (zero, except when the
     mounting is re-run about a new linearisation point). Returns (status, block): status 0 = done,
     1 = non-finite state, 2 = innovation beyond ``innovation_limit`` (m/s^2) at that block.
+
+    State: beta (3), S_f (6), b_f (3), S_w (9), b_w (3) [, G (9) when gsens][, r (3) at i_lev when lever]
+    [, a_f, a_w (6) at i_acc >= 0: the running mean bias].
+
+    Bias random walk (i_acc >= 0; algorithms.md 4.2 "random walks for bias instability"): b_f and b_w are the
+    biases at the current sample, each channel a Wiener process of intensity q_bias[0] (accelerometer,
+    m/s^2/sqrt(s)) or q_bias[1] (gyro, rad/s/sqrt(s)); a = sum_j mean_weight[j] b_j accumulates the run's mean
+    bias over the samples passed (mean_weight: 1 / the steady samples of the run on the segments' samples, 0
+    elsewhere), the reported bias. Over a block (samples k+1..e) the bias moves by increments e_i of variance
+    q^2 dt_i, and a gains c b_k + sum_i W_i e_i with c = sum_j mean_weight[j], W_i = sum_{j>=i} mean_weight[j]:
+    the process noise of (b, a) is q^2 [[sum dt, sum dt W], [sum dt W, sum dt W^2]] per channel. The walk inside
+    one block (0.1-0.5 s) is neglected in the block's measurement. acc: the estimate of a (6), in/out.
 
     linear: the linearised filter of the final pass (see :func:`solve_ekf`): the parameters stay at their
     starting values (the linearisation point) and the estimated errors accumulate in the mean m, returned in
@@ -402,32 +467,77 @@ def _run_blocks(ends, update, k_start, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_r
     hist_m, hist_var: (blocks, n) arrays that receive the error mean and the covariance's diagonal after each
     block (the estimate history, :class:`EstimateHistory`), or (0, n) arrays for none."""
     n = P.shape[0]
-    H = np.zeros((3, n))
-    Phi = np.zeros((3, 12))
+    ng = 21 if gsens else 12  # gyro error states driving beta: S_w, b_w [, G], from index 12
+    drift = i_acc >= 0
+    H6 = np.zeros((6, n))
+    z6 = np.zeros(6)
+    Phi = np.zeros((3, ng))
     L_end = np.empty((3, 3))
     Rfb = np.empty((3, 3))
     m = m0.copy()  # error-state mean (zero after the first feedback)
     k = k_start
     for bi in range(len(ends)):
         e = ends[bi]
-        z0, z1, z2, q_end, s_cross, s_mean, az = _linearise_block(
-            k, e, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, a_ref, S_f, b_f, S_w, b_w, r, L, D, lever, g,
-            sigma_w, omega_n, H, Phi, L_end)
+        stop = stop_block[bi]
+        q_end, s_cross, s_mean, az = _linearise_block(
+            k, e, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_ref, a_ref, S_f, b_f, S_w, b_w, G, r, L, D, lever,
+            i_lev, gsens, g, sigma_w, omega_n, stop, H6, Phi, L_end, z6)
+        nz = 6 if stop else 3  # measurement rows: the accelerometer's [, the zero-rate gyro's at a stop]
+        H = np.ascontiguousarray(H6[0:nz, :])
+        z0, z1, z2 = z6[0], z6[1], z6[2]
         M = e - k
+        c_mean = 0.0  # the bias walk over the block (docstring)
+        s_dt = 0.0
+        s_dtw = 0.0
+        s_dtw2 = 0.0
+        if drift:
+            for i in range(e, k, -1):
+                c_mean += mean_weight[i]
+                dt = t[i] - t[i - 1]
+                s_dt += dt
+                s_dtw += dt * c_mean
+                s_dtw2 += dt * c_mean * c_mean
         k = e
-        z = np.array([z0, z1, z2]) - H @ m  # innovation against the mean
+        z = z6[0:nz] - H @ m  # innovation against the mean
         znorm_out[bi] = np.sqrt(z0 * z0 + z1 * z1 + z2 * z2)
         m_end = m.copy()
-        m_end[0:3] += Phi @ m[12:24]
+        m_end[0:3] += Phi @ m[12:12 + ng]
         PH = P @ np.ascontiguousarray(H.T)  # (n,3), the prior at the block start
-        # prediction to the block end: only the beta rows change (parameters are constants)
-        T = P[0:3, :] + Phi @ np.ascontiguousarray(P[12:24, :])
-        Pbb = T[:, 0:3] + np.ascontiguousarray(T[:, 12:24]) @ np.ascontiguousarray(Phi.T)
-        for a in range(3):
-            Pbb[a, a] += q_end
+        # prediction to the block end: the beta rows change (the gyro errors turn the attitude) and, with the
+        # bias walk, the running mean a gains c b
+        T = P[0:3, :] + Phi @ np.ascontiguousarray(P[12:12 + ng, :])
+        if drift:
+            for a in range(3):
+                m_end[i_acc + a] += c_mean * m[9 + a]
+                m_end[i_acc + 3 + a] += c_mean * m[21 + a]
+                acc[a] += c_mean * b_f[a]
+                acc[3 + a] += c_mean * b_w[a]
+                for b in range(n):
+                    P[i_acc + a, b] += c_mean * P[9 + a, b]
+                    P[i_acc + 3 + a, b] += c_mean * P[21 + a, b]
         P[0:3, :] = T
-        P[:, 0:3] = T.T
-        P[0:3, 0:3] = 0.5 * (Pbb + Pbb.T)
+        for a in range(3):  # columns: P F^T (rows already moved)
+            for b in range(n):
+                acc_c = P[b, a]
+                for c in range(ng):
+                    acc_c += P[b, 12 + c] * Phi[a, c]
+                P[b, a] = acc_c
+            if drift:
+                for b in range(n):
+                    P[b, i_acc + a] += c_mean * P[b, 9 + a]
+                    P[b, i_acc + 3 + a] += c_mean * P[b, 21 + a]
+        for a in range(3):
+            P[a, a] += q_end
+        if drift:
+            for tr in range(2):
+                qq = q_bias[tr] * q_bias[tr]
+                for a in range(3):
+                    ib = 9 + 12 * tr + a
+                    ia = i_acc + 3 * tr + a
+                    P[ib, ib] += qq * s_dt
+                    P[ib, ia] += qq * s_dtw
+                    P[ia, ib] += qq * s_dtw
+                    P[ia, ia] += qq * s_dtw2
         rm = sigma_f * sigma_f / M
         c0 = 0.0
         c1 = 0.0
@@ -447,8 +557,15 @@ def _run_blocks(ends, update, k_start, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_r
             S[0, 0] += rm + s_mean * g * g
             S[1, 1] += rm + s_mean * g * g
             S[2, 2] += rm
+            for a in range(3, nz):
+                S[a, a] += sigma_w * sigma_w / M
             cross = PH.copy()
-            cross[0:3, :] += Phi @ np.ascontiguousarray(PH[12:24, :])
+            cross[0:3, :] += Phi @ np.ascontiguousarray(PH[12:12 + ng, :])
+            if drift:
+                for a in range(3):
+                    for b in range(nz):
+                        cross[i_acc + a, b] += c_mean * PH[9 + a, b]
+                        cross[i_acc + 3 + a, b] += c_mean * PH[21 + a, b]
             cross[0, 1] -= s_cross * g  # + s_cross H_beta^T
             cross[1, 0] += s_cross * g
             Sinv = np.linalg.inv(S)
@@ -460,7 +577,7 @@ def _run_blocks(ends, update, k_start, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_r
                     v = 0.5 * (P[a, b] + P[b, a])
                     P[a, b] = v
                     P[b, a] = v
-            nis_out[bi] = z @ (Sinv @ z)
+            nis_out[bi] = (z @ (Sinv @ z)) * 3.0 / nz  # scaled to 3 degrees of freedom
             if not np.isfinite(nis_out[bi]):
                 return 1, bi
         else:
@@ -493,18 +610,23 @@ def _run_blocks(ends, update, k_start, t, f_raw, w_raw, f_reg, w_reg, L_ref, w_r
         _rodrigues(-(ca * dx[0] - sa * dx[1]), -(sa * dx[0] + ca * dx[1]), 0.0, Rfb)
         L[:, :] = Rfb @ L_end
         for p in range(9):
-            acc = 0.0
+            acc_p = 0.0
             for q6 in range(6):
-                acc += D[p, q6] * dx[3 + q6]
-            S_f[p // 3, p % 3] += acc
+                acc_p += D[p, q6] * dx[3 + q6]
+            S_f[p // 3, p % 3] += acc_p
         for a in range(3):
             b_f[a] += dx[9 + a]
             b_w[a] += dx[21 + a]
         for p in range(9):
             S_w[p // 3, p % 3] += dx[12 + p]
+            if gsens:
+                G[p // 3, p % 3] += dx[24 + p]
         if lever:
             for a in range(3):
-                r[a] += dx[24 + a]
+                r[a] += dx[i_lev + a]
+        if drift:
+            for a in range(6):
+                acc[a] += dx[i_acc + a]
     m0[:] = m
     return 0, len(ends)
 
@@ -696,13 +818,22 @@ class _Filter:
     """State, covariance and the block recursion; one instance per solve."""
 
     def __init__(self, S_f, b_f, S_w, b_w, r, gauge, lever_arm, g, sigma_f, sigma_w, prior: Prior,
-                 omega_n=None):
+                 omega_n=None, G=None, drift=None):
+        """G: the g-sensitivity's start (None: G not estimated); drift: (q_f, q_w) random-walk intensities of
+        the biases (m/s^2/sqrt(s), rad/s/sqrt(s)) or None (constant biases)."""
         self.S_f, self.b_f = np.array(S_f, float), np.array(b_f, float)
         self.S_w, self.b_w = np.array(S_w, float), np.array(b_w, float)
         self.r = np.array(r, float)
+        self.gsens = G is not None
+        self.G = np.array(G if G is not None else np.zeros((3, 3)), float)
         self.D = gauge_basis(gauge)
         self.lever = lever_arm
-        self.n = 27 if lever_arm else 24
+        # state layout (see _run_blocks): beta, S_f, b_f, S_w, b_w [, G] [, r] [, a_f, a_w]
+        self.i_lev = 24 + (9 if self.gsens else 0)
+        self.i_acc = self.i_lev + (3 if lever_arm else 0) if drift is not None else -1
+        self.n = self.i_lev + (3 if lever_arm else 0) + (6 if drift is not None else 0)
+        self.q_bias = np.array(drift if drift is not None else (0.0, 0.0), float)
+        self.acc = np.zeros(6)  # estimate of the running mean bias (a_f, a_w) over the samples passed
         self.g = g
         self.K_h = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]]) / g
         self.sigma_f, self.sigma_w = sigma_f, sigma_w
@@ -711,9 +842,14 @@ class _Filter:
         p[9:12] = prior.accel_bias_m_s2
         p[12:21] = prior.matrix
         p[21:24] = prior.gyro_bias_rad_s
+        if self.gsens:
+            p[24:33] = prior.g_sensitivity
         if lever_arm:
-            p[24:27] = prior.lever_arm_m
+            p[self.i_lev:self.i_lev + 3] = prior.lever_arm_m
         self.P = np.diag(p**2)
+        if self.drifting:  # a starts at zero, known: it is a sum over no samples yet
+            self.P[self.i_acc:, :] = 0.0
+            self.P[:, self.i_acc:] = 0.0
         self.L = np.eye(3)
         self.m = np.zeros(self.n)  # error-state mean of the linearised filter (truth - linearisation point)
         self.omega_n = np.zeros(3) if omega_n is None else np.asarray(omega_n, float)  # Earth rate, ENU rad/s
@@ -736,7 +872,7 @@ class _Filter:
             have, want = self.L @ shaft[0], shaft[1]
             turn = np.arctan2(want[0], want[1]) - np.arctan2(have[0], have[1])  # azimuth, clockwise from North
             self.L = _rotation(np.array([0.0, 0.0, -turn])) @ self.L
-        H = np.zeros((3, self.n - 3))
+        H = np.zeros((3, self.n - 3))  # (no columns on G, r or a: the alignment sees none of them)
         H[:, 0:6] = np.kron(np.eye(3), accel_regressor.mean(axis=0)[None, :]) @ self.D
         H[:, 6:9] = np.eye(3)
         A = self.K_h @ self.L @ H
@@ -748,11 +884,17 @@ class _Filter:
         P[0:3, 0:3] = A @ Pt @ A.T + np.diag([align_var, align_var, 0.0])
         return A
 
+    @property
+    def drifting(self) -> bool:
+        return self.i_acc >= 0
+
     # -- parameters as the (gauge-fixed) state vector -----------------------------------------------------
     def theta(self) -> np.ndarray:
-        """The parameters in the state's order: S_f gauge entries (6), b_f, vec_row(S_w), b_w[, r]."""
+        """The parameters in the state's order: S_f gauge entries (6), b_f, vec_row(S_w), b_w[, vec_row(G)][, r]
+        [, a_f, a_w (the running mean bias)]."""
         p_f = self.S_f[[0, 1, 2, 0, 0, 1], [0, 1, 2, 1, 2, 2]]
-        parts = [p_f, self.b_f, self.S_w.ravel(), self.b_w] + ([self.r] if self.lever else [])
+        parts = ([p_f, self.b_f, self.S_w.ravel(), self.b_w] + ([self.G.ravel()] if self.gsens else [])
+                 + ([self.r] if self.lever else []) + ([self.acc] if self.drifting else []))
         return np.concatenate(parts)
 
     def set_theta(self, th: np.ndarray) -> None:
@@ -760,13 +902,82 @@ class _Filter:
         self.b_f[:] = th[6:9]
         self.S_w[:] = th[9:18].reshape(3, 3)
         self.b_w[:] = th[18:21]
+        if self.gsens:
+            self.G[:] = th[21:30].reshape(3, 3)
         if self.lever:
-            self.r[:] = th[21:24]
+            self.r[:] = th[self.i_lev - 3:self.i_lev]
+        if self.drifting:
+            self.acc[:] = th[self.i_acc - 3:self.i_acc + 3]
+
+    def _result_map(self) -> np.ndarray:
+        """Rows of the state behind the result's parameters in theta's order, the running mean a in place of
+        the current biases when the biases drift."""
+        rows = np.arange(3, self.i_acc if self.drifting else self.n)
+        if self.drifting:
+            rows[6:9] = np.arange(self.i_acc, self.i_acc + 3)
+            rows[18:21] = np.arange(self.i_acc + 3, self.i_acc + 6)
+        return rows
+
+    def result_theta(self) -> np.ndarray:
+        """The result's parameters (theta without a; biases from a when they drift)."""
+        th = self.theta()
+        if not self.drifting:
+            return th
+        out = th[:self.i_acc - 3].copy()
+        out[6:9], out[18:21] = self.acc[0:3], self.acc[3:6]
+        return out
+
+    def result_covariance(self) -> np.ndarray:
+        rows = self._result_map()
+        return self.P[np.ix_(rows, rows)]
+
+    def file_covariance(self) -> np.ndarray:
+        """Covariance of the file's parameter vector (model.py: S_f 9, b_f, S_w 9, b_w [, r] [, G])."""
+        n_out = 24 + (3 if self.lever else 0) + (9 if self.gsens else 0)
+        rows = self._result_map()
+        T = np.zeros((n_out, len(rows)))
+        T[0:9, 0:6] = self.D
+        T[9:24, 6:21] = np.eye(15)
+        if self.lever:
+            T[24:27, self.i_lev - 3:self.i_lev] = np.eye(3)
+        if self.gsens:
+            T[n_out - 9:, 21:30] = np.eye(9)
+        return T @ self.result_covariance() @ T.T
+
+    def labels(self) -> list[str]:
+        """Names of theta's entries (the estimate history)."""
+        f = [f"S_f[{i}{j}]" for i, j in ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))]
+        names = (f + [f"b_f[{a}]" for a in "xyz"] + [f"S_w[{i}{j}]" for i in range(3) for j in range(3)]
+                 + [f"b_w[{a}]" for a in "xyz"])
+        if self.gsens:
+            names += [f"G[{i}{j}]" for i in range(3) for j in range(3)]
+        if self.lever:
+            names += [f"r[{a}]" for a in "xyz"]
+        if self.drifting:
+            names += [f"mean b_f[{a}]" for a in "xyz"] + [f"mean b_w[{a}]" for a in "xyz"]
+        return names
+
+    def walk(self, duration_s: float, mean_weight: float) -> None:
+        """The biases' random walk over ``duration_s`` outside the blocks (the remount gap), then the samples
+        before the first block (the alignment window) into the running mean a with weight ``mean_weight``
+        (their bias taken as the one at the window's end: the walk over 1 s is far below the run's)."""
+        if not self.drifting:
+            return
+        P, ia = self.P, self.i_acc
+        for tr, ib in enumerate((9, 21)):
+            for c in range(3):
+                P[ib + c, ib + c] += self.q_bias[tr] ** 2 * max(duration_s, 0.0)
+        J = np.eye(self.n)
+        J[ia:ia + 3, 9:12] = mean_weight * np.eye(3)
+        J[ia + 3:ia + 6, 21:24] = mean_weight * np.eye(3)
+        self.P = J @ P @ J.T
+        self.m = J @ self.m
+        self.acc += mean_weight * np.concatenate([self.b_f, self.b_w])
 
     # -- the recursion ---------------------------------------------------------------------------------------
     def run(self, t, f_raw, w_raw, ref: _Reference, ends: np.ndarray, update: np.ndarray, k_start: int,
             innovation_limit: float, m0: np.ndarray | None = None, linear: bool = False,
-            keep_history: bool = False):
+            keep_history: bool = False, mean_weight: np.ndarray | None = None, stop: np.ndarray | None = None):
         """Filter one mounting's blocks (mounting-local sample indices); returns (status, block, NIS per
         block, |innovation| per block), status as in :func:`_run_blocks`. keep_history (linear runs only): the
         estimate and its variance after every block go to ``self.last_history`` ((blocks, n) each).
@@ -787,11 +998,13 @@ class _Filter:
         rows = len(ends) if keep_history and linear else 0
         hist_m, hist_var = np.full((rows, self.n), np.nan), np.full((rows, self.n), np.nan)
         status, block = _run_blocks(
-            np.asarray(ends, np.int64), np.asarray(update, np.bool_), int(k_start), t, f_raw, w_raw, ref.f_reg,
-            ref.w_reg, ref.L_ref, ref.w_ref, ref.a_ref, self.S_f, self.b_f, self.S_w, self.b_w, self.r, self.L, self.P,
-            self.D, self.lever, self.g, self.sigma_f, self.sigma_w, innovation_limit,
-            np.zeros(self.n) if m0 is None else m0, nis, znorm, bool(linear), track_var, self.omega_n, hist_m,
-            hist_var)
+            np.asarray(ends, np.int64), np.asarray(update, np.bool_),
+            np.zeros(len(ends), np.bool_) if stop is None else np.asarray(stop, np.bool_), int(k_start), t, f_raw, w_raw, ref.f_reg,
+            ref.w_reg, ref.L_ref, ref.w_ref, ref.a_ref, self.S_f, self.b_f, self.S_w, self.b_w, self.G, self.r,
+            self.L, self.P, self.D, self.lever, self.i_lev, self.gsens, self.g, self.sigma_f, self.sigma_w,
+            innovation_limit, np.zeros(self.n) if m0 is None else m0, nis, znorm, bool(linear), track_var,
+            self.omega_n, hist_m, hist_var, self.i_acc, self.q_bias,
+            np.zeros(len(t)) if mean_weight is None else mean_weight, self.acc)
         if rows:  # linear: the estimate is the linearisation point plus the error mean
             self.last_history = (self.theta()[None, :] + hist_m[:, 3:], hist_var[:, 3:])
         return int(status), int(block), nis, znorm
@@ -823,6 +1036,7 @@ class EstimateHistory:
     theta: np.ndarray = None
     sigma: np.ndarray = None
     gauge: str = "symmetric"
+    labels: list | None = None
 
     def clear(self) -> None:
         self.t = self.mounting = self.theta = self.sigma = None
@@ -835,6 +1049,8 @@ class EstimateHistory:
             setattr(self, key, value if old is None else np.concatenate([old, value]))
 
     def names(self) -> list[str]:
+        if self.labels:  # set by the filter (G, lever arm and the running mean bias in its layout)
+            return list(self.labels)
         f = [f"S_f[{i}{j}]" for i, j in ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))]
         names = (f + [f"b_f[{a}]" for a in "xyz"] + [f"S_w[{i}{j}]" for i in range(3) for j in range(3)]
                  + [f"b_w[{a}]" for a in "xyz"])
@@ -887,6 +1103,7 @@ class _Mounting:
     ref: _Reference
     ends: np.ndarray  # block end indices, mounting-local
     update: np.ndarray  # per block: take the measurement (False: propagate only)
+    stop: np.ndarray  # per block: inside a stop segment (attitude held, zero-rate update)
 
 
 def _prepare(recording, lever_arm: bool) -> list[_Mounting]:
@@ -920,8 +1137,21 @@ def _prepare(recording, lever_arm: bool) -> list[_Mounting]:
             update = ref.steady[ends]
         elif lever_arm:  # ... except the blocks at a ramp's corners, where the averaged acceleration is smeared
             update = ~_corner_blocks(ref.accel, ends, k_align_end - sl.start)
-        out.append(_Mounting(m, sl, slice(stop_sl.start, k_align_end + 1), ref, ends, update))
+        starts = np.concatenate([[k_align_end - sl.start], ends[:-1]])
+        out.append(_Mounting(m, sl, slice(stop_sl.start, k_align_end + 1), ref, ends, update,
+                             in_stop[sl][starts + 1] & in_stop[sl][ends]))
     return out
+
+
+def _mean_weights(recording) -> np.ndarray:
+    """Per sample: 1 / (samples on the segments) for a sample on a stop or spin segment, else 0; the run's mean
+    bias (what the drift model reports, as batch_model does and as the simulator's truth is defined) is the
+    sum of these times the bias path."""
+    on = np.zeros(len(recording.t), bool)
+    for seg in recording.segments:
+        if seg.kind in ("stop", "spin"):
+            on[recording.segment_samples(seg)] = True
+    return on / max(int(on.sum()), 1)
 
 
 def _filter_pass(recording, mountings: list[_Mounting], filt: "_Filter", limits: Limits,
@@ -941,15 +1171,24 @@ def _filter_pass(recording, mountings: list[_Mounting], filt: "_Filter", limits:
     linear = final and LINEARISED_FINAL_PASS
     if linear:
         iterations = 1
+    weights = _mean_weights(recording) if filt.drifting else None
+    t_previous = None  # the last sample of the previous mounting (the bias walks on through the remount)
     for mt in mountings:
         sl = mt.sl
         t, f, w = recording.t[sl], np.ascontiguousarray(recording.accel[sl]), np.ascontiguousarray(recording.gyro[sl])
         k_start = mt.align.stop - 1 - sl.start
+        mean_weight = None
+        if weights is not None:
+            mean_weight = np.ascontiguousarray(weights[sl])
+            filt.walk(0.0 if t_previous is None else t[k_start] - t_previous, float(mean_weight[:k_start + 1].sum()))
+        t_previous = t[mt.ends[-1]] if len(mt.ends) else t[k_start]
         theta0, P0 = filt.theta(), filt.P.copy()
         for it in range(iterations):
             m0 = np.zeros(filt.n)
             if it:
                 lin = filt.theta()
+                if filt.drifting:  # the running mean restarts where this mounting started it
+                    lin[filt.i_acc - 3:] = theta0[filt.i_acc - 3:]
                 filt.set_theta(lin)
                 filt.P = P0.copy()
             shaft = None
@@ -965,7 +1204,8 @@ def _filter_pass(recording, mountings: list[_Mounting], filt: "_Filter", limits:
                 filt.m[0:3] = A @ filt.m[3:]
             status, block, nis, znorm = filt.run(t, f, w, mt.ref, mt.ends, mt.update, k_start,
                                                  limits.innovation_rad * g, m0, linear=linear,
-                                                 keep_history=history is not None)
+                                                 keep_history=history is not None, mean_weight=mean_weight,
+                                                 stop=mt.stop)
             if status:
                 when = t[mt.ends[min(block, len(mt.ends) - 1)]]
                 what = "non-finite state" if status == 1 else (
@@ -974,6 +1214,7 @@ def _filter_pass(recording, mountings: list[_Mounting], filt: "_Filter", limits:
                 raise SolverDiverged(f"EKF diverged in mounting {mt.number} at t = {when:.2f} s: {what}" + _ADVICE)
             filt.renormalise()
             if history is not None and linear:
+                history.labels = filt.labels()
                 history.add(mt.number, t[mt.ends], *filt.last_history)
             _check_parameters(copy.deepcopy(filt).estimate() if linear else filt, limits, mt.number)
         ok = np.isfinite(nis)
@@ -987,7 +1228,8 @@ def _filter_pass(recording, mountings: list[_Mounting], filt: "_Filter", limits:
 
 def solve_ekf(recording, gauge: str = "symmetric", init: Calibration | None = None, lever_arm: bool = False,
               noise=None, prior: Prior | None = None, limits: Limits | None = None, passes: int = 2,
-              iterations: int = 1, anneal: float = 30.0, history: "EstimateHistory | None" = None) -> Calibration:
+              iterations: int = 1, anneal: float = 30.0, history: "EstimateHistory | None" = None,
+              g_sensitivity: bool = False, drift: tuple[float, float] | None = None) -> Calibration:
     """Calibrate a recording with the generalized Kalman filter; returns a Calibration (method 'ekf') with the
     filter's covariance over the parameter vector of model.py in ``gauge`` and the consistency figures in
     ``extra``.
@@ -1007,6 +1249,11 @@ def solve_ekf(recording, gauge: str = "symmetric", init: Calibration | None = No
     previous run's result, the starting estimate kept as the prior mean); the linearised last pass runs once.
     history: an :class:`EstimateHistory` to fill with the result pass's estimate after every block (opt-in: it
     costs two arrays of blocks x parameters; the report plots it).
+    g_sensitivity: estimate the gyro's G (+9 states, w = S_w w' + b_w + G f on the calibrated specific force;
+    started from init's G or zero, prior Prior.g_sensitivity). drift: (q_f, q_w), the biases' random-walk
+    intensities (m/s^2/sqrt(s), rad/s/sqrt(s), from benchctl.calib.noise), or None for constant biases: the bias
+    states then walk (process noise q^2 dt, also through the remounts) and six more states carry the run's mean
+    bias, which is the reported bias (its sigma that of the mean), as in the ML solver (:func:`_run_blocks`).
     Raises :class:`SolverDiverged` (with what to try) instead of returning a diverged result.
     """
     prior = prior or Prior()
@@ -1026,12 +1273,17 @@ def solve_ekf(recording, gauge: str = "symmetric", init: Calibration | None = No
         sigma_f, sigma_w = (max(float(noise[0]), SIGMA_FLOOR_F), max(float(noise[1]), SIGMA_FLOOR_W))
         noise_source = "given"
 
+    G0 = np.zeros((3, 3)) if g_sensitivity else None
     if init is None:
-        start = (np.eye(3), np.zeros(3), np.eye(3), np.zeros(3), np.zeros(3))
+        start = (np.eye(3), np.zeros(3), np.eye(3), np.zeros(3), np.zeros(3), G0)
     else:
         c = init.in_gauge(gauge) if init.gauge != gauge else init
         S_f = 0.5 * (c.S_f + c.S_f.T) if gauge == "symmetric" else np.triu(c.S_f)
-        start = (S_f, c.b_f, c.S_w, c.b_w, c.lever_arm_m if c.lever_arm_m is not None else np.zeros(3))
+        if g_sensitivity and c.G is not None:
+            G0 = np.array(c.G, float)
+        start = (S_f, c.b_f, c.S_w, c.b_w, c.lever_arm_m if c.lever_arm_m is not None else np.zeros(3), G0)
+    if drift is not None:
+        drift = (float(drift[0]), float(drift[1]))
     mountings = _prepare(recording, lever_arm)
     omega_n, shaft_s1 = earth_rate_nav(recording.site), None
     if np.any(omega_n):  # the Earth rate needs the azimuth: the shaft's, from the site (validated with it)
@@ -1056,8 +1308,9 @@ def solve_ekf(recording, gauge: str = "symmetric", init: Calibration | None = No
                 # any parameter by more than RELINEARISE_SIGMA of its sigma: a poor first pass (e.g. the
                 # annealing floor far above a quiet gyro's noise) leaves the point too far for one step
                 for lin in range(RELINEARISE_MAX if final and LINEARISED_FINAL_PASS else 1):
-                    filt = _Filter(*start, gauge, lever_arm, g, sf, sw, prior, omega_n)
-                    theta_lin = filt.theta()
+                    filt = _Filter(*start[:5], gauge, lever_arm, g, sf, sw, prior, omega_n, G=start[5],
+                                   drift=drift)
+                    theta_lin = filt.result_theta()
                     if history is not None:
                         history.clear()  # the history of the result's own run only
                     try:
@@ -1066,10 +1319,13 @@ def solve_ekf(recording, gauge: str = "symmetric", init: Calibration | None = No
                         filt.estimate()  # a linearised pass leaves its estimate in the error mean
                     except SolverDiverged as exc:
                         raise SolverDiverged(f"pass {k + 1} of {passes}: {exc}", not final) from None
-                    start = (filt.S_f.copy(), filt.b_f.copy(), filt.S_w.copy(), filt.b_w.copy(), filt.r.copy())
+                    b_f, b_w = (filt.acc[0:3].copy(), filt.acc[3:6].copy()) if filt.drifting else (
+                        filt.b_f.copy(), filt.b_w.copy())
+                    start = (filt.S_f.copy(), b_f, filt.S_w.copy(), b_w, filt.r.copy(),
+                             filt.G.copy() if filt.gsens else None)
                     linearisations = lin + 1
-                    sd = np.sqrt(np.maximum(np.diag(filt.P)[3:], 1e-300))
-                    last_step = float(np.max(np.abs(filt.theta() - theta_lin) / sd))
+                    sd = np.sqrt(np.maximum(np.diag(filt.result_covariance()), 1e-300))
+                    last_step = float(np.max(np.abs(filt.result_theta() - theta_lin) / sd))
                     if last_step < RELINEARISE_SIGMA:
                         break
             break
@@ -1078,11 +1334,9 @@ def solve_ekf(recording, gauge: str = "symmetric", init: Calibration | None = No
                 raise SolverDiverged(exc.args[0]) from None
 
     nis_cat = np.concatenate([pm["nis"] for pm in per_mounting])
-    n_out = 27 if lever_arm else 24
-    T = np.zeros((n_out, filt.n - 3))  # file parameter vector <- gauge-fixed state
-    T[0:9, 0:6] = D
-    T[9:n_out, 6:filt.n - 3] = np.eye(n_out - 9)
-    cov = T @ filt.P[3:, 3:] @ T.T
+    cov = filt.file_covariance()
+    b_f, b_w = (filt.acc[0:3].copy(), filt.acc[3:6].copy()) if filt.drifting else (filt.b_f.copy(), filt.b_w.copy())
+    G = filt.G.copy() if filt.gsens else None
     extra = {
         "nis_per_dof": float(np.mean(nis_cat) / 3.0),
         "nis_fraction_above_chi2_99": float(np.mean(nis_cat > CHI2_3DOF_99)),
@@ -1099,13 +1353,18 @@ def solve_ekf(recording, gauge: str = "symmetric", init: Calibration | None = No
         "anneal": a_k if passes > 1 else None,
         "block_s": {"moving": BLOCK_MOVING_S, "stop": BLOCK_STOP_S},
         "lever_arm_estimated": bool(lever_arm),
+        "g_sensitivity_estimated": bool(filt.gsens),
+        "drift": None if drift is None else {
+            "random_walk": {"accelerometer_m_s2_per_sqrt_s": drift[0], "gyroscope_rad_s_per_sqrt_s": drift[1]},
+            "model": "bias random walk in the filter; the reported bias is the run's mean (six states)",
+            "bias_at_end": {"accelerometer_m_s2": filt.b_f.tolist(), "gyroscope_rad_s": filt.b_w.tolist()}},
     }
     if shaft_s1 is not None:
         extra["earth_rate"] = ("modelled: each mounting's azimuth from the site's shaft azimuth and the spin axis; "
                                "its coupling into the attitude error (Omega x beta) is neglected")
-    return Calibration(S_f=filt.S_f.copy(), b_f=filt.b_f.copy(), S_w=filt.S_w.copy(), b_w=filt.b_w.copy(),
+    return Calibration(S_f=filt.S_f.copy(), b_f=b_f, S_w=filt.S_w.copy(), b_w=b_w, G=G,
                        gauge=gauge, method="ekf", lever_arm_m=filt.r.copy() if lever_arm else None,
-                       covariance=cov, residuals={**_stop_residuals(recording, filt, g),
+                       covariance=cov, residuals={**_stop_residuals(recording, filt.S_f, b_f, filt.S_w, b_w, G),
                                                   "nis_per_dof": extra["nis_per_dof"]}, extra=extra)
 
 
@@ -1149,15 +1408,16 @@ def _check_nis_windows(nis: np.ndarray, t_end: np.ndarray, limits: Limits, m) ->
             f"(expected about 1)" + _ADVICE)
 
 
-def _stop_residuals(recording, filt: _Filter, g: float) -> dict:
+def _stop_residuals(recording, S_f, b_f, S_w, b_w, G) -> dict:
     """With the final calibration: RMS of |f| - g and of the calibrated rate over the stop segments."""
+    g = float(recording.site.gravity)
     df, w = [], []
     for seg in recording.segments:
         if seg.kind == "stop":
             sl = recording.segment_samples(seg)
-            f = recording.accel[sl] @ filt.S_f.T + filt.b_f
+            f = recording.accel[sl] @ S_f.T + b_f
             df.append(np.linalg.norm(f, axis=1) - g)
-            w.append(recording.gyro[sl] @ filt.S_w.T + filt.b_w)
+            w.append(recording.gyro[sl] @ S_w.T + b_w + (0.0 if G is None else f @ G.T))
     if not df:
         return {}
     return {"accel_rms": float(np.sqrt(np.mean(np.concatenate(df) ** 2))),

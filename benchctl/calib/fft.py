@@ -52,6 +52,7 @@ class SpinFeatures:
     Iw: np.ndarray
     res_var_f: np.ndarray  # residual variance per accelerometer channel, (m/s^2)^2
     res_var_w: np.ndarray
+    span_s: tuple = (0.0, 0.0)  # first and last sample time (s): the drift model's segment means
 
 
 @dataclass
@@ -63,6 +64,7 @@ class StopFeatures:
     w: np.ndarray  # mean raw rate, rad/s
     res_var_f: np.ndarray
     res_var_w: np.ndarray
+    span_s: tuple = (0.0, 0.0)
 
 
 @dataclass
@@ -157,7 +159,7 @@ def extract_features(recording) -> Features:
             raise NotObservable(f"{where}: only {len(t)} samples; a segment needs at least 10")
         if seg.kind == "stop":
             feats.stops.append(StopFeatures(i, seg.mounting, len(t), f.mean(0), w.mean(0),
-                                            f.var(0, ddof=1), w.var(0, ddof=1)))
+                                            f.var(0, ddof=1), w.var(0, ddof=1), (float(t[0]), float(t[-1]))))
             continue
         span = t[-1] - t[0]
         if seg.rate is not None and abs(seg.rate) * span < 2 * np.pi * MIN_REVOLUTIONS:
@@ -170,7 +172,7 @@ def extract_features(recording) -> Features:
         cw, vw = _harmonic_fit(tc, w, rate)
         direction = 1 if (seg.rate is None or seg.rate >= 0) else -1
         feats.spins.append(SpinFeatures(i, seg.mounting, direction, rate, len(t), cf[0], cf[1], cf[2],
-                                        cw[0], cw[1], cw[2], vf, vw))
+                                        cw[0], cw[1], cw[2], vf, vw, (float(t[0]), float(t[-1]))))
     _check_steady(feats, exp)
     return feats
 
@@ -337,6 +339,44 @@ def _body_up_and_earth(S_f, b_f, stop, a, C_ns, omega_n):
     return C_zn @ omega_n
 
 
+# ----------------------------------------------------------------------------------------------- drift
+DRIFT_HARMONIC_LIMIT = 0.1  # largest random-walk PSD at the spin rate, as a fraction of the white noise PSD
+
+
+def drift_dc_covariance(spans: list[tuple], n: np.ndarray) -> np.ndarray:
+    """Covariance (s) of the segment means of a unit Wiener process about the run's mean over the segments'
+    samples: d_s = m_s - sum_r (n_r / N) m_r, with Cov(m_s, m_r) = the mid-time of the earlier segment (after
+    the run's start) for disjoint segments and t0 + L / 3 for a segment with itself (noise.py's block formula).
+    The reported bias is the run's mean bias (DESIGN.md section 8), so the DC features deviate from the model by
+    d_s times the walk's intensity, correlated across segments."""
+    t0 = np.array([a for a, _ in spans], float)
+    t1 = np.array([b for _, b in spans], float)
+    origin = float(t0.min())
+    mid = 0.5 * (t0 + t1) - origin
+    earlier = np.where(mid[:, None] <= mid[None, :], mid[:, None], mid[None, :])
+    C = earlier.copy()
+    np.fill_diagonal(C, t0 - origin + (t1 - t0) / 3.0)
+    w = np.asarray(n, float) / float(np.sum(n))
+    Pm = np.eye(len(w)) - np.outer(np.ones(len(w)), w)
+    return Pm @ C @ Pm.T
+
+
+def check_drift_representable(feats: "Features", drift, sigma_f, sigma_w, fs: float) -> None:
+    """Refuse a random walk whose power at the spin rate is more than DRIFT_HARMONIC_LIMIT of the white noise's:
+    the features model the walk through the segments' means only; inside a spin it also leaks into the first
+    harmonics (PSD q^2 / w^2 against sigma^2 / f_s), whose sigma would then be understated."""
+    if drift is None or not feats.spins:
+        return
+    w_min = min(s.rate for s in feats.spins)
+    for name, q, sig in (("accelerometer", drift[0], sigma_f), ("gyroscope", drift[1], sigma_w)):
+        ratio = (q / w_min) ** 2 / (float(np.min(sig)) ** 2 / fs)
+        if ratio > DRIFT_HARMONIC_LIMIT:
+            raise NotObservable(
+                f"the {name} bias random walk ({q:.3g} per sqrt(s)) is too strong for the spectral features: at "
+                f"the spin rate {w_min:.3g} rad/s its power is {ratio:.2g} of the white noise's (limit "
+                f"{DRIFT_HARMONIC_LIMIT:g}); use --method mle")
+
+
 # ----------------------------------------------------------------------------------------------- polish
 class _FeatureModel:
     """Feature-level ML (algorithms.md 5.1): unknowns are S_f (6, symmetric gauge), b_f, g sin(beta), [r],
@@ -345,10 +385,26 @@ class _FeatureModel:
     With the g-sensitivity G (w = S_w w' + b_w + G f): the spins' gyro DC carries G f_dc, the stops' gyro
     means G f_stop, and the gyros' first harmonic (F4) is S_w^-1 (Omega_perp harmonic - G g_perp (u, v)), with
     the Earth rate across the shaft (components a, b along s2, s3) turning like gravity: R_Omega = a u - s b v,
-    I_Omega = s b u + a v (s: the spin's direction)."""
+    I_Omega = s b u + a v (s: the spin's direction).
 
-    def __init__(self, feats: Features, g, sigma_f, sigma_w, axes0, lever_arm, C_ns_fn, omega_n, g_sens=False):
+    drift (q_f, q_w): the biases' random-walk intensities; the DC features (spins' A and W, stops' f and w) of
+    each channel are then whitened with their joint covariance sigma^2 / n_s I + q^2 C_d
+    (:func:`drift_dc_covariance`), a generalised least squares whose bias is the run's mean."""
+
+    def __init__(self, feats: Features, g, sigma_f, sigma_w, axes0, lever_arm, C_ns_fn, omega_n, g_sens=False,
+                 drift=None):
         self.f, self.g, self.lever, self.g_sens = feats, g, lever_arm, g_sens
+        self.whiten = None
+        if drift is not None:
+            segs = feats.spins + feats.stops
+            n = np.array([s.n for s in segs], float)
+            Cd = drift_dc_covariance([s.span_s for s in segs], n)
+            root_n = np.sqrt(n)
+            self.whiten = []
+            for q, sig in ((drift[0], sigma_f), (drift[1], sigma_w)):
+                for c in range(3):  # covariance of the scaled DC residuals sqrt(n_s) / sigma_c (feature - model)
+                    cov = np.eye(len(n)) + (q / sig[c]) ** 2 * np.outer(root_n, root_n) * Cd
+                    self.whiten.append(np.linalg.inv(np.linalg.cholesky(cov)))
         self.sf, self.sw = sigma_f, sigma_w
         self.mountings = sorted(axes0)
         self.axes0 = axes0
@@ -388,6 +444,7 @@ class _FeatureModel:
         u_along = C_ns[:, 0] @ self.omega_n
         u_a, u_b = C_ns[:, 1] @ self.omega_n, C_ns[:, 2] @ self.omega_n
         out = []
+        dc = []  # scaled DC residuals (6 channels) per segment, spins then stops (whitened together at the end)
         for s, ph in zip(self.f.spins, phases):
             a = axes[s.mounting]
             m2, m3 = _perp_basis(a, self.ref[s.mounting])
@@ -397,9 +454,9 @@ class _FeatureModel:
             k_h = np.sqrt(s.n / 2.0) / self.sf
             k_0 = np.sqrt(s.n) / self.sf
             f_dc = gsb * a - s.rate**2 * r_perp
-            out += [(s.R - Sf_inv @ (g_perp * u)) * k_h, (s.I - Sf_inv @ (g_perp * v)) * k_h,
-                    (s.A - Sf_inv @ (f_dc - b_f)) * k_0,
-                    (s.W - Sw_inv @ ((s.direction * s.rate + u_along) * a - b_w - G @ f_dc)) * np.sqrt(s.n) / self.sw]
+            out += [(s.R - Sf_inv @ (g_perp * u)) * k_h, (s.I - Sf_inv @ (g_perp * v)) * k_h]
+            dc.append(np.concatenate([(s.A - Sf_inv @ (f_dc - b_f)) * k_0, (s.W - Sw_inv @ (
+                (s.direction * s.rate + u_along) * a - b_w - G @ f_dc)) * np.sqrt(s.n) / self.sw]))
             if self.g_sens:
                 k_hw = np.sqrt(s.n / 2.0) / self.sw
                 R_om = u_a * u - s.direction * u_b * v
@@ -412,9 +469,12 @@ class _FeatureModel:
             f_z = gsb * a + g_perp * (np.cos(th) * m2 - np.sin(th) * m3)
             C_zs = np.column_stack([a, m2, m3]) @ _rot_x(th).T
             w_z = C_zs @ C_ns.T @ self.omega_n
-            out += [(s.f - Sf_inv @ (f_z - b_f)) * np.sqrt(s.n) / self.sf,
-                    (s.w - Sw_inv @ (w_z - b_w - G @ f_z)) * np.sqrt(s.n) / self.sw]
-        return np.concatenate(out)
+            dc.append(np.concatenate([(s.f - Sf_inv @ (f_z - b_f)) * np.sqrt(s.n) / self.sf,
+                                      (s.w - Sw_inv @ (w_z - b_w - G @ f_z)) * np.sqrt(s.n) / self.sw]))
+        dc = np.array(dc)
+        if self.whiten is not None:
+            dc = np.column_stack([W @ dc[:, c] for c, W in enumerate(self.whiten)])
+        return np.concatenate(out + [dc.ravel()])
 
 
 def _rot_x(th):
@@ -451,7 +511,8 @@ def _polish(model: _FeatureModel, x0: np.ndarray, refine: bool):
 
 
 def solve_fft(recording, gauge: str = "symmetric", lever_arm: bool | str = "auto", refine: bool = True,
-              features: Features | None = None, g_sensitivity: bool | str = False) -> Calibration:
+              features: Features | None = None, g_sensitivity: bool | str = False,
+              drift: tuple[float, float] | None = None) -> Calibration:
     """Calibrate a recording with the spectral method; returns a Calibration with 1-sigma uncertainties.
 
     lever_arm: True, False or "auto" (estimate it when the plan separates it from the bias and the tilt).
@@ -459,6 +520,10 @@ def solve_fft(recording, gauge: str = "symmetric", lever_arm: bool | str = "auto
     g_sensitivity: True, False or "auto": the gyros' G from the gyro first harmonics of the spins and the
     stops' angles (:class:`_FeatureModel`), started at G = 0; "auto" keeps it when the feature chi-square drops
     by more than the chi^2(9) critical value at G_TEST_ALPHA (a likelihood-ratio test on the features).
+    drift: (q_f, q_w) bias random-walk intensities (m/s^2/sqrt(s), rad/s/sqrt(s); benchctl.calib.noise) or None:
+    the DC features are then fitted by generalised least squares with the walk's covariance across the segments
+    (:class:`_FeatureModel`) and the reported bias is the run's mean; a walk too strong for the features
+    (:func:`check_drift_representable`) is refused with NotObservable, pointing to ML.
     """
     exp = as_experiment(recording)
     site = exp.site
@@ -496,8 +561,12 @@ def solve_fft(recording, gauge: str = "symmetric", lever_arm: bool | str = "auto
     S_w, b_w = fit_gyro(spins, stops, axes, C_ns[:, 0] @ omega_n, earth_stops)
 
     sigma_f, sigma_w = feats.noise()
+    if drift is not None:
+        drift = (float(drift[0]), float(drift[1]))
+        fs = float(getattr(exp, "sample_rate_hz", 0.0) or 1.0 / np.median(np.diff(exp.t)))
+        check_drift_representable(feats, drift, sigma_f, sigma_w, fs)
     C_ns_fn = lambda sb: stand_to_nav(azimuth, sb)  # noqa: E731
-    model = _FeatureModel(feats, g, sigma_f, sigma_w, axes, lever, C_ns_fn, omega_n)
+    model = _FeatureModel(feats, g, sigma_f, sigma_w, axes, lever, C_ns_fn, omega_n, drift=drift)
     phases, angles = _initial_phases(model, S_f, gsb, axes)
     x0 = np.concatenate([[S_f[0, 0], S_f[1, 1], S_f[2, 2], S_f[0, 1], S_f[0, 2], S_f[1, 2]], b_f, [gsb],
                          r if lever else [], S_w.ravel(), b_w, np.zeros(2 * len(model.mountings)), phases, angles])
@@ -507,7 +576,7 @@ def solve_fft(recording, gauge: str = "symmetric", lever_arm: bool | str = "auto
     if g_sensitivity is not False:
         from scipy.stats import chi2 as chi2_dist
 
-        model_g = _FeatureModel(feats, g, sigma_f, sigma_w, axes, lever, C_ns_fn, omega_n, g_sens=True)
+        model_g = _FeatureModel(feats, g, sigma_f, sigma_w, axes, lever, C_ns_fn, omega_n, g_sens=True, drift=drift)
         with_g = lambda v: np.insert(v, off + 12, np.zeros(9))  # noqa: E731  (G = 0 after b_w)
         xg, Jg, resg, conv_g = _polish(model_g, with_g(x), refine)
         chi_0 = float(np.sum(model_g.residuals(with_g(x)) ** 2))  # the model without G on the same features
@@ -546,7 +615,11 @@ def solve_fft(recording, gauge: str = "symmetric", lever_arm: bool | str = "auto
         extra={"tilt_rad": float(np.arcsin(gsb / g)), "spin_rates_rad_s": [s.rate for s in spins],
                "feature_chi2": chi2, "lever_arm_estimated": lever, "converged": converged,
                "residual_std": np.concatenate([sigma_f, sigma_w]).tolist(),
-               "earth_rate_modelled": bool(getattr(site, "earth_rate", False)), "g_sensitivity_test": g_test},
+               "earth_rate_modelled": bool(getattr(site, "earth_rate", False)), "g_sensitivity_test": g_test,
+               "drift": None if drift is None else {
+                   "random_walk": {"accelerometer_m_s2_per_sqrt_s": drift[0], "gyroscope_rad_s_per_sqrt_s": drift[1]},
+                   "model": "DC features by generalised least squares with the walk's covariance across the "
+                            "segments; the bias is the run's mean"}},
     )
     return cal if gauge == "symmetric" else cal.in_gauge(gauge)
 

@@ -78,6 +78,21 @@ def predicted_accuracy(proc) -> tuple[str, list[str]]:
     return "\n".join(lines), (list(result.problems) if not result.ok else [])
 
 
+def range_problems(proc) -> list[str]:
+    """Spins at or beyond the gyro's measurement range when the procedure states it (``imu.gyro_range``): every
+    sample of such a spin would clip, and the solve would refuse it after the run (benchctl.calib.sanity)."""
+    from benchctl.procedure import SpinStep
+
+    limit = (getattr(proc, "imu_range", None) or {}).get("gyroscope_rad_s")
+    if limit is None:
+        return []
+    return [f"mounting {m + 1} ({mounting.name}) step {i + 1}: the spin at {abs(step.rate_rad_s):g} rad/s is at or "
+            f"beyond the gyroscope's range ({limit:g} rad/s, imu.gyro_range): every sample would clip; spin "
+            "slower or use an IMU with a wider range"
+            for m, mounting in enumerate(proc.mountings) for i, step in enumerate(mounting.steps)
+            if isinstance(step, SpinStep) and abs(step.rate_rad_s) >= limit]
+
+
 def describe_station(cfg) -> str:
     lines = [f"station {cfg.id}  (file {cfg.path}, sha256 {cfg.sha256})"]
     if cfg.simulated is not None:
@@ -110,6 +125,9 @@ def run(args: argparse.Namespace) -> int:
             print(describe_procedure(proc))
             text, problems = predicted_accuracy(proc)
             print(text)
+            for problem in range_problems(proc):  # refused before the run (issue 16 item 3)
+                print(f"    ! {problem}")
+                problems.append(problem)
             if problems:
                 print(f"benchctl check: {path}: the plan cannot calibrate as required ({len(problems)} "
                       "problem(s), marked ! above)", file=sys.stderr)

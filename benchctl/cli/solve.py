@@ -29,9 +29,11 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--store", metavar="DB", help="also add the result to this results database (SQLite file or "
                    "postgresql:// URL)")
     p.add_argument("--g-sensitivity", choices=("auto", "on", "off"), default="auto",
-                   help="estimate the gyros' g-sensitivity G (auto: when a likelihood-ratio test finds it; mle/auto)")
+                   help="estimate the gyros' g-sensitivity G (auto: when a likelihood-ratio test finds it; fft, ekf, "
+                   "mle, auto)")
     p.add_argument("--drift", choices=("auto", "on", "off"), default="auto",
-                   help="model the biases' random walk (auto: when the stops' drift test finds it; mle/auto)")
+                   help="model the biases' random walk (auto: when the stops' drift test finds it; fft, ekf, mle, "
+                   "auto)")
     p.add_argument("--temperature", choices=("auto", "on", "off"), default="auto",
                    help="estimate bias temperature coefficients (auto: when the run spans 2 K or more; mle/auto)")
     p.add_argument("--noise", type=_noise_pair, metavar="SIGMA_F,SIGMA_W",
