@@ -31,12 +31,13 @@ class SolveError(BenchctlError, RuntimeError):
 def solve_recording(recording, method: str = "auto", gauge: str = "symmetric", init: str | Calibration = "auto",
                     lever_arm: bool | str = "auto", noise: tuple[float, float] | None = None,
                     g_sensitivity: bool | str = "auto", drift: bool | str = "auto",
-                    temperature: bool | str = "auto", warn=None) -> Calibration:
+                    temperature: bool | str = "auto", warn=None, history=None) -> Calibration:
     """Calibrate one recording. ``init``: 'nominal', 'fft', 'auto' (the method's own default) or a Calibration.
     ``noise``: (sigma_f m/s^2, sigma_w rad/s) white noise per sample for the EKF (default: from the stops).
     g_sensitivity, drift, temperature: True, False or "auto" (the ML solver's tests, benchctl.calib.mle).
     ``warn``: called with a line for the console when the pipeline changes course (auto's fallback); the lines
-    are also kept in ``extra.warnings``."""
+    are also kept in ``extra.warnings``. ``history``: an ``ekf.EstimateHistory`` the EKF fills with its estimates
+    over time (other methods: unused)."""
     from benchctl.calib import sanity
     from benchctl.calib.fft import solve_fft
     from benchctl.calib.noise import analyse_noise
@@ -97,7 +98,7 @@ def solve_recording(recording, method: str = "auto", gauge: str = "symmetric", i
         use_g = bool(g_test["added"]) if g_sensitivity == "auto" and g_test else g_sensitivity is True
         start = fft_start if init == "fft" else (init if isinstance(init, Calibration) else None)
         cal = solve_ekf(recording, gauge=gauge, init=start, lever_arm=bool(lever_arm is True), noise=noise,
-                        g_sensitivity=use_g, drift=q_drift)
+                        g_sensitivity=use_g, drift=q_drift, history=history)
         if g_test is not None:
             cal.extra["g_sensitivity_test"] = {**g_test, "by": "fft features"}
     else:  # mle, auto
