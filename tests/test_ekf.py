@@ -34,41 +34,59 @@ def plan_recording(mountings, errors, seed=0, noise=True):
                      segments=segs, sample_rate_hz=100.0, site=Site(gravity=physics.STANDARD_GRAVITY_M_S2)), run
 
 
-def test_block_jacobian_matches_finite_differences():
+@pytest.mark.parametrize("gsens", [False, True])
+@pytest.mark.parametrize("where", ["spin", "stop"])
+def test_block_jacobian_matches_finite_differences(gsens, where):
     """The block model's H is the derivative of the block innovation (signs and frames of algorithms.md 4.2),
-    checked on a spin block with the state at the truth."""
+    checked on a spin block and a stop block (zero-rate rows) with the state at the truth, with and without
+    the g-sensitivity G in the state."""
     errors = physics.SensorErrors.random(np.random.default_rng(4), "mems", sigma_f=0.0, sigma_w=0.0)
-    plan = [physics.MountingPlan("+y", (physics.StopPlan(3.0), physics.SpinPlan(2.0, 4.0), physics.StopPlan(2.0)))]
+    if gsens:
+        errors = replace(errors, G=np.random.default_rng(5).normal(0.0, 1e-4, (3, 3)))  # (rad/s)/(m/s^2)
+    plan = [physics.MountingPlan("+y", (physics.StopPlan(3.0), physics.SpinPlan(2.0, 4.0), physics.StopPlan(3.0)))]
     rec, run = plan_recording(plan, errors, noise=False)
     sl = rec.mounting_samples(1)
     ref = ekf._mounting_reference(rec, 1, sl, lever_arm=True)
-    truth = truth_calibration(errors.S_f, errors.b_f, errors.S_w, errors.b_w, gauge="upper-triangular")
+    truth = truth_calibration(errors.S_f, errors.b_f, errors.S_w, errors.b_w, gauge="upper-triangular", G=errors.G)
+    G = truth.G if gsens else None  # G turns with the gauge: U G U^T
     filt = ekf._Filter(truth.S_f, truth.b_f, truth.S_w, truth.b_w, np.zeros(3), "upper-triangular", True,
-                       9.81, 1e-3, 1e-3, Prior())
+                       9.81, 1e-3, 1e-3, Prior(), G=G)
     t, f, w = rec.t[sl], np.ascontiguousarray(rec.accel[sl]), np.ascontiguousarray(rec.gyro[sl])
     filt.align(f[0:100], ref.f_reg[0:100])
     ref.attach(filt.L, 99, filt.S_w)
-    k = int(np.searchsorted(t, 7.0))  # inside the spin
-    filt.L = ref.L_ref[k].copy()
+    k = int(np.searchsorted(t, 7.0 if where == "spin" else rec.segments[-1].start + 0.5))
+    stop = where == "stop"
+    ng = 21 if gsens else 12
 
-    def block(F):
-        H, Phi, L_end = np.zeros((3, F.n)), np.zeros((3, 12)), np.zeros((3, 3))
-        out = ekf._linearise_block(k, k + 10, t, f, w, ref.f_reg, ref.w_reg, ref.L_ref, ref.w_ref, ref.a_ref, F.S_f, F.b_f,
-                                   F.S_w, F.b_w, F.r, F.L, F.D, True, 9.81, 1e-3, F.omega_n, H, Phi, L_end)
-        return np.array(out[:3]), H
+    def block(F, k0=k, e=k + 10, stop=stop):
+        H, Phi, L_end, z = np.zeros((6, F.n)), np.zeros((3, ng)), np.zeros((3, 3)), np.zeros(6)
+        ekf._linearise_block(k0, e, t, f, w, ref.f_reg, ref.w_reg, ref.L_ref, ref.w_ref, ref.a_ref, F.S_f,
+                             F.b_f, F.S_w, F.b_w, F.G, F.r, F.L, F.D, True, F.i_lev, F.gsens, 9.81, 1e-3,
+                             F.omega_n, stop, H, Phi, L_end, z)
+        rows = 6 if stop else 3
+        return z[:rows], H[:rows], L_end
 
-    z0, H = block(filt)
-    assert np.max(np.abs(z0)) < 1e-9  # the truth explains the data
+    if gsens:  # the reference's angle ignores G f: the true attitude at k by the filter's own propagation
+        filt.L = ref.L_ref[99].copy()
+        filt.L = block(filt, 99, k, False)[2]
+    else:
+        filt.L = ref.L_ref[k].copy()
+
+    z0, H, _ = block(filt)
+    assert np.max(np.abs(z0)) < (1e-6 if gsens else 1e-9)  # the truth explains the data
     eps = 1e-7
     for i in range(filt.n):
         F = ekf._Filter(filt.S_f, filt.b_f, filt.S_w, filt.b_w, filt.r, "upper-triangular", True, 9.81, 1e-3,
-                        1e-3, Prior())
+                        1e-3, Prior(), G=G)
         d = np.zeros(filt.n)
         d[i] = eps  # error = truth - estimate, so the estimate moves by -d (the attitude: L~ = exp(beta) L)
         F.L = ekf._rotation(d[0:3]) @ filt.L
         F.set_theta(filt.theta() - d[3:])
         numeric = (block(F)[0] - z0) / eps
-        assert np.allclose(numeric, H[:, i], rtol=1e-3, atol=1e-4 * np.abs(H).max()), f"state {i}"
+        # with G the Jacobians' reference attitude (the table angle) misses G f's wobble, |G g| / rate ~ 3e-4 rad
+        # here, which the running attitude follows: the derivatives agree to that order
+        atol = (3e-4 if gsens else 1e-4) * np.abs(H).max()
+        assert np.allclose(numeric, H[:, i], rtol=1e-3, atol=atol), f"state {i}"
 
 
 @pytest.mark.parametrize("gauge", ["symmetric", "upper-triangular"])
