@@ -50,6 +50,19 @@ def test_a_spin_faster_than_the_gyro_range_is_refused_by_name(tmp_path, capsys):
     assert not (run / "calibration.yaml").exists()
 
 
+def test_a_saturated_gyro_without_range_or_status_word_is_refused_as_beyond_its_range(tmp_path, capsys):
+    # an IMU that states no range and flags nothing: its gyro holds the full-scale value through the spin
+    rec, _ = simulate_procedure(shortened(PAPER, 10), seed=2, gyro_range=1.5)  # spins at 2 rad/s
+    meta = {**rec.meta, "imu": {k: v for k, v in rec.meta["imu"].items() if k != "range"}}
+    run = write(tmp_path, replace(rec, meta=meta, extra={k: v for k, v in rec.extra.items() if k != "status"}))
+    for method in ("auto", "ekf"):
+        code, text = solve(run, capsys, "--method", method)
+        assert code == EXIT_ABORTED, text
+        assert "segment 2 (mounting 1, spin at 2 rad/s" in text and "beyond the gyroscope's range" in text
+        assert "not steady" not in text
+    assert not (run / "calibration.yaml").exists()
+
+
 def test_check_refuses_a_spin_beyond_the_stated_gyro_range_before_the_run(tmp_path, capsys):
     text = (ROOT / "procedures" / "paper-T40.yaml").read_text()
     fast = tmp_path / "fast.yaml"

@@ -5,9 +5,12 @@ Before a solve (the recording):
   x, y, z, gyro x, y, z; protocols.md 1.7, the same bits on CAN; bits 14..16 are the magnetometer's and bit 19
   is read differently by different headers, so neither is used) or when a channel reads at the configured
   range (``imu.range: {accelerometer_m_s2, gyroscope_rad_s}`` in run.yaml; at the range means
-  |y| >= (1 - RANGE_MARGIN) range). The clipped samples are counted per segment and left out; a segment with
+  |y| >= (1 - RANGE_MARGIN) range) or, with neither, when a channel is held at its own extreme value for at
+  least SATURATION_RUN consecutive samples (a saturated output repeats its full-scale code; a noisy signal
+  never repeats its extreme exactly). The clipped samples are counted per segment and left out; a segment with
   more than RUINED_FRACTION of its samples clipped is refused by name (what is left would be a selection of the
-  samples below the range, biased), and a spin commanded faster than the gyro's range is refused for that.
+  samples below the range, biased), and a spin commanded faster than the gyro's range, or whose gyro clips
+  (the spin is beyond the gyro's range), is refused for that.
 - **Units.** |f| at rest (the stops' median; the spins' when there are none) must lie within UNIT_BAND of the
   site's gravity and each spin's mean |w'| within RATE_BAND of its commanded rate; outside, the error names the
   likely unit (g, mg, deg/s, rpm) or says the IMU did not turn.
@@ -32,6 +35,7 @@ from benchctl.errors import BenchctlError, InputError
 CLIP_BITS = 0x3F << 8  # accelerometer x y z (8-10), gyro x y z (11-13)
 RANGE_MARGIN = 1e-3
 RUINED_FRACTION = 0.1
+SATURATION_RUN = 10  # consecutive samples at a channel's extreme value: a saturated output
 UNIT_BAND = 0.15  # |f| at rest within 15 % of g (scale errors are ~1 %)
 RATE_BAND = (0.5, 2.0)  # mean |w'| of a spin against its commanded rate
 RESIDUAL_RATIO_MAX = 1.5
@@ -70,6 +74,24 @@ def clipped_channels(recording) -> np.ndarray:
     for y, limit, c in zip((accel, gyro), imu_range(recording), (0, 3)):
         if limit is not None:
             out[:, c:c + 3] |= np.abs(y) >= (1.0 - RANGE_MARGIN) * limit
+    if not out.any():
+        out |= held_at_extreme(np.hstack([accel, gyro]))
+    return out
+
+
+def held_at_extreme(y: np.ndarray, run: int = SATURATION_RUN) -> np.ndarray:
+    """(N, k) bool: the samples of each channel equal to its extreme |value| where that value is held for at least
+    ``run`` consecutive samples (an output saturated at a range nobody configured)."""
+    a = np.abs(np.asarray(y, float))
+    out = np.zeros(a.shape, bool)
+    if len(a) < run:
+        return out
+    at = (a == a.max(axis=0)) & (a.max(axis=0) > 0)
+    kernel = np.ones(run)
+    for c in np.flatnonzero(at.sum(axis=0) >= run):
+        runs = np.convolve(at[:, c], kernel, "valid") >= run  # a window of `run` samples all at the extreme
+        if runs.any():
+            out[:, c] = at[:, c]
     return out
 
 
@@ -95,6 +117,12 @@ def screen_clipping(recording) -> tuple[np.ndarray, dict]:
         which = [names[j] for j in np.flatnonzero(chans[sl].any(axis=0))]
         report["segments"].append({"segment": i + 1, "mounting": seg.mounting, "kind": seg.kind, "clipped": c,
                                    "samples": n, "channels": which})
+        gyro_clipped = int(chans[sl, 3:].any(axis=1).sum())
+        if seg.kind == "spin" and gyro_clipped > RUINED_FRACTION * n:
+            gyros = ", ".join(w for w in which if w.startswith("gyro"))
+            raise InputError(f"{_where(i, seg)}: the spin is beyond the gyroscope's range: {gyro_clipped} of {n} "
+                             f"samples clipped ({gyros} at the range, held at its extreme or flagged by the IMU); "
+                             "spin slower or use a wider range")
         if c > RUINED_FRACTION * n:
             raise InputError(f"{_where(i, seg)}: {c} of {n} samples clipped ({', '.join(which)} at the range "
                              f"or flagged by the IMU); the segment is ruined (more than {RUINED_FRACTION:.0%}): "
