@@ -9,7 +9,7 @@ import pytest
 from benchctl.calib import ekf
 from benchctl.calib.ekf import Prior, SolverDiverged, solve_ekf
 from benchctl.calib.fft import solve_fft
-from benchctl.calib.model import Calibration, parameter_errors, truth_calibration
+from benchctl.calib.model import Calibration, normalised_errors, parameter_errors, truth_calibration
 from benchctl.procedure import load_procedure
 from benchctl.recording import Recording, Segment, Site
 from benchctl.simulate import simulate_procedure
@@ -319,3 +319,30 @@ def test_estimate_history_ends_at_the_result_and_narrows():
     z = (history.theta[-1, i_bw:i_bw + 3] - truth.b_w) / history.sigma[-1, i_bw:i_bw + 3]
     assert np.all(np.abs(z) < 5)
     assert solve_ekf(rec).vector() == pytest.approx(cal.vector(), abs=1e-15)  # opting in changes nothing
+
+
+def test_noise_free_g_sensitivity_recovery_from_nominal_start():
+    """G in the filter's state (w = S_w w' + b_w + G f): recovered with the other parameters; the file carries it."""
+    rec, truth = simulate_procedure(PAPER_T40, seed=11, noise=False, g_sensitivity=1e-4)
+    cal = solve_ekf(rec, g_sensitivity=True)
+    assert cal.extra["g_sensitivity_estimated"] and cal.covariance.shape == (33, 33)
+    assert max_error(cal, truth) < 1e-6
+    assert np.allclose(cal.G, truth.G, atol=1e-7)  # (rad/s)/(m/s^2), both in the symmetric gauge
+    assert cal.G_std is not None and np.all(cal.G_std > 0)
+    # without G in the model the same data cannot be fitted: the filter refuses (or is far off)
+    try:
+        assert max_error(solve_ekf(rec), truth) > 1e-5
+    except SolverDiverged:
+        pass
+
+
+def test_bias_random_walk_reports_the_run_mean_bias_with_its_sigma():
+    """With the bias random walk in the state the reported bias is the run's mean (the simulator's truth), its
+    sigma that of the mean: on a walking IMU the errors stay within a few sigma, unlike the constant-bias model."""
+    rec, truth = simulate_procedure(PAPER_T40, seed=12, bias_rw=(2e-5, 2e-5))
+    cal = solve_ekf(rec, drift=(2e-5, 2e-5))
+    z = normalised_errors(cal, truth)
+    assert np.sqrt(np.mean(z**2)) < 1.6 and np.max(np.abs(z)) < 4.5
+    assert cal.extra["drift"]["random_walk"]["gyroscope_rad_s_per_sqrt_s"] == 2e-5
+    z_white = normalised_errors(solve_ekf(rec), truth)
+    assert np.sqrt(np.mean(z_white**2)) > 2 * np.sqrt(np.mean(z**2))
