@@ -9,6 +9,9 @@ wall and CPU seconds (one process; the Monte Carlo runs afterwards on --jobs pro
 
     python benchmarks/plan.py specs/eol-issue18.yaml specs/accel-heavy.yaml specs/paper-T160-accuracy.yaml \
         --trials 50 --paper-trials 20 --jobs 2
+
+The last table has one row per spec: bench times, their ratio, the worst bound/target and Monte Carlo/target over
+the spec's targets (with the Monte Carlo's verdict: every target within 2 se), and the plan's CPU and wall time.
 """
 
 from __future__ import annotations
@@ -54,6 +57,7 @@ def main(argv=None) -> int:
         print(f"  {'':<22}" + "".join(f"{x:>10}" for x in labels))
         print(_row("target", [tg.value for tg in spec.targets]))
         rows = [("planned", result.procedure, result.bound, result.bench_time_s, args.trials)]
+        worst = {}
         if paper is not None:
             rows.append((f"paper T={paper.T_s:g}", paper.procedure, paper.bound, paper.bench_time_s,
                          args.paper_trials))
@@ -61,6 +65,7 @@ def main(argv=None) -> int:
             achieved = [tg.achieved(bound.J, bound.std) for tg in spec.targets]
             print(_row(f"{name} bound/target", [a / tg.value for a, tg in zip(achieved, spec.targets)],
                        "{:>10.3f}"))
+            worst[name] = [max(a / tg.value for a, tg in zip(achieved, spec.targets)), float("nan"), "-"]
             if trials:
                 mc = monte_carlo(proc, spec.targets, sf, sw, bound=bound, trials=trials, jobs=args.jobs,
                                  seed0=args.seed0)
@@ -69,6 +74,8 @@ def main(argv=None) -> int:
                            "{:>10.3f}"))
                 verdict = "every target met within 2 se" if mc.ok else "NOT met: " + ", ".join(
                     c.target.label() for c in mc.checks if not c.met) + "".join(f"; {f}" for f in mc.failures)
+                worst[name][1:] = [max(c.monte_carlo / c.target.value for c in mc.checks),
+                                   f"{trials}: {'met' if mc.ok else 'MISSED'}"]
                 print(f"  {name}: {trials} trials, {mc.wall_s:.0f} s wall on {args.jobs} processes, median trial "
                       f"{mc.median_trial_s:.2f} s: {verdict}")
             print(f"  {name}: bench time {bench_s:.0f} s")
@@ -78,12 +85,15 @@ def main(argv=None) -> int:
         print(f"  plan: {steps}")
         ratio = result.bench_time_s / paper.bench_time_s if paper else float("nan")
         summary.append((spec.name, result.bench_time_s, paper.T_s if paper else float("nan"),
-                        paper.bench_time_s if paper else float("nan"), ratio, plan_cpu, plan_wall))
+                        paper.bench_time_s if paper else float("nan"), ratio, *worst["planned"],
+                        *(worst[rows[1][0]] if paper else [float("nan"), float("nan"), "-"]), plan_cpu, plan_wall))
         print()
-    print(f"{'spec':<22}{'planned s':>10}{'paper T s':>10}{'paper s':>10}{'ratio':>8}{'plan CPU s':>11}"
-          f"{'plan wall s':>12}")
-    for name, b, T, pb, r, cpu, wall in summary:
-        print(f"{name:<22}{b:>10.0f}{T:>10.0f}{pb:>10.0f}{r:>8.3f}{cpu:>11.1f}{wall:>12.1f}")
+    print("worst over the targets: bound/target and Monte Carlo/target (trials: every target met within 2 se?)")
+    print(f"{'spec':<22}{'planned s':>10}{'paper T s':>10}{'paper s':>10}{'ratio':>7}{'bound':>7}{'MC':>7}"
+          f"{'trials':>12}{'paper bound':>12}{'paper MC':>9}{'trials':>12}{'plan CPU s':>11}{'plan wall s':>12}")
+    for name, b, T, pb, r, wb, wm, wv, pwb, pwm, pwv, cpu, wall in summary:
+        print(f"{name:<22}{b:>10.0f}{T:>10.0f}{pb:>10.0f}{r:>7.3f}{wb:>7.3f}{wm:>7.3f}{wv:>12}{pwb:>12.3f}"
+              f"{pwm:>9.3f}{pwv:>12}{cpu:>11.1f}{wall:>12.1f}")
     return 0
 
 

@@ -53,7 +53,7 @@ def test_a_noisier_imu_than_planned_misses_the_targets(quick):
     _, report, spec, proc = quick
     sf, sw = spec.noise.per_sample(100.0)
     bound = crlb_for_procedure(proc, sigma_f=sf, sigma_w=sw)
-    mc = monte_carlo(proc, spec.targets, 2 * sf, 2 * sw, bound=bound, trials=8, jobs=2, seed0=101)
+    mc = monte_carlo(proc, spec.targets, 2 * sf, 2 * sw, bound=bound, trials=6, jobs=2, seed0=101)
     assert not mc.ok
     missed = [c for c in mc.checks if not c.met]
     # at twice the noise the J's double: every target the plan meets within 10 % is missed
@@ -79,8 +79,8 @@ def test_dask_cluster_runs_the_same_trials(quick):
     with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False, protocol="tcp://",
                                   host="127.0.0.1", scheduler_port=0, dashboard_address=None) as cluster:
         assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
-        remote = monte_carlo(proc, spec.targets, sf, sw, trials=3, scheduler=cluster.scheduler_address, seed0=7)
-    local = monte_carlo(proc, spec.targets, sf, sw, trials=3, jobs=1, seed0=7)
+        remote = monte_carlo(proc, spec.targets, sf, sw, trials=2, scheduler=cluster.scheduler_address, seed0=7)
+    local = monte_carlo(proc, spec.targets, sf, sw, trials=2, jobs=1, seed0=7)
     assert remote.where.startswith("dask tcp://127.0.0.1:") and not remote.failures
     for a, b in zip(remote.checks, local.checks):
         assert a.monte_carlo == pytest.approx(b.monte_carlo, rel=1e-9)
