@@ -11,7 +11,7 @@ from typing import Callable
 
 import numpy as np
 
-from benchctl.errors import RunAborted
+from benchctl.errors import BenchFault, RunAborted
 from benchctl.recording import RecordingWriter
 
 class ImuRecorder:
@@ -164,7 +164,7 @@ class ImuRecorder:
                 self._cond.wait(0.02)
             check()
             if time.monotonic() > deadline:
-                raise RunAborted(f"no IMU sample after t = {t_mark} s within {timeout_wall_s} s of wall time")
+                raise BenchFault(f"no IMU sample after t = {t_mark} s within {timeout_wall_s} s of wall time")
 
     def mean_rate(self, t0: float, t1: float) -> float | None:
         """Mean |gyro| (rad/s) of the recent samples with t0 <= t <= t1, or None if there are none."""

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable, Protocol
 
-from benchctl.errors import RunAborted
+from benchctl.errors import InputError, RunAborted
 from benchctl.procedure import Mounting
 
 class Operator(Protocol):
@@ -55,10 +55,7 @@ def load_answers(path: str | Path) -> ScriptedOperator:
     from benchctl.yamlpos import YamlDocument
 
     path = Path(path)
-    try:
-        doc = YamlDocument(path.read_text(encoding="utf-8"), str(path), RunAborted)
-    except OSError as exc:
-        raise RunAborted(f"{path}: cannot read the answers file ({exc.strerror})") from None
+    doc = YamlDocument.from_file(path, InputError, what="answers file", max_bytes=1 << 16)
     if not isinstance(doc.data, list):
         raise doc.error((), "expected a list of answers (yes, abort, continue)")
     answers = []

@@ -45,6 +45,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from benchctl.errors import InputError
 from benchctl.yamlpos import YamlDocument
 
 FORMAT = "benchctl-procedure/1"
@@ -53,9 +54,10 @@ from benchctl.solve import METHODS  # noqa: E402  auto, fft, ekf, mle: the solve
 GAUGES = ("symmetric", "upper-triangular")
 DEFAULT_ACCEL_RAD_S2 = 1.0
 DEFAULT_SETTLE_S = 2.0
+MAX_FILE_BYTES = 1 << 20  # a procedure is a few kB; anything near this is not one
 
 
-class ProcedureError(ValueError):
+class ProcedureError(InputError):
     """A procedure file that does not follow the schema; the message says file:line: key: what was expected."""
 
 
@@ -335,17 +337,9 @@ _TRIAD_KEYS = ("scale_error", "misalignment", "bias", "bias_std")
 def load_procedure(path: str | os.PathLike) -> Procedure:
     """Read and validate a procedure file; raises ProcedureError naming file, line and key."""
     path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise ProcedureError(f"{path}: cannot read the procedure file ({exc.strerror})") from None
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise ProcedureError(f"{path}: expected UTF-8 text ({exc.reason} at byte {exc.start})") from None
-    doc = YamlDocument(text, str(path), ProcedureError)
+    doc = YamlDocument.from_file(path, ProcedureError, what="procedure file", max_bytes=MAX_FILE_BYTES)
     proc = parse_procedure(doc)
-    return Procedure(**{**proc.__dict__, "sha256": hashlib.sha256(raw).hexdigest(), "path": path})
+    return Procedure(**{**proc.__dict__, "sha256": hashlib.sha256(doc.raw).hexdigest(), "path": path})
 
 
 def parse_procedure(doc: YamlDocument) -> Procedure:

@@ -14,10 +14,12 @@ refuses a missing optional key or an unknown extra key or column.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import json
 import math
 import os
+import threading
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,6 +28,7 @@ from typing import Any, Sequence
 import numpy as np
 import yaml
 
+from benchctl.errors import InputError
 from benchctl.yamlpos import YamlDocument
 
 FORMAT = "benchctl-recording/1"
@@ -35,7 +38,7 @@ INTEGER_COLUMNS = ("counter", "status")  # optional columns read back as int64 w
 SEGMENT_KINDS = ("stop", "spin")
 
 
-class RecordingError(ValueError):
+class RecordingError(InputError):
     """A run directory that does not follow ``benchctl-recording/1``; the message says where and what."""
 
 
@@ -117,7 +120,7 @@ def read_recording(path: str | os.PathLike) -> Recording:
     yaml_path = run_dir / "run.yaml"
     if not yaml_path.is_file():
         raise RecordingError(f"{yaml_path}: no such file; expected a {FORMAT} run directory with run.yaml")
-    doc = YamlDocument(yaml_path.read_text(encoding="utf-8"), str(yaml_path), RecordingError)
+    doc = YamlDocument.from_file(yaml_path, RecordingError, what="run.yaml")
     meta = doc.data
     if not isinstance(meta, dict):
         raise doc.error((), f"expected a mapping with keys format, sample_rate_hz, segments, got "
@@ -401,15 +404,20 @@ def _format_rows(columns: Sequence[np.ndarray]) -> str:
 
 
 class RecordingWriter:
-    """Writes a run directory while the run happens.
+    """Writes a run directory while the run happens, durable by construction.
 
     ``imu.csv`` (and ``table.csv``) and ``journal.jsonl`` are appended and flushed on every call; ``run.yaml`` is
-    rewritten atomically (tmp + ``os.replace``) whenever segments or metadata change, so a crash leaves a
-    readable recording. ``meta`` must hold ``sample_rate_hz``; ``format`` is set here.
+    rewritten atomically (tmp + fsync + ``os.replace`` + fsync of the directory) whenever segments or metadata
+    change. Before each rewrite the append-only files are fsynced and their sizes go into run.yaml as
+    ``durable: {imu.csv: bytes, ...}``: what run.yaml says (a segment above all) is on the disk whatever
+    happens next, a power cut included, and a segment whose samples are not written yet is refused. On
+    resume (:meth:`reopen`) each append-only file keeps its durable part and loses only a tail that is not
+    whole lines of valid rows (:mod:`benchctl.recording_repair`). ``meta`` must hold ``sample_rate_hz``;
+    ``format`` is set here. The sample appends may come from another thread than the rest.
     """
 
     def __init__(self, run_dir: str | os.PathLike, meta: dict, extra_columns: Sequence[str] = (), *,
-                 _reopen: bool = False):
+                 _reopen: bool = False, _lock=None):
         self.run_dir = Path(run_dir)
         if "sample_rate_hz" not in meta:
             raise ValueError("RecordingWriter: meta needs 'sample_rate_hz' (a required key of run.yaml)")
@@ -422,14 +430,17 @@ class RecordingWriter:
         meta = _plain(dict(meta))
         self.segments: list[Segment] = [Segment(**s) for s in meta.pop("segments", []) or []]
         meta.pop("format", None)
+        meta.pop("durable", None)  # rewritten by every _write_yaml
         self.meta = {"format": FORMAT, **meta}
+        self.repairs: list[dict] = []  # what reopen() cut from the append-only files (for the journal)
+        self._io = threading.RLock()  # the recorder thread appends while the runner publishes segments
         self.last_t: float | None = None
         self.last_table_t: float | None = None
         self.n_samples = 0
         self.closed = False
         if not _reopen:
             self.run_dir.mkdir(parents=True, exist_ok=True)
-        self._lock_file = _lock_run_dir(self.run_dir)
+        self._lock_file = _lock if _lock is not None else _lock_run_dir(self.run_dir)
         if _reopen:
             self._imu = open(self.run_dir / "imu.csv", "a", encoding="utf-8")
             table_path = self.run_dir / "table.csv"
@@ -444,6 +455,8 @@ class RecordingWriter:
             self._imu.flush()
             self._table = None
         self._journal = open(self.run_dir / "journal.jsonl", "a", encoding="utf-8")
+        if not _reopen:
+            _fsync_dir(self.run_dir.parent)  # the run directory itself survives a power cut
         self._write_yaml()
 
     # ------------------------------------------------------------------ reopen (resume)
@@ -451,12 +464,19 @@ class RecordingWriter:
     def reopen(cls, run_dir: str | os.PathLike) -> "RecordingWriter":
         """Continue writing an existing run directory (``benchctl run --resume``).
 
-        A line cut short by a crash at the end of ``imu.csv`` or ``table.csv`` is removed (nothing complete is
-        lost); the metadata and segments of ``run.yaml`` are kept as they are.
+        Each append-only file (``imu.csv``, ``table.csv``, ``journal.jsonl``) keeps the part run.yaml says was
+        fsynced and, after it, the whole valid lines; a line cut short by a crash or a power cut (or the
+        zeros a file system can leave) and everything after it goes, and ``self.repairs`` says what. The
+        metadata and segments of ``run.yaml`` are kept as they are (the runner verifies them against the data).
         """
+        from benchctl.recording_repair import repair_append_only
+
         run_dir = Path(run_dir)
         yaml_path = run_dir / "run.yaml"
-        doc = YamlDocument(yaml_path.read_text(encoding="utf-8"), str(yaml_path), RecordingError)
+        stale = run_dir / "run.yaml.tmp"  # a rewrite cut short: run.yaml itself is the previous, whole version
+        if stale.exists():
+            stale.unlink()
+        doc = YamlDocument.from_file(yaml_path, RecordingError, what="run.yaml")
         meta = doc.data
         if not isinstance(meta, dict):
             raise RecordingError(f"{yaml_path}: expected a mapping")
@@ -464,13 +484,23 @@ class RecordingWriter:
         meta = dict(meta)
         segments = _segments(doc, meta.get("segments"))
         meta["segments"] = [s.to_yaml() for s in segments]
-        for name in ("imu.csv", "table.csv"):
-            _truncate_partial_line(run_dir / name)
-        with open(run_dir / "imu.csv", encoding="utf-8") as fh:
-            columns = [c.strip() for c in fh.readline().rstrip("\r\n").split(",")]
-        if tuple(columns[: len(REQUIRED_COLUMNS)]) != REQUIRED_COLUMNS:
-            raise RecordingError(f"{run_dir / 'imu.csv'}:1: expected the columns {', '.join(REQUIRED_COLUMNS)}")
-        writer = cls(run_dir, meta, columns[len(REQUIRED_COLUMNS):], _reopen=True)
+        durable = meta.get("durable") if isinstance(meta.get("durable"), dict) else {}
+        lock = _lock_run_dir(run_dir)  # nobody else may be writing while the files are cut
+        try:
+            imu_path = run_dir / "imu.csv"
+            if not imu_path.is_file():
+                raise RecordingError(f"{imu_path}: no such file; expected the IMU samples of the run")
+            repairs = [r for r in (repair_append_only(run_dir / name, durable.get(name))
+                                   for name in ("imu.csv", "table.csv", "journal.jsonl")) if r]
+            with open(imu_path, encoding="utf-8", errors="replace") as fh:
+                columns = [c.strip() for c in fh.readline().rstrip("\r\n").split(",")]
+            if tuple(columns[: len(REQUIRED_COLUMNS)]) != REQUIRED_COLUMNS:
+                raise RecordingError(f"{imu_path}:1: expected the columns {', '.join(REQUIRED_COLUMNS)}")
+            writer = cls(run_dir, meta, columns[len(REQUIRED_COLUMNS):], _reopen=True, _lock=lock)
+        except BaseException:
+            lock.close()
+            raise
+        writer.repairs = repairs
         writer.last_t = _last_value(run_dir / "imu.csv")
         writer.last_table_t = _last_value(run_dir / "table.csv")
         return writer
@@ -502,10 +532,12 @@ class RecordingWriter:
             else:
                 arr = np.atleast_1d(np.asarray(value))
                 cols.append(np.broadcast_to(arr, (n,)) if arr.shape != (n,) else arr)
-        self._imu.write(_format_rows(cols))
-        self._imu.flush()
-        self.last_t = float(t[-1])
-        self.n_samples += n
+        rows = _format_rows(cols)
+        with self._io:
+            self._imu.write(rows)
+            self._imu.flush()
+            self.last_t = float(t[-1])
+            self.n_samples += n
 
     def append_table(self, t, angle_rad, rate_rad_s) -> None:
         """Append turntable feedback (t s, angle rad, rate rad/s; scalars or (N,)) to table.csv. Flushed."""
@@ -515,14 +547,16 @@ class RecordingWriter:
         if t.size == 0:
             return
         self._check_increasing(t, self.last_table_t, "table.csv")
-        if self._table is None:
-            path = self.run_dir / "table.csv"
-            self._table = open(path, "a", encoding="utf-8")
-            if path.stat().st_size == 0:
-                self._table.write(",".join(TABLE_COLUMNS) + "\n")
-        self._table.write(_format_rows([t, angle, rate]))
-        self._table.flush()
-        self.last_table_t = float(t[-1])
+        rows = _format_rows([t, angle, rate])
+        with self._io:
+            if self._table is None:
+                path = self.run_dir / "table.csv"
+                self._table = open(path, "a", encoding="utf-8")
+                if path.stat().st_size == 0:
+                    self._table.write(",".join(TABLE_COLUMNS) + "\n")
+            self._table.write(rows)
+            self._table.flush()
+            self.last_table_t = float(t[-1])
 
     @staticmethod
     def _check_increasing(t: np.ndarray, last: float | None, name: str) -> None:
@@ -541,6 +575,9 @@ class RecordingWriter:
             raise ValueError("a spin segment needs its commanded rate (rad/s)")
         if not seg.end > seg.start:
             raise ValueError(f"segment end {seg.end} s is not after start {seg.start} s")
+        if self.last_t is None or seg.end > self.last_t:
+            raise ValueError(f"segment {seg} ends after the last sample written (t = {self.last_t} s); a segment is "
+                             "published only once its samples are in imu.csv")
         for other in self.segments:
             if seg.start < other.end and other.start < seg.end:
                 raise ValueError(f"segment {seg} overlaps {other}")
@@ -563,31 +600,58 @@ class RecordingWriter:
         self._write_yaml()
 
     def journal(self, event: str, /, **fields) -> dict:
-        """Append one JSON object ``{"wall": ISO-UTC, "event": event, **fields}`` to journal.jsonl; flushed."""
+        """Append one JSON object ``{"wall": ISO-UTC, "event": event, **fields}`` to journal.jsonl; flushed
+        (fsynced with the data at the next run.yaml rewrite, or by :meth:`sync`)."""
         entry = {"wall": utc_now_iso(), "event": event, **_plain(fields)}
-        self._journal.write(json.dumps(entry, default=str) + "\n")
-        self._journal.flush()
+        line = json.dumps(entry, default=str) + "\n"
+        with self._io:
+            self._journal.write(line)
+            self._journal.flush()
         return entry
+
+    def sync(self) -> dict[str, int]:
+        """fsync every append-only file; returns the size of each (bytes) that is now on the disk."""
+        sizes = {}
+        with self._io:
+            for name, fh in (("imu.csv", self._imu), ("table.csv", self._table), ("journal.jsonl", self._journal)):
+                if fh is None or fh.closed:
+                    continue
+                fh.flush()
+                sizes[name] = fh.tell()  # before the fsync: a later append is not claimed durable
+                os.fsync(fh.fileno())
+        return sizes
 
     def _write_yaml(self) -> None:
         doc = dict(self.meta)
         doc["segments"] = [s.to_yaml() for s in self.segments]
+        doc["durable"] = self.sync()  # what run.yaml says, the data on disk already holds
         text = yaml.dump(doc, Dumper=_SegmentDumper, sort_keys=False, allow_unicode=True, width=120)
         tmp = self.run_dir / "run.yaml.tmp"
-        with open(tmp, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, self.run_dir / "run.yaml")
+        try:
+            with open(tmp, "w", encoding="utf-8") as fh:
+                fh.write(text)
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, self.run_dir / "run.yaml")
+        except BaseException:
+            with contextlib.suppress(OSError):
+                tmp.unlink()  # the disk is full (say): run.yaml stays the previous whole version
+            raise
+        _fsync_dir(self.run_dir)
 
     # ------------------------------------------------------------------ lifetime
     def close(self) -> None:
         if self.closed:
             return
         self.closed = True
+        try:
+            self.sync()
+        except OSError:
+            pass  # the disk is full or gone: what is on it was fsynced at the last run.yaml rewrite
         for fh in (self._imu, self._table, self._journal, self._lock_file):
             if fh is not None:
-                fh.close()
+                with contextlib.suppress(OSError):
+                    fh.close()
 
     def __enter__(self) -> "RecordingWriter":
         return self
@@ -617,15 +681,23 @@ def _lock_run_dir(run_dir: Path):
     return fh
 
 
-def _truncate_partial_line(path: Path) -> None:
-    """Cut a last line that has no newline (a write interrupted by a crash)."""
-    if not path.exists() or path.stat().st_size == 0:
-        return
-    with open(path, "rb+") as fh:
-        data = fh.read()
-        if data.endswith(b"\n"):
-            return
-        fh.truncate(data.rfind(b"\n") + 1)
+def fsync_path(path: str | os.PathLike) -> None:
+    """fsync a file written by other code (a calibration file) and its directory: it survives a power cut."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    _fsync_dir(Path(path).parent)
+
+
+def _fsync_dir(path: Path) -> None:
+    """fsync a directory: a file created or renamed in it survives a power cut."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def _last_value(path: Path) -> float | None:

@@ -4,13 +4,16 @@ For each mounting the operator is prompted (and, on the simulated station, the s
 IMU); for each step the table is commanded, the runner waits until the rate feedback reaches the command and
 the step's settling time has passed, then takes the segment boundaries from the IMU's own sample clock. The run
 directory (DESIGN.md section 4) is written while it happens: samples appended and flushed by a recorder thread,
-segments added to run.yaml as each completes, one journal line per event.
+segments added to run.yaml as each completes (once its samples are fsynced), one journal line per event.
 
 Whatever ends the run (the end, a fault, Ctrl-C, SIGTERM) the table ends stopped and disabled
 (``drivers.base.table_safe_state``), the journal gets its last line and run.yaml says ``status: aborted`` or
-``complete``. An aborted run resumes from its last complete mounting (:func:`resume_info`).
+``complete``. An aborted run resumes from its last complete mounting, every mounting it calls complete checked
+against the samples on disk first (:mod:`benchctl.resume`).
 
-Exit codes for line scripts: 0 pass (or marginal), 1 fail, 2 aborted or error.
+Exit codes for line scripts (:mod:`benchctl.errors`): 0 pass (or marginal), 1 fail, 2 aborted or bad input, 3 the
+bench's own fault (a driver, the disk, the results database); an aborted run says whether it can be resumed
+(:func:`benchctl.resume.resumability`), and is only said to be when it can.
 """
 
 from __future__ import annotations
@@ -25,13 +28,16 @@ from typing import Any
 import numpy as np
 
 from benchctl import __version__
-from benchctl.errors import EXIT_ABORTED, EXIT_FAIL, EXIT_PASS, RunAborted
+from benchctl.errors import (EXIT_ABORTED, EXIT_BENCH_FAULT, EXIT_FAIL, EXIT_PASS, BenchFault, RunAborted,
+                             exit_code_of)
 from benchctl.imu_recorder import ImuRecorder
 from benchctl.interrupts import Interrupts, Terminated
 from benchctl.operators import Operator
 from benchctl.procedure import Mounting, Procedure, SpinStep, Verdict, overall_verdict
 from benchctl.reporters import NullReporter, Reporter
-from benchctl.recording import RecordingWriter, Segment, read_recording, utc_now_iso
+from benchctl.plan_check import refusal, station_plan_problems
+from benchctl.recording import RecordingWriter, Segment, fsync_path, read_recording, utc_now_iso
+from benchctl.resume import resume_info, resumability, verify_mountings  # noqa: F401  resume_info: re-exported
 from drivers.base import DriverError, TableFault, table_safe_state
 
 log = logging.getLogger(__name__)
@@ -54,6 +60,8 @@ class RunResult:
     run_dir: Path | None = None
     calibration: Any = None
     message: str = ""
+    resumable: bool = False  # an aborted run that ``benchctl run --resume`` can continue as it is on disk
+    not_resumable_reason: str = ""
 
 
 # ============================================================================================== runner
@@ -129,64 +137,97 @@ class Runner:
 
     # ------------------------------------------------------------------ main
     def run(self) -> RunResult:
+        problems = station_plan_problems(self.procedure, self.station.config)
+        if problems:  # the station cannot (or must not) run this plan: nothing moves, nothing is written
+            return RunResult(EXIT_ABORTED, "error", run_dir=self.run_dir, message=refusal(problems))
         try:
             if self.resume is None:
                 self.writer = RecordingWriter(self.run_dir, self._initial_meta(), EXTRA_COLUMNS)
+                notes: dict = {}
             else:
                 self.writer = RecordingWriter.reopen(self.run_dir)
-                self.writer.update_meta(status="running")
-                # An incomplete mounting is repeated from its start: its partial segments go (its samples stay).
-                for index in range(len(self.procedure.mountings)):
-                    if index not in self._completed:
-                        self.writer.remove_segments(index + 1)
+                notes = self._prepare_resume()
         except (OSError, ValueError) as exc:
-            return RunResult(EXIT_ABORTED, "error", run_dir=self.run_dir, message=str(exc))
-        status, message = "aborted", ""
+            code, message = exit_code_of(exc)
+            return RunResult(code, "error", run_dir=self.run_dir, message=message)
+        status, message, code = "aborted", "", EXIT_ABORTED
         try:
             self.event("run_resume" if self.resume else "run_start", procedure=self.procedure.name,
                        station=self.station.config.id, run=str(self.run_dir),
-                       completed_mountings=self._completed)
-            self._execute()
+                       completed_mountings=[i + 1 for i in self._completed], **notes)
+            for repair in notes.get("repairs", []):
+                self.event("repair", level="warning", **repair,
+                           message=f"{repair['file']}: {repair['removed_bytes']} byte(s) removed after its last "
+                                   f"valid line ({repair['reason']})")
+            for problem in notes.get("rerecord", []):
+                self.event("mounting_rerecord", level="warning", **problem,
+                           message=f"mounting {problem['mounting']} is recorded again: {problem['reason']}")
+            if len(self._completed) < len(self.procedure.mountings):
+                self._execute()
+            else:  # every mounting is on disk (a run cut while it was solved): only the solve is left
+                self._write_truth((self.writer.meta.get("imu") or {}).get("serial", ""))
             status = "complete"
         except KeyboardInterrupt:
             message = "aborted by a second Ctrl-C"
-            self._fault("abort", message)
         except Terminated:
             message = "aborted by SIGTERM"
-            self._fault("abort", message)
-        except RunAborted as exc:
-            message = str(exc)
-            self._fault("abort", message)
-        except (DriverError, OSError) as exc:
-            message = f"{type(exc).__name__}: {exc}"
-            self._fault("fault", message)
-        except Exception as exc:  # noqa: BLE001 - a bug must still leave the run marked and resumable
-            message = f"internal error: {type(exc).__name__}: {exc}"
-            self._fault("error", message)
-            log.exception("runner failed")
+        except BaseException as exc:  # noqa: BLE001 - whatever it was, the run must end marked and safe
+            code, message = exit_code_of(exc)
+            if isinstance(exc, OSError):  # a port or the disk failing in the middle of a run: the bench's
+                code = EXIT_BENCH_FAULT
+            if code == EXIT_BENCH_FAULT and message.startswith("internal error"):
+                log.exception("runner failed")
         finally:
-            self.interrupts.armed = False
+            self.interrupts.armed = False  # the bookkeeping below must not be cut short by another signal
             if self.recorder is not None:
                 self.recorder.stop()
             try:
                 self.station.imu.stop()
             except BaseException:  # noqa: BLE001 - the IMU may be gone; the recording is what matters
                 pass
-            self.writer.update_meta(status=status, progress=self._progress_meta(),
-                                    **({"abort_reason": message} if message else {}))
-            self.event("run_end", status=status, samples=self.recorder.n_samples if self.recorder else 0,
-                       **({"reason": message} if message else {}))
+            if status != "complete":
+                self._fault(code, message)
+            self._bookkeeping(self.writer.update_meta, status=status, progress=self._progress_meta(),
+                              **({"abort_reason": message} if message else {}))
+            self._bookkeeping(self.event, "run_end", status=status,
+                              samples=self.recorder.n_samples if self.recorder else 0,
+                              **({"reason": message} if message else {}))
         if status != "complete":
             self.writer.close()
-            return RunResult(EXIT_ABORTED, status, run_dir=self.run_dir, message=message)
+            resumable, why = resumability(self.run_dir)
+            return RunResult(code, status, run_dir=self.run_dir, message=message, resumable=resumable,
+                             not_resumable_reason=why)
         result = self._solve() if self.solve_at_end else RunResult(EXIT_PASS, status, run_dir=self.run_dir)
         self.writer.close()
         return result
 
-    def _fault(self, kind: str, message: str) -> None:
-        self.interrupts.armed = False  # the bookkeeping below must not be cut short by another signal
-        self.event(kind, level="error", message=message,
-                   resumable=True, hint=f"benchctl run --resume {self.run_dir}")
+    def _prepare_resume(self) -> dict:
+        """The reopened run, ready to go on: an incomplete mounting is repeated from its start (its partial
+        segments go, its samples stay), and so is a complete one whose data on disk does not hold
+        (:func:`benchctl.resume.verify_mountings`). Returns what the journal's run_resume line says of it."""
+        self.writer.update_meta(status="running")
+        for index in range(len(self.procedure.mountings)):
+            if index not in self._completed:
+                self.writer.remove_segments(index + 1)
+        self._completed, rerecord = verify_mountings(self.writer, self.procedure, self._completed)
+        for problem in rerecord:
+            self.writer.remove_segments(problem["mounting"])
+        self.writer.update_meta(progress=self._progress_meta())
+        return {"repairs": list(self.writer.repairs), "rerecord": rerecord}
+
+    def _bookkeeping(self, fn, /, *args, **kwargs) -> None:
+        """The last lines of an ending run: a full disk must not turn them into a traceback (what is on the disk
+        was fsynced at the last run.yaml rewrite; resume repairs the rest)."""
+        try:
+            fn(*args, **kwargs)
+        except OSError as exc:
+            log.warning("run bookkeeping not written: %s", exc)
+
+    def _fault(self, code: int, message: str) -> None:
+        kind = "fault" if code == EXIT_BENCH_FAULT else "abort"
+        resumable, why = resumability(self.run_dir)
+        self._bookkeeping(self.event, kind, level="error", message=message, resumable=resumable,
+                          **({"hint": f"benchctl run --resume {self.run_dir}"} if resumable else {"why": why}))
 
     def _progress_meta(self) -> dict:
         return {"completed_mountings": [i + 1 for i in sorted(self._completed)],
@@ -199,6 +240,7 @@ class Runner:
             truth.source["run"] = str(self.run_dir)
             truth.imu = {"serial": serial}
             truth.write(self.run_dir / "sim-truth.yaml")
+            fsync_path(self.run_dir / "sim-truth.yaml")
 
     def _execute(self) -> None:
         station, proc = self.station, self.procedure
@@ -312,6 +354,11 @@ class Runner:
     def _check_recorder(self) -> None:
         if self.recorder is not None and self.recorder.error is not None:
             exc = self.recorder.error
+            if isinstance(exc, OSError) and not isinstance(exc, DriverError):  # writing imu.csv: the disk
+                code, text = exit_code_of(exc)
+                raise BenchFault(f"recording the IMU: {text}") from exc
+            if isinstance(exc, DriverError):
+                raise BenchFault(f"IMU: {type(exc).__name__}: {exc}") from exc
             raise RunAborted(f"IMU: {type(exc).__name__}: {exc}")
 
     def _poll(self, label: str, target: float | None, left_s: float | None = None) -> float:
@@ -371,7 +418,7 @@ class Runner:
             if abs(measured - rate) <= self._tolerance(rate):
                 break
             if self.clock.now() > deadline:
-                raise RunAborted(f"{label}: the table did not reach {rate} rad/s within {timeout_s:.1f} s "
+                raise BenchFault(f"{label}: the table did not reach {rate} rad/s within {timeout_s:.1f} s "
                                  f"(rate {measured:.4f} rad/s)")
             self.clock.sleep(self.poll_s)
         self._bench_done_s += ramp_s
@@ -440,7 +487,7 @@ class Runner:
                 self.clock.sleep(self.poll_s)
             if attempt < self.MAX_SEGMENT_RETRIES:
                 self.event("segment_retry", level="warning", start=start, attempt=attempt + 1, **problem)
-        raise RunAborted(f"{label}: no clean segment in {self.MAX_SEGMENT_RETRIES + 1} attempts "
+        raise BenchFault(f"{label}: no clean segment in {self.MAX_SEGMENT_RETRIES + 1} attempts "
                          f"({problem['message']})")
 
     # ------------------------------------------------------------------ Ctrl-C
@@ -481,12 +528,17 @@ class Runner:
             cal = solve_recording(recording, method=proc.methods[0], gauge=proc.gauge)
             path = self.run_dir / "calibration.yaml"
             cal.write(path)
+            fsync_path(path)  # the result is on the disk before run.yaml gives its verdict
             self.event("solved", method=proc.methods[0], file=str(path), residuals=dict(cal.residuals))
         except Exception as exc:  # noqa: BLE001 - any solver failure is reported, the recording stays
-            message = f"solving failed: {type(exc).__name__}: {exc}"
-            self.event("solve_error", level="error", message=message, hint=f"benchctl solve {self.run_dir}")
-            self.writer.update_meta(result={"verdict": None, "error": message})
-            return RunResult(EXIT_ABORTED, "complete", run_dir=self.run_dir, message=message)
+            # a full disk is the bench's fault; a recording the solver cannot calibrate is not a verdict either
+            code = EXIT_BENCH_FAULT if isinstance(exc, OSError) else EXIT_ABORTED
+            detail = exit_code_of(exc)[1] if isinstance(exc, OSError) else f"{type(exc).__name__}: {exc}"
+            message = f"solving failed: {detail}"
+            self._bookkeeping(self.event, "solve_error", level="error", message=message,
+                              hint=f"benchctl solve {self.run_dir}")
+            self._bookkeeping(self.writer.update_meta, result={"verdict": None, "error": message})
+            return RunResult(code, "complete", run_dir=self.run_dir, message=message)
         # The other methods are for comparison: one that fails (an EKF that diverges) is reported, not fatal.
         comparisons = []
         for method in proc.methods[1:]:
@@ -501,9 +553,14 @@ class Runner:
                            message=f"{method} (comparison only) failed: {type(exc).__name__}: {exc}")
         verdicts = proc.limits.evaluate(cal)
         verdict = overall_verdict(verdicts)
-        self.writer.update_meta(result={"verdict": verdict, "method": proc.methods[0],
-                                        "checks": [{"name": v.name, "value": v.value, "limit": v.limit,
-                                                    "verdict": v.verdict} for v in verdicts]})
+        try:
+            self.writer.update_meta(result={"verdict": verdict, "method": proc.methods[0],
+                                            "checks": [{"name": v.name, "value": v.value, "limit": v.limit,
+                                                        "verdict": v.verdict} for v in verdicts]})
+        except OSError as exc:  # the verdict is known but not kept: not a result a line may count
+            message = f"the verdict ({verdict}) could not be written to run.yaml: {exit_code_of(exc)[1]}"
+            self._bookkeeping(self.event, "fault", level="error", message=message)
+            return RunResult(EXIT_BENCH_FAULT, "complete", verdict, verdicts, self.run_dir, cal, message=message)
         try:
             from benchctl.calib.model import Calibration
             from benchctl.report import write_report
@@ -516,6 +573,7 @@ class Runner:
             self.event("report", file=str(report))
         except Exception as exc:  # noqa: BLE001 - the result stands without its HTML page
             self.event("report_error", level="warning", message=f"report.html not written: {exc}")
+        store_fault = ""
         if self.store_path is not None:
             try:
                 from benchctl.store import ResultStore
@@ -523,11 +581,13 @@ class Runner:
                 with ResultStore(self.store_path) as store:
                     self.event("stored", database=str(self.store_path),
                                id=store.add(cal, verdict, str(self.run_dir)))
-            except Exception as exc:  # noqa: BLE001 - the run directory holds the result regardless
-                self.event("store_error", level="warning", message=f"result not stored in {self.store_path}: {exc}")
-        self.event("verdict", verdict=verdict, checks=[list(v) for v in verdicts])
-        return RunResult(EXIT_FAIL if verdict == "FAIL" else EXIT_PASS, "complete", verdict, verdicts,
-                         self.run_dir, cal)
+            except Exception as exc:  # noqa: BLE001 - nothing keeps the result for the line: the bench's fault
+                store_fault = (f"result not stored in {self.store_path}: {exit_code_of(exc)[1]} (the result is in "
+                               f"{self.run_dir / 'calibration.yaml'})")
+                self._bookkeeping(self.event, "store_error", level="error", message=store_fault)
+        self._bookkeeping(self.event, "verdict", verdict=verdict, checks=[list(v) for v in verdicts])
+        code = EXIT_BENCH_FAULT if store_fault else EXIT_FAIL if verdict == "FAIL" else EXIT_PASS
+        return RunResult(code, "complete", verdict, verdicts, self.run_dir, cal, message=store_fault)
 
 
 def unsteady_segment(target: float, rate_at_start: float | None, rate_at_end: float | None,
@@ -545,23 +605,3 @@ def unsteady_segment(target: float, rate_at_start: float | None, rate_at_end: fl
                             f"{rate_at_end:.4f} rad/s at the end (commanded {target} rad/s): not steady; "
                             "recording it again")
     return None
-
-
-# ============================================================================================== resume
-def resume_info(run_dir: str | Path) -> dict:
-    """What ``--resume`` needs from an aborted run: run.yaml as written, the completed mountings (0-based)."""
-    import yaml
-
-    run_dir = Path(run_dir)
-    path = run_dir / "run.yaml"
-    try:
-        meta = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise RunAborted(f"{path}: cannot read ({exc.strerror}); expected a run directory") from None
-    if not isinstance(meta, dict) or "procedure" not in meta:
-        raise RunAborted(f"{path}: not a run made by benchctl run (no 'procedure' entry)")
-    if meta.get("status") == "complete":
-        raise RunAborted(f"{run_dir}: the run is complete; nothing to resume (solve it with benchctl solve)")
-    completed = [int(m) - 1 for m in (meta.get("progress") or {}).get("completed_mountings", [])]
-    return {"meta": meta, "completed": completed}
-

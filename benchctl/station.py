@@ -6,14 +6,20 @@ A station file (``format: benchctl-station/1``)::
     id: bench-2                                   # required: goes into every run and result
     site: {gravity: 9.8154, latitude_deg: 55.75, shaft_azimuth_deg: 12.0}   # optional; overrides the procedure's
     imu:   {driver: xsens-serial, port: /dev/serial/by-id/usb-Xsens-if00, baudrate: 921600}
-    table: {driver: odrive-can, interface: socketcan, channel: can0, node: 0, gear_ratio: 1.0}
+    table: {driver: odrive-can, interface: socketcan, channel: can0, node: 0, gear_ratio: 1.0,
+            max_rate: 10 rad/s, max_accel: 5 rad/s^2, max_segment: 30 min, max_run: 4 h}
 
 Driver options are the keyword arguments of the driver class (``drivers.load_imu_driver(name)``); unknown
-options are refused with the list of known ones. The simulated station instead says::
+options are refused with the list of known ones. The table's limits (``max_rate``, ``max_accel``,
+``min_accel``, ``max_segment``: the longest step, ``max_run``: the longest run; units as in procedures) are
+not driver options: ``benchctl check`` and ``run`` refuse a plan beyond them, and a driver that takes
+``limits`` gets them too. Each one left out is the driver class's ``default_limits`` (``TableLimits()``
+without one). The simulated station instead says::
 
     format: benchctl-station/1
     id: sim
     simulated: {speed: 50, seed: 1, grade: mems}
+    table: {max_rate: 5 rad/s}        # optional: limits only (default: 80 % of the emulated gyro's range)
 
 and runs the emulated MTi (Xbus on a pty) and the emulated ODrive (CAN Simple on a python-can virtual bus)
 behind the *real* drivers, all on one :class:`benchctl.clock.VirtualClock` (``realtime``: the wall clock).
@@ -31,22 +37,40 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from benchctl.errors import InputError
+from drivers.base import TableLimits
 from benchctl.yamlpos import YamlDocument
 
 FORMAT = "benchctl-station/1"
+MAX_FILE_BYTES = 1 << 20  # a station file is a few hundred bytes
 SITE_KEYS = ("gravity", "latitude_deg", "shaft_azimuth_deg", "earth_rate")
 SIM_KEYS = ("speed", "seed", "grade", "tilt_deg", "fixture_deg", "sigma_f", "sigma_w", "wobble_rad",
             "device_id")
 SIM_DEFAULTS: dict[str, Any] = {"speed": 50.0, "seed": 1, "grade": "mems", "tilt_deg": 0.0, "fixture_deg": 2.0,
                                 "sigma_f": 1e-3, "sigma_w": 1e-3, "wobble_rad": 0.0, "device_id": None}
+# simulated: number -> (low, high, what is expected); the speed's bound keeps a virtual second at least 1 ms of
+# wall time (the emulators' threads must still get their turn)
+SIM_RANGES = {"speed": (0.0, 1000.0, "a speed-up factor > 0 and <= 1000"),
+              "tilt_deg": (-90.0, 90.0, "a shaft elevation in degrees, -90 to 90"),
+              "fixture_deg": (0.0, 45.0, "a fixture error 1-sigma in degrees, 0 to 45"),
+              "sigma_f": (0.0, 1.0, "an accelerometer noise per sample in m/s^2, 0 to 1"),
+              "sigma_w": (0.0, 0.1, "a gyro noise per sample in rad/s, 0 to 0.1"),
+              "wobble_rad": (0.0, 0.5, "a table angle non-uniformity in rad, 0 to 0.5")}
 # Options a station file may not set: the station itself provides them.
-_RESERVED_OPTIONS = {"clock", "bus", "self"}
+_RESERVED_OPTIONS = {"clock", "bus", "self", "limits"}
+# table: keys that are limits, not driver options -> (TableLimits field, quantity kind of procedure.UNITS)
+LIMIT_KEYS = {"max_rate": ("max_rate_rad_s", "rate"), "max_accel": ("max_accel_rad_s2", "accel"),
+              "min_accel": ("min_accel_rad_s2", "accel"), "max_segment": ("max_segment_s", "duration"),
+              "max_run": ("max_run_s", "duration")}
+# The simulated table may spin up to this fraction of the emulated gyro's full scale: room for the gyro's scale
+# and bias errors (a few %) and the rate ripple before a sample clips.
+SIM_RATE_FRACTION_OF_GYRO_RANGE = 0.8
 # Firmware endpoint id of axis0.controller.config.vel_ramp_rate used by the simulated ODrive: with it the
 # drive ramps by itself at the commanded acceleration (drivers/odrive_can.py module docstring).
 SIM_VEL_RAMP_RATE_ENDPOINT = 402
 
 
-class StationError(ValueError):
+class StationError(InputError):
     """A station file that does not follow the schema; the message says file:line: key: what was expected."""
 
 
@@ -70,6 +94,7 @@ class StationConfig:
     simulated: dict | None
     path: Path | None = None
     sha256: str = ""
+    table_limits: TableLimits = field(default_factory=TableLimits)
 
     def describe(self) -> dict:
         """The ``station`` entry of run.yaml."""
@@ -83,6 +108,7 @@ class StationConfig:
         else:
             out.update(imu=self.imu.name, table=self.table.name,
                        imu_options=dict(self.imu.options), table_options=dict(self.table.options))
+        out["table_limits"] = dict(vars(self.table_limits))
         return out
 
 
@@ -90,22 +116,78 @@ def simulated_station_config(**overrides) -> StationConfig:
     """The default station: everything emulated (see the module docstring); ``overrides``: SIM_KEYS."""
     unknown = set(overrides) - set(SIM_KEYS)
     if unknown:
-        raise ValueError(f"unknown simulated station setting(s) {sorted(unknown)}; expected {list(SIM_KEYS)}")
-    return StationConfig(id="sim", imu=None, table=None, site={}, simulated={**SIM_DEFAULTS, **overrides})
+        raise StationError(f"unknown simulated station setting(s) {sorted(unknown)}; expected {list(SIM_KEYS)}")
+    for key, value in overrides.items():
+        problem = _sim_value_problem(key, value)
+        if problem:
+            raise StationError(f"simulated.{key}: {problem}")
+    return StationConfig(id="sim", imu=None, table=None, site={}, simulated={**SIM_DEFAULTS, **overrides},
+                         table_limits=simulated_table_limits())
+
+
+def simulated_table_limits(**given) -> TableLimits:
+    """The simulated table's limits: ``given`` (TableLimits fields) over the defaults, the rate from the
+    emulated gyro's full scale (``sim.xsens_device.SensorModel``)."""
+    import inspect as _inspect
+
+    from sim.xsens_device import SensorModel
+
+    gyro_range = _inspect.signature(SensorModel).parameters["gyro_range_rad_s"].default
+    return TableLimits(**{"max_rate_rad_s": SIM_RATE_FRACTION_OF_GYRO_RANGE * float(gyro_range), **given})
+
+
+def _table_limits(doc: YamlDocument, raw: dict, defaults: TableLimits) -> TableLimits:
+    """The limit keys of a station's ``table:`` mapping over ``defaults``."""
+    from benchctl.procedure import parse_quantity
+
+    given = {}
+    for key, (name, kind) in LIMIT_KEYS.items():
+        if key not in raw:
+            continue
+        try:
+            value = parse_quantity(raw[key], kind)
+        except ValueError as exc:
+            raise doc.error(("table", key), str(exc)) from None
+        if not value > 0:
+            raise doc.error(("table", key), f"expected a limit > 0, got {raw[key]!r}")
+        given[name] = value
+    limits = TableLimits(**{**vars(defaults), **given})
+    if limits.min_accel_rad_s2 > limits.max_accel_rad_s2:
+        raise doc.error(("table", "min_accel" if "min_accel" in raw else "max_accel"),
+                        f"min_accel {limits.min_accel_rad_s2:g} rad/s^2 is above max_accel "
+                        f"{limits.max_accel_rad_s2:g} rad/s^2; expected min_accel <= max_accel")
+    return limits
 
 
 def _is_number(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
+def _sim_value_problem(key: str, value: Any) -> str | None:
+    """What is wrong with one ``simulated:`` setting (None: nothing)."""
+    if key == "grade":
+        from sim.physics import SensorErrors
+
+        if value not in SensorErrors.GRADES:
+            return f"expected one of {', '.join(SensorErrors.GRADES)}, got {value!r}"
+    elif key == "device_id" and value is None:
+        return None
+    elif key in ("seed", "device_id"):
+        if not isinstance(value, int) or isinstance(value, bool) or not 0 <= value < 2**32:
+            return f"expected an integer >= 0 (below 2^32), got {value!r}"
+    else:
+        low, high, what = SIM_RANGES[key]
+        if not _is_number(value) or not math.isfinite(value) or not low <= value <= high or (
+                key == "speed" and value <= 0):
+            return f"expected {what}, got {value!r}"
+    return None
+
+
 def load_station(path: str | os.PathLike) -> StationConfig:
     """Read and validate a station file; raises StationError naming file, line and key."""
     path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise StationError(f"{path}: cannot read the station file ({exc.strerror})") from None
-    doc = YamlDocument(raw.decode("utf-8", errors="replace"), str(path), StationError)
+    doc = YamlDocument.from_file(path, StationError, what="station file", max_bytes=MAX_FILE_BYTES)
+    raw = doc.raw
     data = doc.data
     allowed = ("format", "id", "description", "site", "imu", "table", "simulated")
     if not isinstance(data, dict):
@@ -125,31 +207,23 @@ def load_station(path: str | os.PathLike) -> StationConfig:
     sha = hashlib.sha256(raw).hexdigest()
 
     if "simulated" in data:
-        for key in ("imu", "table"):
-            if key in data:
-                raise doc.error((key,), "a simulated station has no real drivers; expected either 'simulated' "
-                                        "or 'imu' and 'table'")
+        table = data.get("table")
+        if "imu" in data or (table is not None and not (isinstance(table, dict) and set(table) <= set(LIMIT_KEYS))):
+            key = "imu" if "imu" in data else "table"
+            raise doc.error((key,), "a simulated station has no real drivers; expected either 'simulated' (with "
+                                    f"at most table limits: {', '.join(LIMIT_KEYS)}) or 'imu' and 'table'")
+        limits = _table_limits(doc, table or {}, simulated_table_limits())
         sim = data["simulated"] if data["simulated"] is not None else {}
         if not isinstance(sim, dict):
             raise doc.error(("simulated",), f"expected a mapping of {', '.join(SIM_KEYS)}, got {sim!r}")
         for key, value in sim.items():
             if key not in SIM_KEYS:
                 raise doc.error(("simulated", key), f"unknown key {key!r}; expected one of {', '.join(SIM_KEYS)}")
-            if key == "grade":
-                from sim.physics import SensorErrors
-
-                if value not in SensorErrors.GRADES:
-                    raise doc.error(("simulated", key), f"expected one of {', '.join(SensorErrors.GRADES)}, "
-                                                        f"got {value!r}")
-            elif key in ("seed", "device_id"):
-                if not isinstance(value, int) or isinstance(value, bool) or value < 0:
-                    raise doc.error(("simulated", key), f"expected an integer >= 0, got {value!r}")
-            elif not _is_number(value) or not math.isfinite(value) or (key == "speed" and value <= 0) or (
-                    key != "tilt_deg" and value < 0):
-                what = "a speed-up factor > 0" if key == "speed" else "a number" if key == "tilt_deg" else "a number >= 0"
-                raise doc.error(("simulated", key), f"expected {what}, got {value!r}")
+            problem = _sim_value_problem(key, value)
+            if problem:
+                raise doc.error(("simulated", key), problem)
         return StationConfig(id=str(station_id), imu=None, table=None, site=site,
-                             simulated={**SIM_DEFAULTS, **sim}, path=path, sha256=sha)
+                             simulated={**SIM_DEFAULTS, **sim}, path=path, sha256=sha, table_limits=limits)
 
     from drivers import IMU_DRIVERS, TABLE_DRIVERS, load_imu_driver, load_table_driver
 
@@ -157,9 +231,14 @@ def load_station(path: str | os.PathLike) -> StationConfig:
     for key, registry, loader in (("imu", IMU_DRIVERS, load_imu_driver), ("table", TABLE_DRIVERS, load_table_driver)):
         if key not in data:
             raise doc.error((), f"missing required key {key!r} (or 'simulated' for the simulated station)")
-        specs[key] = _driver_spec(doc, key, data[key], registry, loader)
+        raw_spec = data[key]
+        if key == "table" and isinstance(raw_spec, dict):
+            raw_spec = {k: v for k, v in raw_spec.items() if k not in LIMIT_KEYS}
+        specs[key] = _driver_spec(doc, key, raw_spec, registry, loader)
+    defaults = getattr(load_table_driver(specs["table"].name), "default_limits", None) or TableLimits()
+    limits = _table_limits(doc, data["table"], defaults)
     return StationConfig(id=str(station_id), imu=specs["imu"], table=specs["table"], site=site, simulated=None,
-                         path=path, sha256=sha)
+                         path=path, sha256=sha, table_limits=limits)
 
 
 def _site(doc: YamlDocument, raw: Any) -> dict:
@@ -304,11 +383,19 @@ def build_station(config: StationConfig, procedure_site: dict, *, realtime: bool
 
         clock = RealClock()
         imu = load_imu_driver(config.imu.name)(**config.imu.options)
-        table = load_table_driver(config.table.name)(**config.table.options)
+        table_cls = load_table_driver(config.table.name)
+        table = table_cls(**config.table.options, **_limits_option(table_cls, config.table_limits))
         return Station(config, clock, imu, table, closers=[imu.close, table.close], site=site)
     sim = config.simulated
     clock = RealClock() if realtime else VirtualClock(speed=float(sim["speed"]))
     return _build_simulated(config, clock, site, sample_rate_hz)
+
+
+def _limits_option(driver_cls, limits: TableLimits) -> dict:
+    """``{"limits": limits}`` for a table driver whose constructor takes them (the drivers' own last line of
+    defence against a command beyond the station's limits), else nothing."""
+    params = inspect.signature(driver_cls.__init__).parameters
+    return {"limits": limits} if "limits" in params else {}
 
 
 def _build_simulated(config: StationConfig, clock, site: dict, sample_rate_hz: float) -> Station:
@@ -348,7 +435,8 @@ def _build_simulated(config: StationConfig, clock, site: dict, sample_rate_hz: f
         closers.append(drive.close)
         table = ODriveCanTable(interface="virtual", channel=channel, node=0, clock=clock,
                                vel_ramp_rate_endpoint=SIM_VEL_RAMP_RATE_ENDPOINT, heartbeat_timeout_s=timeout,
-                               feed_period_s=period / 2, connect_timeout_s=4 * timeout, estimate_max_age_s=period)
+                               feed_period_s=period / 2, connect_timeout_s=4 * timeout, estimate_max_age_s=period,
+                               **_limits_option(ODriveCanTable, config.table_limits))
         closers.append(table.close)
         device_id = sim.get("device_id")
         if device_id is None:

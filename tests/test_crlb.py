@@ -175,7 +175,7 @@ def test_cli_json_and_exit_codes(tmp_path, capsys):
     one = text.split("  - name: y-along-shaft")[0] + text[text.index("solve:"):]
     path = tmp_path / "one.yaml"
     path.write_text(one)
-    assert main(["crlb", str(path)]) == 1
+    assert main(["crlb", str(path)]) == 2  # bad input for a plan: not a DUT's verdict
     printed = capsys.readouterr().out
     assert "unobservable" in printed and "accelerometer" in printed
 

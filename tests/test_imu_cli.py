@@ -47,16 +47,16 @@ def test_record_can_on_the_emulated_bus(tmp_path, capsys):
     assert "SIM-0001" in capsys.readouterr().out
 
 
-def test_missing_port_is_exit_1_naming_the_port(tmp_path, capsys):
+def test_missing_port_is_exit_3_naming_the_port(tmp_path, capsys):
     rc = main(["imu", "info", "--port", "/dev/no-such-imu-port"])
-    assert rc == 1
+    assert rc == 3  # the bench's own fault (benchctl.errors.EXIT_BENCH_FAULT)
     assert "/dev/no-such-imu-port" in capsys.readouterr().err
 
 
 def test_too_high_a_rate_for_the_baud_rate_is_refused_before_streaming(tmp_path, capsys):
     rc = main(["imu", "record", "--port", "sim", "--rate", "400", "--samples", "10", "--out",
                str(tmp_path / "x.csv"), "--sim-speed", "50"])
-    assert rc == 1
+    assert rc == 3
     assert "needs 244000 baud" in capsys.readouterr().err
 
 

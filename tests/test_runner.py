@@ -21,7 +21,7 @@ import yaml
 from benchctl.calib.model import Calibration, normalised_errors, parameter_errors
 from benchctl.procedure import load_procedure
 from benchctl.recording import read_recording
-from benchctl.errors import EXIT_ABORTED, EXIT_PASS, RunAborted
+from benchctl.errors import EXIT_ABORTED, EXIT_BENCH_FAULT, EXIT_PASS, InputError, RunAborted
 from benchctl.interrupts import Interrupts
 from benchctl.operators import AutoOperator, ScriptedOperator, load_answers
 from benchctl.runner import ResumeState, Runner, resume_info
@@ -215,8 +215,8 @@ def test_imu_disconnect_in_a_spin_aborts_safely_and_resumes(tmp_path, short_proc
     run = tmp_path / "run"
     hook = Hook(2, lambda st: st.imu_emulator.disconnect())
     result, snapshot, _ = _run(short_procedure, run, hook=hook)
-    assert hook.fired and result.exit_code == EXIT_ABORTED and result.status == "aborted"
-    assert "IMU" in result.message
+    assert hook.fired and result.exit_code == EXIT_BENCH_FAULT and result.status == "aborted"
+    assert "IMU" in result.message and result.resumable
     _assert_aborted_cleanly(run, snapshot, completed=[1])
     _, resumed = _resume_and_solve(short_procedure, run)
     assert any(e["event"] == "imu_time_offset" for e in resumed.events)  # the new session's clock restarted
@@ -226,7 +226,7 @@ def test_table_fault_aborts_with_the_drive_error_and_resumes(tmp_path, short_pro
     run = tmp_path / "run"
     hook = Hook(2, lambda st: st.drive_emulator.inject_fault("over_current"))
     result, snapshot, _ = _run(short_procedure, run, hook=hook)
-    assert hook.fired and result.exit_code == EXIT_ABORTED
+    assert hook.fired and result.exit_code == EXIT_BENCH_FAULT
     assert "CURRENT_LIMIT_VIOLATION" in result.message
     journal = _assert_aborted_cleanly(run, snapshot, completed=[1])
     assert any(e["event"] == "fault" and "CURRENT_LIMIT_VIOLATION" in e["message"] for e in journal)
@@ -363,7 +363,7 @@ def test_a_table_that_cannot_hold_its_rate_aborts_after_the_retries(tmp_path, sh
     run = tmp_path / "run"
     hook = Hook(2, lambda st: st.world.shaft.command_rate(st.clock.now() + 1.5, 2.3, 5.0))
     result, snapshot, _ = _run(short_procedure, run, hook=hook)
-    assert result.exit_code == EXIT_ABORTED
+    assert result.exit_code == EXIT_BENCH_FAULT  # the table's fault, not the DUT's
     assert result.message.startswith("mounting 2 step 2/3: no clean segment in 4 attempts (mounting 2 step 2/3: "
                                      "table rate 2.3000 rad/s, commanded 2.0 rad/s")
     assert len([e for e in _journal(run) if e["event"] == "segment_retry"]) == 3
@@ -392,7 +392,7 @@ def test_imu_that_stops_answering_times_out_and_the_table_stops(tmp_path, short_
     run = tmp_path / "run"
     t0 = time.monotonic()
     result, snapshot, _ = _run(short_procedure, run, hook=Hook(2, lambda st: st.imu_emulator.stall(None)))
-    assert result.exit_code == EXIT_ABORTED and "DriverTimeout" in result.message and "no IMU sample" in result.message
+    assert result.exit_code == EXIT_BENCH_FAULT and "DriverTimeout" in result.message and "no IMU sample" in result.message
     assert time.monotonic() - t0 < 30.0
     _assert_aborted_cleanly(run, snapshot, completed=[1])
 
@@ -410,7 +410,7 @@ def test_answers_file(tmp_path):
         operator.confirm_mounting(2, 3, None)
     bad = tmp_path / "bad.yaml"
     bad.write_text("- yes\n- maybe\n")
-    with pytest.raises(RunAborted) as exc:
+    with pytest.raises(InputError) as exc:
         load_answers(bad)
     assert str(exc.value) == f"{bad}:2: [1]: expected yes, abort or continue, got 'maybe'"
 

@@ -60,7 +60,7 @@ def test_sigterm_from_outside_then_resume_from_the_command_line(tmp_path):
     assert resumed.returncode == 0, resumed.stderr
     last = json.loads(resumed.stdout.splitlines()[-1])
     assert last == {"event": "result", "exit_code": 0, "status": "complete", "verdict": "PASS", "run": str(run),
-                    "message": ""}
+                    "message": "", "resumable": False}
     meta = yaml.safe_load((run / "run.yaml").read_text())
     assert meta["status"] == "complete" and meta["result"]["verdict"] == "PASS"
     assert [s["mounting"] for s in meta["segments"]] == [1, 1, 1, 2, 2, 2, 3, 3, 3]

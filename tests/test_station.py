@@ -77,7 +77,8 @@ def test_station_site_overrides_the_procedure_site(tmp_path):
     (lambda t: t.replace("imu: {driver: xsens-serial, port: /dev/ttyUSB0, baudrate: 921600}\n", ""), 1,
      "missing required key 'imu' (or 'simulated' for the simulated station)"),
     (lambda t: t + "simulated: {speed: 50}\n", 4,
-     "imu: a simulated station has no real drivers; expected either 'simulated' or 'imu' and 'table'"),
+     "imu: a simulated station has no real drivers; expected either 'simulated' (with at most table limits: "
+     "max_rate, max_accel, min_accel, max_segment, max_run) or 'imu' and 'table'"),
     (lambda t: t.replace("imu: {driver: xsens-serial,", "imu: {driver: xsens-serial, clock: wall,"), 4,
      "imu.clock: option 'clock' is set by the station, not the file"),
 ])
@@ -87,9 +88,9 @@ def test_malformed_station_file(tmp_path, edit, line, message):
 
 
 @pytest.mark.parametrize("sim, message", [
-    ("{speed: 0}", "simulated.speed: expected a speed-up factor > 0, got 0"),
+    ("{speed: 0}", "simulated.speed: expected a speed-up factor > 0 and <= 1000, got 0"),
     ("{grade: consumer}", "simulated.grade: expected one of mems, tactical, got 'consumer'"),
-    ("{seed: -1}", "simulated.seed: expected an integer >= 0, got -1"),
+    ("{seed: -1}", "simulated.seed: expected an integer >= 0 (below 2^32), got -1"),
     ("{sped: 50}", "simulated.sped: unknown key 'sped'; expected one of speed, seed, grade, tilt_deg, fixture_deg, "
                    "sigma_f, sigma_w, wobble_rad, device_id"),
 ])

@@ -35,11 +35,10 @@ def test_spin_needs_rate_and_seconds(capsys):
 
 def test_missing_drive_is_reported_with_the_bus(capsys):
     rc = main(["table", "status", "--interface", "virtual", "--channel", "nobody-here", "--node", "7"])
-    assert rc == 1
+    assert rc == 3  # a drive fault: the bench's own (benchctl.errors.EXIT_BENCH_FAULT)
     assert "DriverTimeout: ODrive node 7 on virtual:nobody-here: no heartbeat" in capsys.readouterr().err
 
 
 def test_bad_bus_option_is_refused(capsys):
-    with pytest.raises(SystemExit):
-        main(["table", "status", "--channel", "sim", "--bus-opt", "sleep_after_open"])
+    assert main(["table", "status", "--channel", "sim", "--bus-opt", "sleep_after_open"]) == 2
     assert "--bus-opt expects KEY=VALUE" in capsys.readouterr().err

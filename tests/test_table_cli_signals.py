@@ -72,7 +72,7 @@ def test_status_across_processes(station):
     assert adapter.frames_to_bus > 0 and drive.frames_received > 0
 
 
-@pytest.mark.parametrize("sig,code,word", [(signal.SIGINT, 130, "SIGINT"), (signal.SIGTERM, 143, "SIGTERM")])
+@pytest.mark.parametrize("sig,code,word", [(signal.SIGINT, 2, "SIGINT"), (signal.SIGTERM, 2, "SIGTERM")])  # 2: aborted
 def test_signal_brings_the_table_to_rest_and_idle_within_the_ramp_time(station, sig, code, word):
     drive, adapter = station
     proc = spinning(drive, adapter)
@@ -140,7 +140,7 @@ def test_cia402_sigterm_over_slcan_ends_at_rest_and_disabled(cia402_station):
         time.sleep(0.002)
     assert abs(drive.rate_rad_s()) <= 0.01 and drive.error_code == 0
     out, err = proc.communicate(timeout=10)
-    assert proc.returncode == 143, err
+    assert proc.returncode == 2, err  # aborted (benchctl.errors.EXIT_ABORTED)
     assert "(SIGTERM): table brought to rest and left idle" in err
 
 

@@ -1,7 +1,9 @@
 """Command-line interface: one module per command in this package, the shared parsing in :mod:`.common`.
 
 Each command module provides ``configure_parser(parser)`` and ``run(args) -> int`` (the exit code, one of
-:mod:`benchctl.cli.common`'s ``EXIT_*``). Modules are imported only when their command runs (or for
+:mod:`benchctl.errors`' ``EXIT_*``). A command raises what goes wrong (``BenchctlError``, ``OSError``, a
+module's located ``ValueError``...); :func:`main` alone turns it into one line on stderr and the exit code that
+means it (:func:`benchctl.cli.common.exit_code_of`). Modules are imported only when their command runs (or for
 ``--help``), so ``benchctl imu`` does not pay for scipy.
 """
 
@@ -10,8 +12,10 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+import traceback
 
 from benchctl import __version__
+from benchctl.errors import EXIT_ABORTED
 
 # command -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -39,13 +43,31 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one command; every error that ends it becomes one line on stderr and its exit code
+    (:func:`benchctl.cli.common.exit_code_of`)."""
     argv = sys.argv[1:] if argv is None else argv
     # Import only the module of the command being run (first word naming a command).
     only = next((a for a in argv if a in COMMANDS), None)
     parser = build_parser(only)
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse has printed the usage and what was wrong (or the help)
+        return exc.code if isinstance(exc.code, int) else EXIT_ABORTED
     if not getattr(args, "_module", None):
         parser.print_help()
         return 2
-    return int(args._module.run(args) or 0)
+    try:
+        return int(args._module.run(args) or 0)
+    except SystemExit as exc:  # a command's own usage message (argparse exits 2 by itself, before this)
+        if exc.code is None or isinstance(exc.code, int):
+            raise
+        print(exc.code, file=sys.stderr)
+        return EXIT_ABORTED
+    except BaseException as exc:  # noqa: BLE001 - the one place every command's errors end up
+        from benchctl.cli.common import debug, exit_code_of
 
+        code, message = exit_code_of(exc)
+        if debug():
+            traceback.print_exc()
+        print(f"benchctl {args.command}: {message}", file=sys.stderr)
+        return code

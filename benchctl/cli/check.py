@@ -2,21 +2,22 @@
 
 For a procedure: every mounting and step with its ramp, settling time and duration, the total bench time, the
 solvers, the acceptance limits and the predicted accuracy (Cramer-Rao bound). Exit code 0 for a valid file; 2
-with a ``file:line: key: what was expected`` message, or when the bound shows the plan cannot calibrate (a
-parameter not observable, a predicted bias 1-sigma above the ``bias_std`` limit).
+with a ``file:line: key: what was expected`` message, when the station (``--station``, default the simulated
+one) cannot run the plan (:mod:`benchctl.plan_check`: its table limits, the IMU's rates, steps too short to
+record), when the bound shows the plan cannot calibrate (a parameter not observable, a predicted bias 1-sigma
+above the ``bias_std`` limit), or when the bound itself cannot be computed.
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
-
-import yaml
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", help="procedure file (benchctl-procedure/1) or station file (benchctl-station/1)")
+    p.add_argument("--station", metavar="FILE", help="station whose limits the plan must keep (default: the "
+                   "simulated station)")
 
 
 def _fmt_s(seconds: float) -> str:
@@ -61,12 +62,14 @@ def predicted_accuracy(proc) -> tuple[str, list[str]]:
     noise (1e-3 per sample), and why the plan cannot calibrate, if it cannot."""
     try:
         from benchctl.calib.crlb import check_plan
-    except ImportError:
-        return "  predicted accuracy: not available (the Cramer-Rao module is not installed)", []
+    except ImportError as exc:
+        problem = f"the predicted accuracy could not be computed (the Cramer-Rao module does not import: {exc})"
+        return f"  ! {problem}", [problem]
     try:
         result = check_plan(proc)
-    except Exception as exc:  # noqa: BLE001 - the plan is still worth printing
-        return f"  predicted accuracy: could not be computed ({type(exc).__name__}: {exc})", []
+    except Exception as exc:  # noqa: BLE001 - a plan whose bound cannot be computed is not a checked plan
+        problem = f"the predicted accuracy could not be computed ({type(exc).__name__}: {exc})"
+        return f"  ! {problem}", [problem]
     units = {"accelerometer": ("", "rad", "m/s^2"), "gyroscope": ("", "rad", "rad/s")}
     lines = ["  predicted accuracy (Cramer-Rao bound, RMS 1-sigma, noise 1e-3 per sample):"]
     for triad, values in result.J.items():
@@ -87,34 +90,40 @@ def describe_station(cfg) -> str:
         lines.append(f"  table: {cfg.table.name} " + ", ".join(f"{k}={v}" for k, v in cfg.table.options.items()))
     if cfg.site:
         lines.append("  site: " + ", ".join(f"{k} {v}" for k, v in cfg.site.items()))
+    lim = cfg.table_limits
+    lines.append(f"  table limits: max_rate {lim.max_rate_rad_s:g} rad/s, accel {lim.min_accel_rad_s2:g} to "
+                 f"{lim.max_accel_rad_s2:g} rad/s^2, max_segment {lim.max_segment_s:g} s, max_run {lim.max_run_s:g} s")
     return "\n".join(lines)
 
 
 def run(args: argparse.Namespace) -> int:
-    from benchctl.procedure import ProcedureError, load_procedure
-    from benchctl.station import StationError, load_station
+    from benchctl.errors import InputError
+    from benchctl.plan_check import bound_work_problems, station_plan_problems
+    from benchctl.procedure import MAX_FILE_BYTES, load_procedure
+    from benchctl.station import load_station, simulated_station_config
+    from benchctl.yamlpos import YamlDocument
 
     path = Path(args.file)
-    try:
-        head = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        print(f"benchctl check: {path}: cannot read ({exc.strerror})", file=sys.stderr)
-        return 2
-    except yaml.YAMLError:
-        head = None  # the loaders below give the located message
-    try:
-        if isinstance(head, dict) and str(head.get("format", "")).startswith("benchctl-station/"):
-            print(describe_station(load_station(path)))
-        else:
-            proc = load_procedure(path)
-            print(describe_procedure(proc))
-            text, problems = predicted_accuracy(proc)
-            print(text)
-            if problems:
-                print(f"benchctl check: {path}: the plan cannot calibrate as required ({len(problems)} "
-                      "problem(s), marked ! above)", file=sys.stderr)
-                return 2
-    except (ProcedureError, StationError) as exc:
-        print(f"benchctl check: {exc}", file=sys.stderr)
-        return 2
+    head = YamlDocument.from_file(path, InputError, what="procedure or station file", max_bytes=MAX_FILE_BYTES).data
+    if isinstance(head, dict) and str(head.get("format", "")).startswith("benchctl-station/"):
+        print(describe_station(load_station(path)))
+        return 0
+    proc = load_procedure(path)
+    station = load_station(args.station) if args.station else simulated_station_config()
+    print(describe_procedure(proc))
+    problems = station_plan_problems(proc, station)
+    if problems:
+        print(f"  ! the station {station.id} cannot run this plan:")
+        for problem in problems:
+            print(f"    ! {problem}")
+        raise InputError(f"{problems[0]}" + (f" (and {len(problems) - 1} more, marked ! above)"
+                                             if len(problems) > 1 else ""))
+    work = bound_work_problems(proc)
+    if work:
+        raise InputError(str(work[0]))
+    text, problems = predicted_accuracy(proc)
+    print(text)
+    if problems:
+        raise InputError(f"{path}: the plan cannot calibrate as required ({len(problems)} problem(s), marked ! "
+                         "above)")
     return 0

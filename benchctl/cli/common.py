@@ -1,8 +1,57 @@
-"""What every command shares: argument types (exit codes and error classes: :mod:`benchctl.errors`)."""
+"""What every command shares: argument types, and the one place where an error becomes a message and an exit
+code (the codes and error classes: :mod:`benchctl.errors`).
+
+Exit codes mean one thing each: 0 pass (or marginal, or a command that did its job), 1 the DUT failed its
+limits, 2 aborted or bad input (a file, a number, an option), 3 the bench's own fault (disk full, database,
+a driver). :func:`benchctl.errors.exit_code_of` decides which an exception is; :func:`benchctl.cli.main`
+prints it as one line. A traceback reaches the user only with ``BENCHCTL_DEBUG=1``.
+"""
 
 from __future__ import annotations
 
 import argparse
+import math
+import os
+
+from benchctl.errors import exit_code_of  # noqa: F401  the mapping main() applies, re-exported for commands
+
+def debug() -> bool:
+    return os.environ.get("BENCHCTL_DEBUG", "") not in ("", "0")
+
+
+# ============================================================================================== argument types
+def number(name: str, *, low: float | None = None, high: float | None = None, low_open: bool = False,
+           integer: bool = False, unit: str = ""):
+    """argparse type of a finite number in [low, high] (``low_open``: low excluded); nan, inf, 1e999 and values
+    out of range are refused naming the option, the range and the unit."""
+    def bound_text() -> str:
+        u = f" {unit}" if unit else ""
+        if low is not None and high is not None:
+            return f"{'>' if low_open else '>='} {low:g}{u} and <= {high:g}{u}"
+        if low is not None:
+            return f"{'>' if low_open else '>='} {low:g}{u}"
+        if high is not None:
+            return f"<= {high:g}{u}"
+        return "finite"
+
+    kind = "a whole number" if integer else "a number"
+
+    def parse(text: str):
+        try:
+            value = int(text, 10) if integer else float(text)
+        except (ValueError, OverflowError):
+            value = None
+        ok = value is not None and (integer or math.isfinite(value))
+        if ok and low is not None:
+            ok = value > low if low_open else value >= low
+        if ok and high is not None:
+            ok = value <= high
+        if not ok:
+            raise argparse.ArgumentTypeError(f"{name}: expected {kind} {bound_text()}, got {text!r}")
+        return value
+
+    parse.__name__ = name  # argparse names the type in some messages
+    return parse
 
 
 def bus_option(text: str) -> tuple[str, object]:
@@ -12,7 +61,10 @@ def bus_option(text: str) -> tuple[str, object]:
         raise argparse.ArgumentTypeError(f"--bus-opt expects KEY=VALUE, got {text!r}")
     for convert in (int, float):
         try:
-            return key, convert(value)
-        except ValueError:
-            pass
+            converted = convert(value)
+        except (ValueError, OverflowError):
+            continue
+        if isinstance(converted, float) and not math.isfinite(converted):
+            raise argparse.ArgumentTypeError(f"--bus-opt {key}: expected a finite number, got {value!r}")
+        return key, converted
     return key, {"true": True, "false": False}.get(value.lower(), value)

@@ -1,7 +1,8 @@
 """``benchctl crlb (PROCEDURE | RUN)``: the Cramer-Rao lower bound of J1-J3 for a plan or a recording.
 
-Exit status: 0 when every calibration parameter is observable, 1 when the plan cannot calibrate (the
-unobservable parameters are named), 2 for unreadable input.
+Exit status: 0 when every calibration parameter is observable, 2 when the plan cannot calibrate (the
+unobservable parameters are named) or the input is unreadable, or when the bound would need more memory than
+it may take (:func:`benchctl.plan_check.bound_work_problems`, checked before anything is allocated).
 """
 
 from __future__ import annotations
@@ -9,8 +10,11 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 from pathlib import Path
+
+from benchctl.cli.common import number
+
+MAX_HARMONICS = 16  # the solver fits at most 4 (calib/mle.py); each adds 2 parameters per spin
 
 UNITS = {"accelerometer": ("1", "rad", "m/s^2"), "gyroscope": ("1", "rad", "rad/s")}
 MEANING = {"J1": "scale factors", "J2": "misalignments", "J3": "biases"}
@@ -18,51 +22,51 @@ MEANING = {"J1": "scale factors", "J2": "misalignments", "J3": "biases"}
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("source", metavar="PROCEDURE|RUN", help="procedure file (YAML) or run directory")
-    p.add_argument("--sigma-f", type=float, default=None, metavar="S",
+    p.add_argument("--sigma-f", type=number("--sigma-f", low=0, low_open=True, high=1, unit="m/s^2"), default=None,
+                   metavar="S",
                    help="accelerometer white noise per sample, m/s^2 (procedure default 1e-3; run: from the data)")
-    p.add_argument("--sigma-w", type=float, default=None, metavar="S",
+    p.add_argument("--sigma-w", type=number("--sigma-w", low=0, low_open=True, high=1, unit="rad/s"), default=None,
+                   metavar="S",
                    help="gyro white noise per sample, rad/s (procedure default 1e-3; run: from the data)")
     p.add_argument("--lever-arm", action="store_true", help="bound of the model that also estimates the lever arm")
-    p.add_argument("--harmonics", type=int, default=0, metavar="H",
-                   help="bound of the model with H rate harmonics per spin (default 0: uniform rate)")
+    p.add_argument("--harmonics", type=number("--harmonics", low=0, high=MAX_HARMONICS, integer=True), default=0,
+                   metavar="H", help=f"bound of the model with H rate harmonics per spin (default 0: uniform rate; "
+                                     f"at most {MAX_HARMONICS})")
     p.add_argument("--json", action="store_true", help="print the J's (and diagnostics) as JSON")
 
 
 def run(args: argparse.Namespace) -> int:
     from benchctl.calib.crlb import crlb_for_procedure, crlb_for_recording
 
+    from benchctl.errors import InputError
+
     source = Path(args.source)
-    for name, value in (("--sigma-f", args.sigma_f), ("--sigma-w", args.sigma_w)):
-        if value is not None and not (value > 0 and math.isfinite(value)):
-            print(f"benchctl crlb: {name}: expected a positive number, got {value}", file=sys.stderr)
-            return 2
-    if args.harmonics < 0:
-        print(f"benchctl crlb: --harmonics: expected a non-negative integer, got {args.harmonics}", file=sys.stderr)
-        return 2
-    try:
-        if source.is_dir() or source.name == "run.yaml":
-            from benchctl.recording import read_recording
+    if source.is_dir() or source.name == "run.yaml":
+        from benchctl.recording import read_recording
 
-            recording = read_recording(source)
-            result = crlb_for_recording(recording, sigma_f=args.sigma_f, sigma_w=args.sigma_w,
-                                        lever_arm=args.lever_arm, harmonics=args.harmonics)
-            what = f"run {source}"
-        else:
-            from benchctl.procedure import load_procedure
+        recording = read_recording(source)
+        result = crlb_for_recording(recording, sigma_f=args.sigma_f, sigma_w=args.sigma_w,
+                                    lever_arm=args.lever_arm, harmonics=args.harmonics)
+        what = f"run {source}"
+    else:
+        from benchctl.plan_check import bound_work_problems
+        from benchctl.procedure import load_procedure
 
-            procedure = load_procedure(source)
-            result = crlb_for_procedure(procedure, sigma_f=1e-3 if args.sigma_f is None else args.sigma_f,
-                                        sigma_w=1e-3 if args.sigma_w is None else args.sigma_w,
-                                        lever_arm=args.lever_arm, harmonics=args.harmonics)
-            what = f"procedure {procedure.name} ({source})"
-    except (OSError, ValueError) as exc:  # ProcedureError and RecordingError are ValueErrors
-        print(f"benchctl crlb: {exc}", file=sys.stderr)
-        return 2
+        procedure = load_procedure(source)
+        work = bound_work_problems(procedure)
+        if work:
+            raise InputError(str(work[0]))
+        result = crlb_for_procedure(procedure, sigma_f=1e-3 if args.sigma_f is None else args.sigma_f,
+                                    sigma_w=1e-3 if args.sigma_w is None else args.sigma_w,
+                                    lever_arm=args.lever_arm, harmonics=args.harmonics)
+        what = f"procedure {procedure.name} ({source})"
     if args.json:
         print(json.dumps(result.to_dict(), indent=2))
     else:
         print(render(result, what))
-    return 0 if result.ok else 1
+    if not result.ok:
+        raise InputError(f"{source}: the plan cannot calibrate: {len(result.problems)} problem(s), listed above")
+    return 0
 
 
 def render(result, what: str) -> str:

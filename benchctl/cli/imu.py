@@ -8,47 +8,23 @@
 ``counter`` and ``status``, flushed as it goes, and prints what it saw on the wire. ``--port sim`` /
 ``--channel sim`` starts an emulated MTi in this process (fed by sim.physics, table at rest); ``--sim-speed``
 runs it on a virtual clock that many times faster than real time.
-Exit codes: 0 done, 1 device or port error (the message says which port and what was expected), 2 a setting
-refused, 130 Ctrl-C.
+Exit codes (:mod:`benchctl.errors`): 0 done, 2 a setting refused or Ctrl-C, 3 a device or port error (the
+message says which port and what was expected).
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
-import math
-import sys
 import uuid
 
+from benchctl.cli.common import bus_option, number
+from benchctl.errors import EXIT_ABORTED, EXIT_PASS, InputError
 from drivers import load_imu_driver
 from drivers.base import DriverError
-from benchctl.cli.common import bus_option
 
 CSV_COLUMNS = ("t", "ax", "ay", "az", "gx", "gy", "gz", "temp", "counter", "status")
-EXIT_OK, EXIT_DEVICE, EXIT_USAGE, EXIT_SIGINT = 0, 1, 2, 130
 FLUSH_EVERY = 200  # samples between flushes of the CSV file
-
-
-
-
-def _positive_int(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        n = 0
-    if n <= 0:
-        raise argparse.ArgumentTypeError(f"expected a whole number > 0, got {text!r}")
-    return n
-
-
-def _positive_float(text: str) -> float:
-    try:
-        x = float(text)
-    except ValueError:
-        x = math.nan
-    if not x > 0 or math.isinf(x):
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
-    return x
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
@@ -56,25 +32,30 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--driver", default="xsens-serial", choices=["xsens-serial", "xsens-can"])
     serial = p.add_argument_group("xsens-serial")
     serial.add_argument("--port", help="serial port or pyserial URL (socket://host:port); 'sim' runs an emulated MTi")
-    serial.add_argument("--baudrate", type=_positive_int, default=115200, help="serial baud rate (default 115200)")
+    serial.add_argument("--baudrate", type=number("--baudrate", low=1, high=16_000_000, integer=True), default=115200,
+                        help="serial baud rate (default 115200)")
     serial.add_argument("--precision", default="f32", choices=["f32", "fp1220", "fp1632", "f64"],
                         help="number format asked for accelerations and rates (default f32)")
     can_group = p.add_argument_group("xsens-can")
     can_group.add_argument("--interface", default="socketcan", help="python-can interface (socketcan, slcan, ...)")
     can_group.add_argument("--channel", help="python-can channel (can0, /dev/ttyACM0, ...); 'sim' runs an emulated MTi")
-    can_group.add_argument("--bitrate", type=_positive_int, default=None, help="CAN bitrate, bit/s")
+    can_group.add_argument("--bitrate", type=number("--bitrate", low=1, high=8_000_000, integer=True), default=None,
+                           help="CAN bitrate, bit/s")
     can_group.add_argument("--serial", default="", help="DUT serial to report (CAN frames carry no identity)")
     can_group.add_argument("--bus-opt", type=bus_option, action="append", default=[], metavar="KEY=VALUE",
                            help="extra python-can bus argument, e.g. sleep_after_open=0.1 for slcan (repeatable)")
     rec = p.add_argument_group("record")
-    rec.add_argument("--rate", type=_positive_float, default=100.0, help="output rate, Hz (default 100)")
-    rec.add_argument("--samples", type=_positive_int, help="number of samples to record")
+    rec.add_argument("--rate", type=number("--rate", low=0, low_open=True, high=2000, unit="Hz"), default=100.0,
+                     help="output rate, Hz (default 100)")
+    rec.add_argument("--samples", type=number("--samples", low=1, high=10**9, integer=True),
+                     help="number of samples to record")
     rec.add_argument("--out", help="CSV file to write")
-    p.add_argument("--timeout", type=_positive_float, default=2.0,
+    p.add_argument("--timeout", type=number("--timeout", low=0, low_open=True, high=3600, unit="s"), default=2.0,
                    help="bound of every wait for the device, s (also of wall time with a fast --sim-speed)")
-    p.add_argument("--sim-speed", type=_positive_float, default=1.0,
+    p.add_argument("--sim-speed", type=number("--sim-speed", low=0, low_open=True, high=1000), default=1.0,
                    help="with 'sim': virtual clock speed (1 = real time)")
-    p.add_argument("--sim-seed", type=int, default=1, help="with 'sim': seed of the simulated sensor errors")
+    p.add_argument("--sim-seed", type=number("--sim-seed", low=0, high=2**32 - 1, integer=True), default=1,
+                   help="with 'sim': seed of the simulated sensor errors")
 
 
 @contextlib.contextmanager
@@ -87,7 +68,7 @@ def _open_driver(args):
     with contextlib.ExitStack() as stack:
         if args.driver == "xsens-serial":
             if not args.port:
-                raise SystemExit("benchctl imu: --port is required for --driver xsens-serial (or --port sim)")
+                raise InputError("--port is required for --driver xsens-serial (or --port sim)")
             port = args.port
             if port == "sim":
                 emu = _sim_serial(args, clock)
@@ -98,7 +79,7 @@ def _open_driver(args):
             where = f"{args.port}" + (f" ({port})" if args.port == "sim" else "") + f" at {args.baudrate} baud"
         else:
             if not args.channel:
-                raise SystemExit("benchctl imu: --channel is required for --driver xsens-can (or --channel sim)")
+                raise InputError("--channel is required for --driver xsens-can (or --channel sim)")
             interface, channel = args.interface, args.channel
             if channel == "sim":
                 interface, channel = "virtual", f"benchctl-imu-sim-{uuid.uuid4().hex}"
@@ -177,7 +158,7 @@ def _can_stream_info(imu, timeout_s: float) -> None:
 
 def _record(args, imu, where: str) -> int:
     if args.samples is None or not args.out:
-        raise SystemExit("benchctl imu record: --samples N and --out FILE.csv are required")
+        raise InputError("record: --samples N and --out FILE.csv are required")
     _info(imu, where)
     imu.configure(args.rate)
     n = 0
@@ -209,26 +190,19 @@ def _record(args, imu, where: str) -> int:
     print(f"  gaps:     {st.gaps} ({st.lost_samples} samples lost by the packet counter)")
     print(f"  checksum errors: {st.checksum_errors}, discarded bytes: {st.discarded_bytes}")
     print(f"  clipped samples: {st.clipped_samples}")
-    return EXIT_SIGINT if interrupted else EXIT_OK
+    return EXIT_ABORTED if interrupted else EXIT_PASS
 
 
 def run(args) -> int:
+    """Errors (a driver's: exit 3, a setting refused: 2) end in :func:`benchctl.cli.main`."""
     try:
         with _open_driver(args) as (imu, where):
             if args.action == "info":
                 _info(imu, where)
                 if args.driver == "xsens-can":
                     _can_stream_info(imu, args.timeout)
-                return EXIT_OK
+                return EXIT_PASS
             return _record(args, imu, where)
-    except DriverError as exc:
-        print(f"benchctl imu: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return EXIT_DEVICE
-    except ValueError as exc:  # a setting the driver refuses (e.g. a fractional rate)
-        print(f"benchctl imu: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except KeyboardInterrupt:
-        return EXIT_SIGINT
-    except OSError as exc:
-        print(f"benchctl imu: {exc}", file=sys.stderr)
-        return EXIT_DEVICE
+    except OSError as exc:  # the port itself (missing, gone): the bench's fault like any driver error
+        raise DriverError(f"{getattr(exc, 'filename', None) or args.port or args.channel}: "
+                          f"{exc.strerror or exc}") from exc

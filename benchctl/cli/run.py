@@ -2,7 +2,8 @@
 
 Without ``--station`` the simulated station runs (emulated MTi on a pty, emulated ODrive on a virtual CAN bus,
 virtual clock), so ``benchctl run procedures/paper-T40.yaml --yes`` works on any machine. Exit codes: 0 pass
-(or marginal), 1 fail, 2 aborted or error.
+(or marginal), 1 fail, 2 aborted or bad input, 3 the bench's own fault (disk, database, a driver); errors reach
+the user as one line through :func:`benchctl.cli.main`.
 """
 
 from __future__ import annotations
@@ -11,14 +12,19 @@ import argparse
 import dataclasses
 import datetime as _dt
 import json
+import re
 import sys
 from pathlib import Path
 
-from benchctl.errors import EXIT_ABORTED, EXIT_FAIL, EXIT_PASS, RunAborted
+from benchctl.cli.common import number
+from benchctl.errors import (EXIT_ABORTED, EXIT_BENCH_FAULT, EXIT_FAIL, EXIT_PASS, BenchFault, InputError,
+                             exit_code_of)
 from benchctl.interrupts import Interrupts
 from benchctl.operators import AutoOperator, ConsoleOperator, load_answers
+from benchctl.plan_check import refusal, station_plan_problems
 from benchctl.reporters import ConsoleReporter, JsonReporter
-from benchctl.runner import ResumeState, Runner, RunResult, resume_info
+from benchctl.resume import resume_info
+from benchctl.runner import ResumeState, Runner, RunResult
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
@@ -31,9 +37,10 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--yes", action="store_true", help="confirm every mounting prompt (CI, automatic fixtures)")
     p.add_argument("--answers", metavar="FILE", help="answers to the prompts, a YAML list like [yes, yes, abort]")
     p.add_argument("--realtime", action="store_true", help="simulated station at wall-clock pace")
-    p.add_argument("--speed", type=float, default=None, metavar="X",
+    p.add_argument("--speed", type=number("--speed", low=0, low_open=True, high=1000), default=None, metavar="X",
                    help="simulated station: virtual clock speed-up (default 50; lower it on a slow machine)")
-    p.add_argument("--seed", type=int, default=None, help="simulated station: seed of the simulated IMU")
+    p.add_argument("--seed", type=number("--seed", low=0, high=2**32 - 1, integer=True), default=None,
+                   help="simulated station: seed of the simulated IMU")
     p.add_argument("--no-solve", action="store_true", help="record only; solve later with benchctl solve")
     p.add_argument("--store", metavar="DB", help="results database (SQLite) to add the result to (default: "
                    "results.sqlite beside the run directory; 'none' to skip)")
@@ -41,9 +48,16 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
 
 
 # ============================================================================================== run
+def run_dir_name(procedure_name: str) -> str:
+    """A directory name from a procedure's name: letters, digits, '.', '_' and '-' only, no leading dot, at most
+    64 characters (a name such as ``../../x`` or ``a/b`` must not place the run outside ``runs/``)."""
+    name = re.sub(r"[^A-Za-z0-9._-]+", "-", procedure_name).strip("-.") or "run"
+    return name[:64]
+
+
 def _default_run_dir(procedure_name: str) -> Path:
     stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
-    base = Path("runs") / f"{stamp}-{procedure_name}"
+    base = Path("runs") / f"{stamp}-{run_dir_name(procedure_name)}"
     path, k = base, 1
     while path.exists():
         k += 1
@@ -69,59 +83,62 @@ def _print_result(result: RunResult, station, out) -> None:
     print(f"\nRESULT: {result.verdict}  ({result.run_dir / 'calibration.yaml'})", file=out)
 
 
+def _load(args):
+    """(procedure, station config, run directory, resume state, run.yaml of the run resumed) from the arguments;
+    InputError (exit 2) for anything wrong with them."""
+    from benchctl.procedure import load_procedure
+    from benchctl.station import load_station, simulated_station_config
+
+    if bool(args.procedure) == bool(args.resume):
+        raise InputError("give a procedure file, or --resume RUN (not both)")
+    if not args.resume:
+        procedure = load_procedure(args.procedure)
+        run_dir = Path(args.out) if args.out else _default_run_dir(procedure.name)
+        overrides = {k: v for k, v in (("speed", args.speed), ("seed", args.seed)) if v is not None}
+        if not args.station:
+            return procedure, simulated_station_config(**overrides), run_dir, None, {}
+        config = load_station(args.station)
+        if overrides:
+            if config.simulated is None:
+                raise InputError(f"--speed and --seed are for a simulated station; {args.station} names real "
+                                 "drivers")
+            config = dataclasses.replace(config, simulated={**config.simulated, **overrides})
+        return procedure, config, run_dir, None, {}
+    info = resume_info(args.resume)
+    meta = info["meta"]
+    proc_file = meta["procedure"].get("file")
+    if not proc_file:
+        raise InputError(f"{args.resume}/run.yaml: no procedure file recorded; cannot resume")
+    procedure = load_procedure(proc_file)
+    if procedure.sha256 != meta["procedure"].get("sha256"):
+        raise InputError(f"{proc_file} changed since the run started (sha256 {procedure.sha256[:12]}..., "
+                         f"recorded {str(meta['procedure'].get('sha256'))[:12]}...); restore it to resume")
+    station_meta = meta.get("station") if isinstance(meta.get("station"), dict) else {}
+    if station_meta.get("file"):
+        config = load_station(station_meta["file"])
+        if config.sha256 != station_meta.get("sha256"):
+            print(f"benchctl run: note: {station_meta['file']} changed since the run started; resuming "
+                  "with the file as it is now", file=sys.stderr)
+    else:
+        simulated = station_meta.get("simulated") if isinstance(station_meta.get("simulated"), dict) else {}
+        config = simulated_station_config(**simulated)
+    return procedure, config, Path(args.resume), ResumeState(completed=info["completed"]), meta
+
+
 def run(args: argparse.Namespace) -> int:
-    from benchctl.procedure import ProcedureError, load_procedure
-    from benchctl.station import StationError, build_station, load_station, simulated_station_config
+    from benchctl.station import build_station
 
     err = sys.stderr
-    if bool(args.procedure) == bool(args.resume):
-        print("benchctl run: give a procedure file, or --resume RUN (not both)", file=err)
-        return EXIT_ABORTED
-    resume = None
-    meta = {}
-    try:
-        if args.resume:
-            info = resume_info(args.resume)
-            meta = info["meta"]
-            proc_file = (meta.get("procedure") or {}).get("file")
-            if not proc_file:
-                raise RunAborted(f"{args.resume}/run.yaml: no procedure file recorded; cannot resume")
-            procedure = load_procedure(proc_file)
-            if procedure.sha256 != meta["procedure"].get("sha256"):
-                raise RunAborted(f"{proc_file} changed since the run started (sha256 {procedure.sha256[:12]}..., "
-                                 f"recorded {str(meta['procedure'].get('sha256'))[:12]}...); restore it to resume")
-            resume = ResumeState(completed=info["completed"])
-            run_dir = Path(args.resume)
-            station_meta = meta.get("station") or {}
-            if station_meta.get("file"):
-                config = load_station(station_meta["file"])
-                if config.sha256 != station_meta.get("sha256"):
-                    print(f"benchctl run: note: {station_meta['file']} changed since the run started; resuming "
-                          "with the file as it is now", file=err)
-            else:
-                config = simulated_station_config(**(station_meta.get("simulated") or {}))
-        else:
-            procedure = load_procedure(args.procedure)
-            run_dir = Path(args.out) if args.out else _default_run_dir(procedure.name)
-            overrides = {k: v for k, v in (("speed", args.speed), ("seed", args.seed)) if v is not None}
-            if args.station:
-                config = load_station(args.station)
-                if overrides:
-                    if config.simulated is None:
-                        raise ValueError(f"--speed and --seed are for a simulated station; {args.station} names "
-                                         "real drivers")
-                    config = dataclasses.replace(config, simulated={**config.simulated, **overrides})
-            else:
-                config = simulated_station_config(**overrides)
-        if args.answers:
-            operator = load_answers(args.answers)
-        elif args.yes:
-            operator = AutoOperator()
-        else:
-            operator = ConsoleOperator()
-    except (ProcedureError, StationError, RunAborted, ValueError) as exc:
-        print(f"benchctl run: {exc}", file=err)
-        return EXIT_ABORTED
+    procedure, config, run_dir, resume, meta = _load(args)
+    problems = station_plan_problems(procedure, config)
+    if problems:  # before anything starts: the table never moves for a plan beyond the station's limits
+        raise InputError(refusal(problems))
+    if args.answers:
+        operator = load_answers(args.answers)
+    elif args.yes:
+        operator = AutoOperator()
+    else:
+        operator = ConsoleOperator()
 
     reporter = JsonReporter() if args.json else ConsoleReporter(sys.stdout, procedure.bench_time_s())
     interrupts = Interrupts()
@@ -130,9 +147,8 @@ def run(args: argparse.Namespace) -> int:
         try:
             station = build_station(config, procedure.site, realtime=args.realtime,
                                     sample_rate_hz=procedure.sample_rate_hz)
-        except Exception as exc:  # noqa: BLE001 - a station that cannot start is an error exit, said plainly
-            print(f"benchctl run: cannot start station {config.id!r}: {type(exc).__name__}: {exc}", file=err)
-            return EXIT_ABORTED
+        except Exception as exc:  # noqa: BLE001 - a station that cannot start is the bench's fault, said plainly
+            raise BenchFault(f"cannot start station {config.id!r}: {exit_code_of(exc)[1]}") from exc
         with station:
             if not args.json:
                 where = "simulated station" if station.simulated else f"station {config.id}"
@@ -151,12 +167,14 @@ def run(args: argparse.Namespace) -> int:
         interrupts.restore()
     if args.json:
         print(json.dumps({"event": "result", "exit_code": result.exit_code, "status": result.status,
-                          "verdict": result.verdict, "run": str(result.run_dir), "message": result.message}))
+                          "verdict": result.verdict, "run": str(result.run_dir), "message": result.message,
+                          "resumable": result.resumable}))
     else:
-        if result.status != "complete" or result.exit_code == EXIT_ABORTED:
+        if result.status != "complete" or result.message:
             print(f"\nRUN {result.status.upper()}: {result.message}", file=err)
             if result.status != "complete":
-                print(f"resume with: benchctl run --resume {result.run_dir}", file=err)
+                print(f"resume with: benchctl run --resume {result.run_dir}" if result.resumable else
+                      f"this run cannot be resumed ({result.not_resumable_reason})", file=err)
         _print_result(result, station, sys.stdout)
-    assert result.exit_code in (EXIT_PASS, EXIT_FAIL, EXIT_ABORTED)
+    assert result.exit_code in (EXIT_PASS, EXIT_FAIL, EXIT_ABORTED, EXIT_BENCH_FAULT)
     return result.exit_code

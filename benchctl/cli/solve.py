@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from benchctl.calib.model import GAUGES, Calibration
-from benchctl.recording import RecordingError, read_recording
+from benchctl.recording import read_recording
 from benchctl.report import write_report
 from benchctl.solve import METHODS, SolveError, solve_recording, trace_record
 
@@ -34,28 +34,37 @@ def _noise_pair(text: str) -> tuple[float, float]:
     except ValueError:
         raise argparse.ArgumentTypeError(
             f"expected SIGMA_F,SIGMA_W (accelerometer m/s^2, gyro rad/s per sample), got {text!r}") from None
-    if not (sigma_f > 0 and sigma_w > 0):
-        raise argparse.ArgumentTypeError(f"noise must be positive, got {text!r}")
+    if not (0 < sigma_f <= 1 and 0 < sigma_w <= 1):
+        raise argparse.ArgumentTypeError(f"expected two noise levels > 0 and <= 1 (m/s^2, rad/s per sample), "
+                                         f"got {text!r}")
     return sigma_f, sigma_w
+
+
+def _read_truth(path: Path):
+    """The simulator's truth beside a simulated run, or None (an unreadable one is said, not fatal: the result
+    does not depend on it)."""
+    if not path.exists():
+        return None
+    try:
+        return Calibration.read(path)
+    except (ValueError, OSError) as exc:
+        print(f"benchctl solve: note: {path} not compared ({exc})", file=sys.stderr)
+        return None
 
 
 def run(args: argparse.Namespace) -> int:
     from benchctl.calib.fft import NotObservable
+    from benchctl.errors import InputError
 
-    try:
-        recording = read_recording(args.run)
-    except (RecordingError, OSError) as exc:
-        print(f"benchctl solve: {exc}", file=sys.stderr)
-        return 2
+    recording = read_recording(args.run)
+    if args.noise and args.method != "ekf":
+        raise InputError(f"--noise applies to --method ekf only (got {args.method})")
     lever = {"auto": "auto", "on": True, "off": False}[args.lever_arm]
     try:
-        if args.noise and args.method != "ekf":
-            print(f"benchctl solve: --noise applies to --method ekf only (got {args.method})", file=sys.stderr)
-            return 2
         cal = solve_recording(recording, args.method, args.gauge, args.init, lever, noise=args.noise)
-    except (NotObservable, SolveError, RuntimeError, ValueError) as exc:
-        print(f"benchctl solve: {args.method}: {exc}", file=sys.stderr)
-        return 2
+    except (NotObservable, SolveError, RuntimeError, ValueError, ArithmeticError) as exc:
+        # a recording the solver cannot calibrate: said with the method, never a result that is not one
+        raise InputError(f"{args.method}: {exc}") from exc
     out = Path(args.out) if args.out else Path(args.run) / "calibration.yaml"
     if not args.out and out.exists():
         # the run already has its result (the runner's, with the verdict in run.yaml): a re-solve goes beside
@@ -65,8 +74,7 @@ def run(args: argparse.Namespace) -> int:
               "(--out to choose)", file=sys.stderr)
     cal.write(out)
     report_path = out.with_name("report.html") if out.name == "calibration.yaml" else out.with_suffix(".html")
-    truth_path = Path(args.run) / "sim-truth.yaml"
-    truth = Calibration.read(truth_path) if truth_path.exists() else None
+    truth = _read_truth(Path(args.run) / "sim-truth.yaml")
     report = write_report(report_path, cal, recording=recording, trace=trace_record(recording), truth=truth)
     print(f"IMU {cal.imu.get('serial', '?')}, run {args.run}")
     print(cal.summary())
@@ -81,5 +89,3 @@ def run(args: argparse.Namespace) -> int:
         with ResultStore(args.store) as store:
             print(f"stored as result {store.add(cal, run_dir=str(args.run))} in {args.store}")
     return 0
-
-

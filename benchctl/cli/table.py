@@ -1,7 +1,9 @@
 """`benchctl table status|spin|stop`: drive the turntable by hand.
 
 ``spin`` runs at ``--rate`` for ``--seconds``, then brings the table to rest (rate feedback near zero) and leaves
-it idle before it exits. Ctrl-C (SIGINT) and SIGTERM do the same at once and say so; if the controlled stop fails
+it idle before it exits. The rate, acceleration and duration must lie within the driver's ``default_limits``
+(:class:`drivers.base.TableLimits`); anything beyond them is refused before the drive is touched. Exit codes
+(:mod:`benchctl.errors`): 0 done, 2 a setting refused or a signal (the table brought to rest), 3 a drive fault. Ctrl-C (SIGINT) and SIGTERM do the same at once and say so; if the controlled stop fails
 the drive is emergency-stopped. If the process is killed outright, the drive's own watchdog (ODrive) or
 heartbeat consumer (CiA 402) stops the motor. ``--channel sim`` runs against an emulated drive in this process.
 """
@@ -14,11 +16,10 @@ import signal
 import sys
 import uuid
 
+from benchctl.cli.common import bus_option, number
+from benchctl.errors import EXIT_ABORTED, InputError
 from drivers import load_table_driver
-from drivers.base import DriverError, table_safe_state
-from benchctl.cli.common import bus_option
-
-EXIT_FAULT, EXIT_SIGINT, EXIT_SIGTERM = 1, 130, 143
+from drivers.base import DriverError, TableLimits, table_safe_state
 
 
 class Terminated(Exception):
@@ -32,13 +33,20 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--driver", default="odrive-can", choices=["odrive-can", "cia402"])
     p.add_argument("--interface", default="socketcan", help="python-can interface (socketcan, slcan, virtual, ...)")
     p.add_argument("--channel", default="can0", help="python-can channel; 'sim' runs an emulated drive here")
-    p.add_argument("--bitrate", type=int, default=None, help="CAN bitrate, bit/s")
-    p.add_argument("--node", type=int, default=None, help="drive node id (ODrive default 0, CiA 402 default 1)")
-    p.add_argument("--gear-ratio", type=float, default=1.0, help="motor turns per table turn (1: direct drive)")
-    p.add_argument("--rate", type=float, default=None, help="spin rate, rad/s (positive: right-handed about s1)")
-    p.add_argument("--seconds", type=float, default=None, help="spin duration at rate, s")
-    p.add_argument("--accel", type=float, default=1.0, help="acceleration limit of ramps and stop, rad/s^2")
-    p.add_argument("--ramp-endpoint", type=int, default=None, metavar="ID",
+    p.add_argument("--bitrate", type=number("--bitrate", low=1, high=8_000_000, integer=True), default=None,
+                   help="CAN bitrate, bit/s")
+    p.add_argument("--node", type=number("--node", low=0, high=127, integer=True), default=None,
+                   help="drive node id (ODrive default 0, CiA 402 default 1)")
+    p.add_argument("--gear-ratio", type=number("--gear-ratio", low=-1000, high=1000), default=1.0,
+                   help="motor turns per table turn (1: direct drive)")
+    p.add_argument("--rate", type=number("--rate", unit="rad/s"), default=None,
+                   help="spin rate, rad/s (positive: right-handed about s1), within the driver's limits")
+    p.add_argument("--seconds", type=number("--seconds", low=0, low_open=True, unit="s"), default=None,
+                   help="spin duration at rate, s")
+    p.add_argument("--accel", type=number("--accel", low=0, low_open=True, unit="rad/s^2"), default=1.0,
+                   help="acceleration limit of ramps and stop, rad/s^2")
+    p.add_argument("--ramp-endpoint", type=number("--ramp-endpoint", low=0, high=65535, integer=True), default=None,
+                   metavar="ID",
                    help="ODrive: endpoint id of axis0.controller.config.vel_ramp_rate in the firmware's "
                         "flat_endpoints.json, so that the drive ramps at --accel itself (default: host-side ramp)")
     p.add_argument("--bus-opt", type=bus_option, action="append", default=[], metavar="KEY=VALUE",
@@ -77,13 +85,26 @@ def _on_sigterm(signum, frame):
     raise Terminated()
 
 
+def check_limits(args, limits: TableLimits) -> None:
+    """Refuse a command beyond the driver's limits (InputError naming the option and the limit)."""
+    if args.action == "spin" and not abs(args.rate) <= limits.max_rate_rad_s:
+        raise InputError(f"--rate {args.rate:g} rad/s is beyond the {args.driver} limit max_rate "
+                         f"{limits.max_rate_rad_s:g} rad/s; expected |rate| <= {limits.max_rate_rad_s:g} rad/s")
+    if not limits.min_accel_rad_s2 <= args.accel <= limits.max_accel_rad_s2:
+        raise InputError(f"--accel {args.accel:g} rad/s^2 is outside the {args.driver} limits; expected "
+                         f"{limits.min_accel_rad_s2:g} to {limits.max_accel_rad_s2:g} rad/s^2")
+    if args.action == "spin" and not args.seconds <= limits.max_segment_s:
+        raise InputError(f"--seconds {args.seconds:g} s is beyond the {args.driver} limit max_segment "
+                         f"{limits.max_segment_s:g} s; expected at most {limits.max_segment_s:g} s")
+    if args.gear_ratio == 0:
+        raise InputError("--gear-ratio: expected a non-zero number of motor turns per table turn, got 0")
+
+
 def run(args) -> int:
     if args.action == "spin" and (args.rate is None or args.seconds is None):
-        print("benchctl table spin: --rate RAD_S and --seconds S are required", file=sys.stderr)
-        return 2
-    if args.accel <= 0:
-        print(f"benchctl table: --accel must be > 0 rad/s^2, got {args.accel}", file=sys.stderr)
-        return 2
+        raise InputError("spin: --rate RAD_S and --seconds S are required")
+    cls = load_table_driver(args.driver)
+    check_limits(args, getattr(cls, "default_limits", None) or TableLimits())
     node = args.node if args.node is not None else (0 if args.driver == "odrive-can" else 1)
     interface, channel, close_sim = args.interface, args.channel, None
     extra = {}
@@ -96,7 +117,6 @@ def run(args) -> int:
             from sim.odrive_device import VEL_RAMP_RATE_ENDPOINT
 
             extra["vel_ramp_rate_endpoint"] = VEL_RAMP_RATE_ENDPOINT
-    cls = load_table_driver(args.driver)
     table = cls(interface=interface, channel=channel, bitrate=args.bitrate, node=node,
                 gear_ratio=args.gear_ratio, bus_kwargs=dict(args.bus_opt), **extra)
     previous = signal.signal(signal.SIGTERM, _on_sigterm)
@@ -128,13 +148,10 @@ def run(args) -> int:
         return 0
     except KeyboardInterrupt:
         print(f"interrupted (SIGINT): {outcome()}", file=sys.stderr)
-        return EXIT_SIGINT
+        return EXIT_ABORTED
     except Terminated:
         print(f"terminated (SIGTERM): {outcome()}", file=sys.stderr)
-        return EXIT_SIGTERM
-    except DriverError as exc:
-        print(f"benchctl table {args.action}: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return EXIT_FAULT
+        return EXIT_ABORTED
     finally:
         try:
             table.close()
