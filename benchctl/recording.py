@@ -35,7 +35,11 @@ FORMAT = "benchctl-recording/1"
 REQUIRED_COLUMNS = ("t", "ax", "ay", "az", "gx", "gy", "gz")
 TABLE_COLUMNS = ("t", "angle_rad", "rate_rad_s")
 INTEGER_COLUMNS = ("counter", "status")  # optional columns read back as int64 when every value is integral
-SEGMENT_KINDS = ("stop", "spin")
+SEGMENT_KINDS = ("stop", "spin", "pose", "rotation")
+MOUNTED_KINDS = ("stop", "spin")  # the turntable protocol's kinds: these need their mounting number
+SHAFT_DIRECTIONS = ("horizontal", "vertical")
+AXIS_NAMES = {"+x": (1.0, 0.0, 0.0), "-x": (-1.0, 0.0, 0.0), "+y": (0.0, 1.0, 0.0), "-y": (0.0, -1.0, 0.0),
+              "+z": (0.0, 0.0, 1.0), "-z": (0.0, 0.0, -1.0)}
 
 
 class RecordingError(InputError):
@@ -44,34 +48,73 @@ class RecordingError(InputError):
 
 @dataclass(frozen=True)
 class Segment:
-    """A steady interval of one mounting on the IMU clock: the table at rest (stop) or at a rate (spin).
+    """An interval of the recording on the IMU clock (DESIGN.md sections 4 and 8).
 
-    start, end: s; rate: commanded table rate (rad/s) for a spin, None for a stop.
+    kind: ``stop`` (table at rest) or ``spin`` (table at ``rate``, rad/s) of one turntable mounting; ``pose``
+    (static, orientation unknown) or ``rotation`` (the motion between two poses, any rate profile: its samples
+    run continuously from the end of the pose before it to the start of the pose after it).
+    start, end: s. mounting: an integer group, required for stop and spin, optional (None) for pose and rotation.
+    rate: commanded table rate (rad/s) for a spin, None otherwise. angle: a rotation's known angle (rad, signed,
+    right-handed about ``axis``), None when unknown. axis: a rotation's axis in the IMU frame (unit 3-vector),
+    None when unknown.
     """
 
-    mounting: int
+    mounting: int | None
     kind: str
     start: float
     end: float
     rate: float | None = None
+    angle: float | None = None
+    axis: tuple[float, float, float] | None = None
+
+    def __post_init__(self):
+        if self.axis is not None:
+            object.__setattr__(self, "axis", axis_vector(self.axis))
 
     def to_yaml(self) -> dict:
-        out: dict[str, Any] = {"mounting": int(self.mounting), "kind": self.kind,
-                               "start": float(self.start), "end": float(self.end)}
+        out: dict[str, Any] = {}
+        if self.mounting is not None:
+            out["mounting"] = int(self.mounting)
+        out.update(kind=self.kind, start=float(self.start), end=float(self.end))
         if self.rate is not None:
             out["rate"] = float(self.rate)
+        if self.angle is not None:
+            out["angle"] = float(self.angle)
+        if self.axis is not None:
+            out["axis"] = [float(a) for a in self.axis]
         return out
+
+
+def axis_vector(axis: Any) -> tuple[float, float, float]:
+    """A rotation axis as a unit 3-vector: from ``+x ... -z`` or any non-zero finite 3-vector (normalised).
+    Raises ValueError saying what was expected."""
+    if isinstance(axis, str):
+        if axis.strip() not in AXIS_NAMES:
+            raise ValueError(f"expected one of {', '.join(AXIS_NAMES)} or a 3-vector, got {axis!r}")
+        return AXIS_NAMES[axis.strip()]
+    try:
+        ok = len(axis) == 3 and all(_is_number(a) or isinstance(a, np.number) for a in axis)
+    except TypeError:
+        ok = False
+    vec = np.asarray(axis, dtype=np.float64) if ok else None
+    norm = float(np.linalg.norm(vec)) if ok else 0.0
+    if not ok or not np.all(np.isfinite(vec)) or norm == 0.0:
+        raise ValueError(f"expected one of {', '.join(AXIS_NAMES)} or a non-zero 3-vector [x, y, z] in the IMU "
+                         f"frame, got {axis!r}")
+    return tuple(float(a) for a in vec / norm)
 
 
 @dataclass(frozen=True)
 class Site:
     """Where the bench stands: gravity (m/s^2), latitude (deg), shaft azimuth (deg clockwise from North of s1),
-    and whether solvers model the Earth rate (DESIGN.md section 3)."""
+    whether solvers model the Earth rate (DESIGN.md section 3), and whether the table's shaft is ``horizontal``
+    (the turntable protocol, default) or ``vertical`` (DESIGN.md section 8)."""
 
     gravity: float = 9.81
     latitude_deg: float | None = None
     shaft_azimuth_deg: float | None = None
     earth_rate: bool = False
+    shaft: str = "horizontal"
 
 
 @dataclass
@@ -108,8 +151,8 @@ class Recording:
 
     @property
     def mountings(self) -> list[int]:
-        """Mounting numbers in order of first appearance."""
-        return list(dict.fromkeys(s.mounting for s in self.segments))
+        """Mounting numbers in order of first appearance (poses and rotations without one are not counted)."""
+        return list(dict.fromkeys(s.mounting for s in self.segments if s.mounting is not None))
 
 
 # ============================================================================================== reader
@@ -191,8 +234,8 @@ def _site(doc: YamlDocument, meta: dict) -> Site:
     if site is None:
         return Site()
     if not isinstance(site, dict):
-        raise doc.error(("site",), f"expected a mapping (gravity, latitude_deg, shaft_azimuth_deg, earth_rate), "
-                                   f"got {site!r}")
+        raise doc.error(("site",), f"expected a mapping (gravity, latitude_deg, shaft_azimuth_deg, earth_rate, "
+                                   f"shaft), got {site!r}")
     gravity = _number(doc, site, ("site", "gravity"), positive=True, required=False, default=9.81)
     latitude = _number(doc, site, ("site", "latitude_deg"), required=False)
     if latitude is not None and not -90.0 <= latitude <= 90.0:
@@ -209,7 +252,13 @@ def _site(doc: YamlDocument, meta: dict) -> Site:
             if value is None:
                 raise doc.error(("site",), f"earth_rate is true but {key!r} is missing; expected it (deg) "
                                            "to model the Earth rate")
-    return Site(gravity=gravity, latitude_deg=latitude, shaft_azimuth_deg=azimuth, earth_rate=earth_rate)
+    shaft = site.get("shaft")
+    if shaft is None:
+        shaft = "horizontal"
+    if shaft not in SHAFT_DIRECTIONS:
+        raise doc.error(("site", "shaft"), f"expected 'horizontal' or 'vertical', got {shaft!r}")
+    return Site(gravity=gravity, latitude_deg=latitude, shaft_azimuth_deg=azimuth, earth_rate=earth_rate,
+                shaft=shaft)
 
 
 def _segments(doc: YamlDocument, raw: Any) -> list[Segment]:
@@ -221,16 +270,21 @@ def _segments(doc: YamlDocument, raw: Any) -> list[Segment]:
     for i, item in enumerate(raw):
         path = ("segments", i)
         if not isinstance(item, dict):
-            raise doc.error(path, f"expected a mapping {{mounting, kind, start, end[, rate]}}, got {item!r}")
-        for key in ("mounting", "kind", "start", "end"):
-            if key not in item:
-                raise doc.error(path, f"missing required key {key!r}")
-        mounting = item["mounting"]
-        if not isinstance(mounting, int) or isinstance(mounting, bool):
-            raise doc.error(path + ("mounting",), f"expected an integer mounting number, got {mounting!r}")
+            raise doc.error(path, f"expected a mapping {{kind, start, end[, mounting, rate, angle, axis]}}, "
+                                  f"got {item!r}")
+        if "kind" not in item:
+            raise doc.error(path, "missing required key 'kind'")
         kind = item["kind"]
         if kind not in SEGMENT_KINDS:
-            raise doc.error(path + ("kind",), f"expected 'stop' or 'spin', got {kind!r}")
+            raise doc.error(path + ("kind",), f"unknown kind {kind!r}; expected stop, spin, pose or rotation")
+        for key in (("mounting",) if kind in MOUNTED_KINDS else ()) + ("start", "end"):
+            if key not in item:
+                raise doc.error(path, f"missing required key {key!r}")
+        mounting = item.get("mounting")
+        if mounting is not None and (not isinstance(mounting, int) or isinstance(mounting, bool)):
+            raise doc.error(path + ("mounting",), f"expected an integer mounting number, got {mounting!r}")
+        if mounting is None and kind in MOUNTED_KINDS:
+            raise doc.error(path + ("mounting",), f"a {kind} needs its integer mounting number, got null")
         start = _number(doc, item, path + ("start",))
         end = _number(doc, item, path + ("end",))
         if not end > start:
@@ -243,7 +297,16 @@ def _segments(doc: YamlDocument, raw: Any) -> list[Segment]:
             rate = _number(doc, item, path + ("rate",))
         elif item.get("rate") is not None:
             rate = _number(doc, item, path + ("rate",))
-        segments.append(Segment(mounting=mounting, kind=kind, start=start, end=end, rate=rate))
+        angle = axis = None
+        if kind == "rotation":  # angle and axis belong to rotations; on other kinds they are extra keys
+            angle = _number(doc, item, path + ("angle",), required=False)
+            if item.get("axis") is not None:
+                try:
+                    axis = axis_vector(item["axis"])
+                except ValueError as exc:
+                    raise doc.error(path + ("axis",), str(exc)) from None
+        segments.append(Segment(mounting=mounting, kind=kind, start=start, end=end, rate=rate, angle=angle,
+                                axis=axis))
     order = sorted(range(len(segments)), key=lambda k: segments[k].start)
     for prev, cur in zip(order, order[1:]):
         if segments[cur].start < segments[prev].end:
@@ -390,7 +453,7 @@ class _SegmentDumper(yaml.SafeDumper):
 
 
 def _represent_dict(dumper: yaml.SafeDumper, data: dict):
-    flow = set(data) <= {"mounting", "kind", "start", "end", "rate"} and "kind" in data
+    flow = set(data) <= {"mounting", "kind", "start", "end", "rate", "angle", "axis"} and "kind" in data
     return dumper.represent_mapping("tag:yaml.org,2002:map", data.items(), flow_style=flow or None)
 
 
@@ -428,7 +491,7 @@ class RecordingWriter:
             if name in REQUIRED_COLUMNS or "," in name:
                 raise ValueError(f"extra column {name!r} clashes with the required columns or contains ','")
         meta = _plain(dict(meta))
-        self.segments: list[Segment] = [Segment(**s) for s in meta.pop("segments", []) or []]
+        self.segments: list[Segment] = [Segment(**{"mounting": None, **s}) for s in meta.pop("segments", []) or []]
         meta.pop("format", None)
         meta.pop("durable", None)  # rewritten by every _write_yaml
         self.meta = {"format": FORMAT, **meta}
@@ -454,7 +517,12 @@ class RecordingWriter:
             self._imu.write(",".join(REQUIRED_COLUMNS + self.extra_columns) + "\n")
             self._imu.flush()
             self._table = None
+        self._whole = {"imu.csv": self._imu.tell()}  # bytes of whole lines in each file (what may be durable)
+        if self._table is not None:
+            self._whole["table.csv"] = self._table.tell()
+        self._broken: dict[str, OSError] = {}  # files whose last write failed (they end in part of a line)
         self._journal = open(self.run_dir / "journal.jsonl", "a", encoding="utf-8")
+        self._whole["journal.jsonl"] = self._journal.tell()
         if not _reopen:
             _fsync_dir(self.run_dir.parent)  # the run directory itself survives a power cut
         self._write_yaml()
@@ -534,8 +602,7 @@ class RecordingWriter:
                 cols.append(np.broadcast_to(arr, (n,)) if arr.shape != (n,) else arr)
         rows = _format_rows(cols)
         with self._io:
-            self._imu.write(rows)
-            self._imu.flush()
+            self._append("imu.csv", self._imu, rows)
             self.last_t = float(t[-1])
             self.n_samples += n
 
@@ -552,11 +619,27 @@ class RecordingWriter:
             if self._table is None:
                 path = self.run_dir / "table.csv"
                 self._table = open(path, "a", encoding="utf-8")
+                self._whole["table.csv"] = self._table.tell()
                 if path.stat().st_size == 0:
-                    self._table.write(",".join(TABLE_COLUMNS) + "\n")
-            self._table.write(rows)
-            self._table.flush()
+                    self._append("table.csv", self._table, ",".join(TABLE_COLUMNS) + "\n")
+            self._append("table.csv", self._table, rows)
             self.last_table_t = float(t[-1])
+
+    def _append(self, name: str, fh, text: str) -> None:
+        """Whole lines onto an append-only file, flushed (the caller holds ``self._io``). A write that fails (a
+        full disk) may leave part of a line behind: the file is written no more by this writer, and the size
+        run.yaml calls durable stays at its last whole line (a resume cuts the rest)."""
+        if name in self._broken:
+            first = self._broken[name]
+            raise OSError(first.errno, f"{first.strerror} (an earlier write failed; nothing more is written to "
+                                       f"it until a resume repairs it)", str(self.run_dir / name))
+        try:
+            fh.write(text)
+            fh.flush()
+        except OSError as exc:
+            self._broken[name] = exc
+            raise
+        self._whole[name] = fh.tell()
 
     @staticmethod
     def _check_increasing(t: np.ndarray, last: float | None, name: str) -> None:
@@ -568,20 +651,22 @@ class RecordingWriter:
 
     # ------------------------------------------------------------------ metadata
     def add_segment(self, seg: Segment) -> None:
-        """Record a completed steady interval and rewrite run.yaml."""
-        if seg.kind not in SEGMENT_KINDS:
-            raise ValueError(f"segment kind must be 'stop' or 'spin', got {seg.kind!r}")
-        if seg.kind == "spin" and seg.rate is None:
-            raise ValueError("a spin segment needs its commanded rate (rad/s)")
-        if not seg.end > seg.start:
-            raise ValueError(f"segment end {seg.end} s is not after start {seg.start} s")
+        """Record a completed interval and rewrite run.yaml: only once its samples are written (they are fsynced
+        before run.yaml names it)."""
+        _check_segment(seg, self.segments)
         if self.last_t is None or seg.end > self.last_t:
             raise ValueError(f"segment {seg} ends after the last sample written (t = {self.last_t} s); a segment is "
                              "published only once its samples are in imu.csv")
-        for other in self.segments:
-            if seg.start < other.end and other.start < seg.end:
-                raise ValueError(f"segment {seg} overlaps {other}")
         self.segments.append(seg)
+        self._write_yaml()
+
+    def replace_segments(self, segments: Sequence[Segment]) -> None:
+        """Replace all segments at once (``benchctl segment``: the detector's) and rewrite run.yaml."""
+        kept: list[Segment] = []
+        for seg in segments:
+            _check_segment(seg, kept)
+            kept.append(seg)
+        self.segments = kept
         self._write_yaml()
 
     def remove_segments(self, mounting: int) -> list[Segment]:
@@ -605,20 +690,28 @@ class RecordingWriter:
         entry = {"wall": utc_now_iso(), "event": event, **_plain(fields)}
         line = json.dumps(entry, default=str) + "\n"
         with self._io:
-            self._journal.write(line)
-            self._journal.flush()
+            self._append("journal.jsonl", self._journal, line)
         return entry
 
     def sync(self) -> dict[str, int]:
         """fsync every append-only file; returns the size of each (bytes) that is now on the disk."""
-        sizes = {}
-        with self._io:
+        sizes, fds = {}, []
+        with self._io:  # the flush and the size under the lock; the (slow) fsync outside it, so that the
+            # recorder thread's appends never wait for the disk
             for name, fh in (("imu.csv", self._imu), ("table.csv", self._table), ("journal.jsonl", self._journal)):
                 if fh is None or fh.closed:
                     continue
-                fh.flush()
-                sizes[name] = fh.tell()  # before the fsync: a later append is not claimed durable
-                os.fsync(fh.fileno())
+                if name not in self._broken:
+                    fh.flush()
+                # whole lines only, measured before the fsync: a later append is not claimed durable
+                sizes[name] = self._whole[name]
+                fds.append(os.dup(fh.fileno()))  # the file may be closed by another thread meanwhile
+        try:
+            for fd in fds:
+                os.fsync(fd)
+        finally:
+            for fd in fds:
+                os.close(fd)
         return sizes
 
     def _write_yaml(self) -> None:
@@ -650,7 +743,7 @@ class RecordingWriter:
             pass  # the disk is full or gone: what is on it was fsynced at the last run.yaml rewrite
         for fh in (self._imu, self._table, self._journal, self._lock_file):
             if fh is not None:
-                with contextlib.suppress(OSError):
+                with contextlib.suppress(OSError, ValueError):
                     fh.close()
 
     def __enter__(self) -> "RecordingWriter":
@@ -658,6 +751,25 @@ class RecordingWriter:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _check_segment(seg: Segment, others: Sequence[Segment]) -> None:
+    """What the reader would refuse in a segment, refused before it is written."""
+    if seg.kind not in SEGMENT_KINDS:
+        raise ValueError(f"unknown segment kind {seg.kind!r}; expected stop, spin, pose or rotation")
+    if seg.kind in MOUNTED_KINDS and not isinstance(seg.mounting, int):
+        raise ValueError(f"a {seg.kind} segment needs its integer mounting number, got {seg.mounting!r}")
+    if seg.kind != "rotation" and (seg.angle is not None or seg.axis is not None):
+        raise ValueError(f"only a rotation has an angle or axis, not a {seg.kind}")
+    if seg.angle is not None and not math.isfinite(seg.angle):
+        raise ValueError(f"a rotation's angle must be finite (rad), got {seg.angle!r}")
+    if seg.kind == "spin" and seg.rate is None:
+        raise ValueError("a spin segment needs its commanded rate (rad/s)")
+    if not seg.end > seg.start:
+        raise ValueError(f"segment end {seg.end} s is not after start {seg.start} s")
+    for other in others:
+        if seg.start < other.end and other.start < seg.end:
+            raise ValueError(f"segment {seg} overlaps {other}")
 
 
 def _lock_run_dir(run_dir: Path):
