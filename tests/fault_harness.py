@@ -291,18 +291,3 @@ def rows_between(rows: list[bytes], start: float, end: float) -> bytes:
     t = np.array([float(r.split(b",", 1)[0]) for r in rows]) if rows else np.empty(0)
     lo, hi = np.searchsorted(t, start, "left"), np.searchsorted(t, end, "right")
     return b"\n".join(rows[lo:hi])
-
-
-def lost_published(before: dict, run_dir: Path) -> list[str]:
-    """Everything ``before`` published that the run directory no longer holds exactly (empty: nothing lost)."""
-    after = published(run_dir)
-    lost = []
-    for m, (segs, data) in before.items():
-        if m not in after:
-            lost.append(f"mounting {m} no longer complete")
-            continue
-        if after[m][0] != segs:
-            lost.append(f"mounting {m}: segments {segs} became {after[m][0]}")
-        elif after[m][1] != data:
-            lost.append(f"mounting {m}: samples inside its segments changed")
-    return lost

@@ -51,6 +51,7 @@ def number(name: str, *, low: float | None = None, high: float | None = None, lo
         return value
 
     parse.__name__ = name  # argparse names the type in some messages
+    parse.bounds = (low, high, low_open, integer)  # for the property tests: what it promises to return
     return parse
 
 

@@ -1,0 +1,188 @@
+"""The cases of the fault-injection matrix, each ending in one row (:class:`Case`): what the faulted run said, the
+samples it had published that are gone afterwards, whether the table came to rest, how the resume ended and its
+errors against sim-truth.yaml in its own sigma. ``tests/test_fault_matrix.py`` asserts on the rows,
+``benchmarks/fault_matrix.py`` prints them."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from benchctl.recording import read_recording
+from disk_faults import DiskFull
+from fast_runs import Events, assert_complete_recording, run_sim, z_against_truth
+from fault_harness import Bench, kill_at_point, published, rows_between
+from powercut import DurableDisk
+
+
+@dataclass
+class Case:
+    fault: str
+    fault_exit: int | None = None  # the faulted run's exit code (None: it was killed)
+    message: str = ""
+    at_rest: bool = False  # the table at rest and unpowered after the fault
+    lost_samples: int = 0  # rows inside segments published before the fault that are not there after the resume
+    resume_exit: int | None = None
+    z: np.ndarray | None = None  # the final result's errors against the truth, in its own sigma
+    complete: bool = False  # every segment recorded, each mounting's samples continuous
+    kills: int = 0
+    notes: list = field(default_factory=list)
+
+    @property
+    def rms_z(self) -> float:
+        return float(np.sqrt(np.mean(self.z**2))) if self.z is not None else float("nan")
+
+    @property
+    def max_z(self) -> float:
+        return float(np.abs(self.z).max()) if self.z is not None else float("nan")
+
+
+def lost_samples(before: dict, run_dir: Path) -> int:
+    """Rows of imu.csv inside the segments ``before`` (:func:`fault_harness.published`) published that the run
+    directory no longer holds: the segment no longer published, or its rows not the same bytes."""
+    after = published(run_dir)
+    rows = (Path(run_dir) / "imu.csv").read_bytes().splitlines()[1:]
+    lost = 0
+    for m, (segs, data) in before.items():
+        still = after.get(m, ([], []))[0]
+        for seg, chunk in zip(segs, data):
+            if seg not in still or rows_between(rows, seg[1], seg[2]) != chunk:
+                lost += chunk.count(b"\n") + 1 if chunk else 0
+    return lost
+
+
+def _finish(case: Case, run_dir: Path, befores: list[dict], calibration=None) -> Case:
+    case.lost_samples = sum(lost_samples(b, run_dir) for b in befores)
+    try:
+        assert_complete_recording(run_dir)
+        case.complete = True
+    except AssertionError as exc:
+        case.notes.append(f"incomplete: {exc}")
+    if (Path(run_dir) / "calibration.yaml").exists():
+        case.z = z_against_truth(run_dir, calibration)
+    return case
+
+
+# ------------------------------------------------------------------------------------------ SIGKILL
+def reference_run(bench: Bench, procedure_file: Path, run_dir: Path) -> Case:
+    bench.write_truth(run_dir)
+    case = Case("none (uninterrupted)")
+    case.resume_exit = bench.start_controller(procedure_file, run_dir, resume=False).wait()
+    case.at_rest = bench.at_rest().idle
+    return _finish(case, run_dir, [])
+
+
+def sigkill_case(bench: Bench, procedure_file: Path, run_dir: Path, points: dict, point: int, label: str) -> Case:
+    """Killed once when the journal reaches ``point`` of the uninterrupted run, then resumed."""
+    bench.write_truth(run_dir)
+    case = Case(f"SIGKILL at {label}")
+    if not kill_at_point(bench.start_controller(procedure_file, run_dir, resume=False), run_dir, points, point):
+        case.notes.append("the run ended before the point")
+    before = published(run_dir)
+    snap = bench.at_rest()
+    case.at_rest = snap.idle and snap.rate_rad_s == 0.0
+    case.resume_exit = _resume_until_done(bench, procedure_file, run_dir)
+    return _finish(case, run_dir, [before])
+
+
+def sigkill_chain(bench: Bench, procedure_file: Path, run_dir: Path, points: dict, kill_points) -> Case:
+    """One run killed at every point of ``kill_points`` in turn (each resume killed at the next), then let
+    finish."""
+    bench.write_truth(run_dir)
+    case = Case(f"SIGKILL at {len(kill_points)} points of one run", at_rest=True)
+    befores = []
+    for point in kill_points:
+        controller = bench.start_controller(procedure_file, run_dir, resume=(run_dir / "run.yaml").exists())
+        if not kill_at_point(controller, run_dir, points, int(point)):
+            break
+        case.kills += 1
+        befores.append(published(run_dir))
+        snap = bench.at_rest()
+        case.at_rest &= snap.idle and snap.rate_rad_s == 0.0
+    case.resume_exit = _resume_until_done(bench, procedure_file, run_dir)
+    return _finish(case, run_dir, befores)
+
+
+def _resume_until_done(bench: Bench, procedure_file: Path, run_dir: Path) -> int:
+    meta = yaml.safe_load((run_dir / "run.yaml").read_text()) if (run_dir / "run.yaml").exists() else None
+    if meta is not None and meta.get("result") is not None:
+        return 0 if meta["result"].get("verdict") in ("PASS", "MARGINAL") else 1  # killed after its verdict
+    return bench.start_controller(procedure_file, run_dir, resume=meta is not None).wait()
+
+
+# ------------------------------------------------------------------------------------------ in-process faults
+class PowerCut(OSError):
+    """Raised into the run once the power-cut state was taken: the original run just stops there."""
+
+
+def power_cut_case(procedure, run_dir: Path, cut_dir: Path, monkeypatch, event: str, nth: int, seed=3) -> Case:
+    """The power goes at the ``nth`` journal line of ``event``: ``cut_dir`` gets what the disk kept (only what
+    was fsynced), and the resume runs there."""
+    disk = DurableDisk(monkeypatch, run_dir.parent)
+    case = Case(f"power cut at {event} #{nth}")
+    seen = []
+
+    def cut_power(entry, events):
+        if entry["event"] == event and not seen and sum(e["event"] == event for e in events.events) == nth:
+            seen.append(published(run_dir))
+            disk.materialize(run_dir, cut_dir)
+            raise PowerCut("power cut")
+
+    result, snapshot, _ = run_sim(procedure, run_dir, reporter=Events(cut_power), seed=seed)
+    monkeypatch.undo()
+    case.fault_exit, case.message = result.exit_code, result.message
+    case.at_rest = snapshot.idle and snapshot.rate_rad_s == 0.0
+    if not seen:
+        case.notes.append("the run ended before the cut")
+        return case
+    read_recording(cut_dir)  # what the disk kept is a whole recording: every segment it names is in its samples
+    before = published(cut_dir)
+    if before != seen[0]:
+        case.notes.append("run.yaml after the cut differs from what the run had published")
+    result, snapshot, _ = run_sim(procedure, cut_dir, resume=True, seed=seed)
+    case.resume_exit = result.exit_code
+    case.at_rest &= snapshot.idle and snapshot.rate_rad_s == 0.0
+    return _finish(case, cut_dir, [before], result.calibration)
+
+
+def disk_full_case(procedure, run_dir: Path, monkeypatch, name: str, budget: int, seed=3) -> Case:
+    """``name`` cannot be written past ``budget`` bytes (ENOSPC); space is freed, then the run resumes."""
+    disk = DiskFull(monkeypatch, name, budget)
+    case = Case(f"disk full on {name}")
+    result, snapshot, _ = run_sim(procedure, run_dir, seed=seed)
+    disk.free()
+    monkeypatch.undo()
+    case.fault_exit, case.message = result.exit_code, result.message
+    case.at_rest = snapshot.idle and snapshot.rate_rad_s == 0.0
+    if not disk.hits:
+        case.notes.append("the budget was never reached")
+    before = published(run_dir)
+    if result.status == "complete":  # the recording is whole: what is left is to solve it again
+        from benchctl.cli import main
+
+        case.notes.append("recording complete: benchctl solve")
+        case.resume_exit = main(["solve", str(run_dir), "--method", "fft"])
+        return _finish(case, run_dir, [before])
+    if not result.resumable:
+        case.notes.append(f"not resumable: {result.not_resumable_reason}")
+    result, snapshot, _ = run_sim(procedure, run_dir, resume=True, seed=seed)
+    case.resume_exit = result.exit_code
+    case.at_rest &= snapshot.idle
+    return _finish(case, run_dir, [before], result.calibration)
+
+
+def database_case(procedure, run_dir: Path, seed=3) -> Case:
+    """The results database cannot be written (its directory is a file): nothing keeps the result for the
+    line, so the run is the bench's fault (exit 3), with the verdict and calibration.yaml kept in the run."""
+    blocker = run_dir.parent / "not-a-directory"
+    blocker.write_text("a file where the database's directory should be")
+    case = Case("results database unwritable")
+    result, snapshot, _ = run_sim(procedure, run_dir, store_path=blocker / "results.sqlite", seed=seed)
+    case.fault_exit, case.message = result.exit_code, result.message
+    case.at_rest = snapshot.idle and snapshot.rate_rad_s == 0.0
+    case.resume_exit = None
+    case.notes.append(f"verdict {result.verdict}")
+    return _finish(case, run_dir, [], result.calibration)
