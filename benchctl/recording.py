@@ -156,8 +156,9 @@ class Recording:
 
 
 # ============================================================================================== reader
-def read_recording(path: str | os.PathLike) -> Recording:
-    """Load a run directory (or the path of its ``run.yaml``), validating it fully."""
+def read_recording(path: str | os.PathLike, *, segments_required: bool = True) -> Recording:
+    """Load a run directory (or the path of its ``run.yaml``), validating it fully. ``segments_required=False``
+    reads a recording that has no ``segments`` key yet (``benchctl segment`` finds them)."""
     path = Path(path)
     run_dir = path.parent if path.name == "run.yaml" else path
     yaml_path = run_dir / "run.yaml"
@@ -171,9 +172,9 @@ def read_recording(path: str | os.PathLike) -> Recording:
     _check_format(doc, meta)
     rate = _number(doc, meta, ("sample_rate_hz",), positive=True)
     site = _site(doc, meta)
-    if "segments" not in meta:
+    if "segments" not in meta and segments_required:
         raise doc.error((), "missing required key 'segments' (a list of {mounting, kind, start, end[, rate]})")
-    segments = _segments(doc, meta["segments"])
+    segments = _segments(doc, meta.get("segments"))
 
     imu_path = run_dir / "imu.csv"
     if not imu_path.is_file():
@@ -521,6 +522,8 @@ class RecordingWriter:
         if self._table is not None:
             self._whole["table.csv"] = self._table.tell()
         self._broken: dict[str, OSError] = {}  # files whose last write failed (they end in part of a line)
+        self._durable: dict[str, int] = {}  # size of each file at its last fsync (run.yaml's ``durable``)
+        self._dir_synced = False
         self._journal = open(self.run_dir / "journal.jsonl", "a", encoding="utf-8")
         self._whole["journal.jsonl"] = self._journal.tell()
         if not _reopen:
@@ -658,7 +661,7 @@ class RecordingWriter:
             raise ValueError(f"segment {seg} ends after the last sample written (t = {self.last_t} s); a segment is "
                              "published only once its samples are in imu.csv")
         self.segments.append(seg)
-        self._write_yaml()
+        self._write_yaml(publish=True)
 
     def replace_segments(self, segments: Sequence[Segment]) -> None:
         """Replace all segments at once (``benchctl segment``: the detector's) and rewrite run.yaml."""
@@ -667,7 +670,7 @@ class RecordingWriter:
             _check_segment(seg, kept)
             kept.append(seg)
         self.segments = kept
-        self._write_yaml()
+        self._write_yaml(publish=True)
 
     def remove_segments(self, mounting: int) -> list[Segment]:
         """Drop the segments of one mounting (an incomplete mounting before a resume); rewrites run.yaml."""
@@ -682,7 +685,8 @@ class RecordingWriter:
             if key in keys:
                 raise ValueError(f"update_meta: {key!r} is managed by the writer")
         self.meta.update(_plain(keys))
-        self._write_yaml()
+        # what a resume acts on (a mounting complete, the verdict) is made durable at once; the rest may wait
+        self._write_yaml(durable_rename=bool(set(keys) & {"progress", "result", "status"}))
 
     def journal(self, event: str, /, **fields) -> dict:
         """Append one JSON object ``{"wall": ISO-UTC, "event": event, **fields}`` to journal.jsonl; flushed
@@ -693,13 +697,14 @@ class RecordingWriter:
             self._append("journal.jsonl", self._journal, line)
         return entry
 
-    def sync(self) -> dict[str, int]:
-        """fsync every append-only file; returns the size of each (bytes) that is now on the disk."""
+    def sync(self, names: Sequence[str] = ("imu.csv", "table.csv", "journal.jsonl")) -> dict[str, int]:
+        """fsync the append-only files ``names``; returns the size of each (bytes) that is now on the disk (and
+        keeps it for run.yaml's ``durable``)."""
         sizes, fds = {}, []
         with self._io:  # the flush and the size under the lock; the (slow) fsync outside it, so that the
             # recorder thread's appends never wait for the disk
             for name, fh in (("imu.csv", self._imu), ("table.csv", self._table), ("journal.jsonl", self._journal)):
-                if fh is None or fh.closed:
+                if fh is None or fh.closed or name not in names:
                     continue
                 if name not in self._broken:
                     fh.flush()
@@ -712,12 +717,20 @@ class RecordingWriter:
         finally:
             for fd in fds:
                 os.close(fd)
+        self._durable.update(sizes)
         return sizes
 
-    def _write_yaml(self) -> None:
+    def _write_yaml(self, publish: bool = False, durable_rename: bool = False) -> None:
+        """Rewrite run.yaml atomically (tmp, fsync, rename). ``publish``: it names new segments, so the samples
+        (and the journal up to now) are fsynced first and the rename is made durable (fsync of the directory);
+        ``durable_rename``: the rename only. A rewrite of other metadata claims nothing new of the data and may be
+        lost in a power cut (an older run.yaml only means more is recorded again): one fsync, not five, since a
+        virtual clock at 50x turns every ms of fsync into 50 ms of bench time."""
+        if publish or not self._durable:
+            self.sync()
         doc = dict(self.meta)
         doc["segments"] = [s.to_yaml() for s in self.segments]
-        doc["durable"] = self.sync()  # what run.yaml says, the data on disk already holds
+        doc["durable"] = dict(self._durable)  # what run.yaml says, the data on disk already holds
         text = yaml.dump(doc, Dumper=_SegmentDumper, sort_keys=False, allow_unicode=True, width=120)
         tmp = self.run_dir / "run.yaml.tmp"
         try:
@@ -730,7 +743,9 @@ class RecordingWriter:
             with contextlib.suppress(OSError):
                 tmp.unlink()  # the disk is full (say): run.yaml stays the previous whole version
             raise
-        _fsync_dir(self.run_dir)
+        if publish or durable_rename or not self._dir_synced:
+            _fsync_dir(self.run_dir)
+            self._dir_synced = True
 
     # ------------------------------------------------------------------ lifetime
     def close(self) -> None:

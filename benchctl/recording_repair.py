@@ -36,6 +36,11 @@ def repair_append_only(path: Path, durable_bytes: int | None = None) -> dict | N
         data_start, ncol = 0, 0
         if is_csv:
             header = fh.readline()
+            if not header.endswith(b"\n") and path.name == "table.csv":  # no row kept: as if it never was
+                fh.close()
+                path.unlink()
+                return {"file": path.name, "kept_bytes": 0, "removed_bytes": len(header), "removed_lines": 1,
+                        "reason": "an empty file or a header cut short"}
             if not header.endswith(b"\n"):
                 raise RepairError(f"{path}:1: the header line is incomplete; expected the column names (the run "
                                   "cannot be resumed; start it again)")
@@ -44,10 +49,13 @@ def repair_append_only(path: Path, durable_bytes: int | None = None) -> dict | N
         start = data_start
         note = ""
         if isinstance(durable_bytes, int) and not isinstance(durable_bytes, bool) and durable_bytes > data_start:
-            if durable_bytes <= size:
-                start = durable_bytes
-            else:
+            fh.seek(durable_bytes - 1)
+            if durable_bytes > size:
                 note = f"; the file is shorter than the {durable_bytes} bytes run.yaml says were on disk"
+            elif fh.read(1) != b"\n":  # not where a line ended: the file was changed since; trust none of it
+                note = f"; byte {durable_bytes} (the durable size run.yaml gives) is not a line's end"
+            else:
+                start = durable_bytes
         prev_t = _last_time(fh, data_start, start) if is_csv else None
         fh.seek(start)
         tail = fh.read()

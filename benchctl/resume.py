@@ -20,30 +20,65 @@ from benchctl.errors import BenchctlError, InputError, RunAborted
 
 def resume_info(run_dir: str | Path) -> dict:
     """What ``--resume`` needs from an aborted run: run.yaml as written (``meta``) and the mountings it lists
-    complete (``completed``, 0-based). A run that is complete and has its result has nothing to resume; one
-    whose recording is complete but was never solved (killed while solving) resumes into the solve."""
-    from benchctl.yamlpos import YamlDocument
+    complete (``completed``, 0-based; for a several-DUT run ``duts``: per fixture position its own recording's).
+    A run that is complete and has its result has nothing to resume; a single-IMU run whose recording is complete
+    but was never solved (killed while solving) resumes into the solve."""
+    from benchctl.run_layout import RUN_FORMAT
 
     run_dir = Path(run_dir)
-    path = run_dir / "run.yaml"
-    if not path.is_file():
-        raise InputError(f"{path}: no such file; expected the directory of a run made by benchctl run")
-    doc = YamlDocument.from_file(path, InputError, what="run.yaml")
+    doc = _run_yaml(run_dir / "run.yaml")
     meta = doc.data
     if not isinstance(meta, dict) or not isinstance(meta.get("procedure"), dict):
-        raise InputError(f"{path}: not a run made by benchctl run (no 'procedure' entry)")
-    if meta.get("status") == "complete" and meta.get("result") is not None:
+        raise InputError(f"{run_dir / 'run.yaml'}: not a run made by benchctl run (no 'procedure' entry)")
+    several = meta.get("format") == RUN_FORMAT
+    if meta.get("status") == "complete" and (several or meta.get("result") is not None):
         raise RunAborted(f"{run_dir}: the run is complete; nothing to resume (solve it with benchctl solve)")
+    if several:
+        return _multi_resume_info(run_dir, meta)
+    return {"meta": meta, "completed": _completed(doc, meta)}
+
+
+def _run_yaml(path: Path):
+    from benchctl.yamlpos import YamlDocument
+
+    if not path.is_file():
+        raise InputError(f"{path}: no such file; expected the directory of a run made by benchctl run")
+    return YamlDocument.from_file(path, InputError, what="run.yaml")
+
+
+def _completed(doc, meta: dict) -> list[int]:
+    """The 0-based mountings ``progress.completed_mountings`` lists, each checked to be a mounting number."""
     progress = meta.get("progress") if isinstance(meta.get("progress"), dict) else {}
     total = progress.get("total_mountings")
+    numbers = progress.get("completed_mountings") or []
+    if not isinstance(numbers, list):
+        raise doc.error(("progress", "completed_mountings"), f"expected a list of mounting numbers, got {numbers!r}")
     completed = []
-    for number in progress.get("completed_mountings") or []:
+    for number in numbers:
         if not isinstance(number, int) or isinstance(number, bool) or number < 1 or (
                 isinstance(total, int) and number > total):
             raise doc.error(("progress", "completed_mountings"), f"expected mounting numbers 1..{total}, got "
                                                                   f"{number!r}")
         completed.append(number - 1)
-    return {"meta": meta, "completed": sorted(set(completed))}
+    return sorted(set(completed))
+
+
+def _multi_resume_info(run_dir: Path, meta: dict) -> dict:
+    """Per fixture position: the mountings its own recording completed (0-based), from ``RUN/<serial>/run.yaml``
+    (the DUT's recording is what counts, not the index)."""
+    duts_raw = meta.get("duts")
+    if not isinstance(duts_raw, list) or not all(isinstance(d, dict) and "position" in d for d in duts_raw):
+        raise InputError(f"{run_dir / 'run.yaml'}: duts: expected a list of {{position, serial, dir, status}}")
+    duts = {}
+    for entry in duts_raw:
+        completed: list[int] = []
+        sub = run_dir / str(entry.get("dir")) if entry.get("dir") else None
+        if sub is not None and (sub / "run.yaml").exists():
+            doc = _run_yaml(sub / "run.yaml")
+            completed = _completed(doc, doc.data if isinstance(doc.data, dict) else {})
+        duts[str(entry["position"])] = {"completed": completed, "status": entry.get("status"),
+                                        "serial": entry.get("serial"), "dir": entry.get("dir")}
+    return {"meta": meta, "completed": [], "duts": duts}
 
 
 def resumability(run_dir: str | Path) -> tuple[bool, str]:
@@ -82,13 +117,13 @@ def verify_mountings(writer, procedure, completed: list[int]) -> tuple[list[int]
 
 
 def _times_and_counters(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
-    with open(path, encoding="utf-8", errors="replace") as fh:
-        columns = [c.strip() for c in fh.readline().rstrip("\r\n").split(",")]
-    use = [0] + ([columns.index("counter")] if "counter" in columns else [])
-    data = np.loadtxt(path, delimiter=",", skiprows=1, usecols=use, ndmin=2, comments=None)
-    t = data[:, 0]
-    counter = data[:, 1] if len(use) > 1 else None
-    return t, counter
+    """t and the packet counter of every row (the recording reader's parser: a malformed row is a located
+    error naming the line)."""
+    from benchctl.recording import REQUIRED_COLUMNS, _read_csv
+
+    columns, data, _ = _read_csv(path, REQUIRED_COLUMNS)
+    counter = data[:, columns.index("counter")] if "counter" in columns else None
+    return data[:, 0].copy(), counter
 
 
 def _mounting_problem(index: int, procedure, segments, t: np.ndarray, counter, rate: float) -> str | None:

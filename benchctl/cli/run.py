@@ -41,6 +41,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                    help="simulated station: virtual clock speed-up (default 50; lower it on a slow machine)")
     p.add_argument("--seed", type=number("--seed", low=0, high=2**32 - 1, integer=True), default=None,
                    help="simulated station: seed of the simulated IMU")
+    p.add_argument("--imus", type=number("--imus", low=1, high=8, integer=True), default=None, metavar="N",
+                   help="simulated station: N emulated IMUs on the fixture (1-8; each DUT in RUN/<serial>/)")
     p.add_argument("--no-solve", action="store_true", help="record only; solve later with benchctl solve")
     p.add_argument("--store", metavar="DB", help="results database (SQLite) to add the result to (default: "
                    "results.sqlite beside the run directory; 'none' to skip)")
@@ -66,6 +68,9 @@ def _default_run_dir(procedure_name: str) -> Path:
 
 
 def _print_result(result: RunResult, station, out) -> None:
+    if result.duts:
+        _print_duts(result, out)
+        return
     if result.calibration is None:
         return
     cal = result.calibration
@@ -94,15 +99,20 @@ def _load(args):
     if not args.resume:
         procedure = load_procedure(args.procedure)
         run_dir = Path(args.out) if args.out else _default_run_dir(procedure.name)
-        overrides = {k: v for k, v in (("speed", args.speed), ("seed", args.seed)) if v is not None}
+        overrides = {k: v for k, v in (("speed", args.speed), ("seed", args.seed), ("imus", args.imus))
+                     if v is not None}
         if not args.station:
-            return procedure, simulated_station_config(**overrides), run_dir, None, {}
-        config = load_station(args.station)
-        if overrides:
-            if config.simulated is None:
-                raise InputError(f"--speed and --seed are for a simulated station; {args.station} names real "
-                                 "drivers")
-            config = dataclasses.replace(config, simulated={**config.simulated, **overrides})
+            config = simulated_station_config(**overrides)
+        else:
+            config = load_station(args.station)
+            if overrides:
+                if config.simulated is None:
+                    raise InputError(f"--speed, --seed and --imus are for a simulated station; {args.station} "
+                                     "names real drivers")
+                config = dataclasses.replace(config, simulated={**config.simulated, **overrides})
+        if args.dut and config.multi:
+            raise InputError(f"--dut names one IMU; station {config.id!r} has {len(config.positions())} (each DUT "
+                             "is named by the serial its IMU reports)")
         return procedure, config, run_dir, None, {}
     info = resume_info(args.resume)
     meta = info["meta"]
@@ -122,7 +132,28 @@ def _load(args):
     else:
         simulated = station_meta.get("simulated") if isinstance(station_meta.get("simulated"), dict) else {}
         config = simulated_station_config(**simulated)
-    return procedure, config, Path(args.resume), ResumeState(completed=info["completed"]), meta
+    return procedure, config, Path(args.resume), ResumeState(completed=info["completed"], duts=info.get("duts")), meta
+
+
+def _print_duts(result: RunResult, out) -> None:
+    """One line per DUT of a several-IMU run: position, serial, status, verdict, its directory."""
+    print("", file=out)
+    print(f"{'position':<10} {'serial':<12} {'status':<9} {'verdict':<9} recording", file=out)
+    for dut in result.duts:
+        print(f"{dut.position:<10} {dut.serial or '?':<12} {dut.status:<9} {dut.verdict or '-':<9} {dut.run_dir or '-'}"
+              + (f"  ({dut.message})" if dut.message and dut.status != "complete" else ""), file=out)
+    print(f"\nRESULT: {result.verdict or result.status.upper()}  ({len(result.duts)} DUTs, {result.run_dir})",
+          file=out)
+
+
+def _json_result(result: RunResult) -> dict:
+    out = {"event": "result", "exit_code": result.exit_code, "status": result.status, "verdict": result.verdict,
+           "run": str(result.run_dir), "message": result.message, "resumable": result.resumable}
+    if result.duts:
+        out["duts"] = [{"position": d.position, "serial": d.serial, "status": d.status, "verdict": d.verdict,
+                        "exit_code": d.exit_code, "run": str(d.run_dir) if d.run_dir else None,
+                        "message": d.message} for d in result.duts]
+    return out
 
 
 def run(args: argparse.Namespace) -> int:
@@ -140,7 +171,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         operator = ConsoleOperator()
 
-    reporter = JsonReporter() if args.json else ConsoleReporter(sys.stdout, procedure.bench_time_s())
+    reporter = JsonReporter(sys.stdout) if args.json else ConsoleReporter(sys.stdout, procedure.bench_time_s())
     interrupts = Interrupts()
     interrupts.install()
     try:
@@ -152,8 +183,9 @@ def run(args: argparse.Namespace) -> int:
         with station:
             if not args.json:
                 where = "simulated station" if station.simulated else f"station {config.id}"
+                duts = f", {len(station.imus)} IMUs" if config.multi else ""
                 print(f"{procedure.name}: {len(procedure.mountings)} mountings, about "
-                      f"{procedure.bench_time_s() / 60:.1f} min of bench time, on the {where}; run directory "
+                      f"{procedure.bench_time_s() / 60:.1f} min of bench time, on the {where}{duts}; run directory "
                       f"{run_dir}", flush=True)
             runner = Runner(procedure, station, run_dir, operator=operator, reporter=reporter, interrupts=interrupts,
                             operator_name=args.operator or meta.get("operator", ""),
@@ -166,9 +198,7 @@ def run(args: argparse.Namespace) -> int:
         reporter.close()
         interrupts.restore()
     if args.json:
-        print(json.dumps({"event": "result", "exit_code": result.exit_code, "status": result.status,
-                          "verdict": result.verdict, "run": str(result.run_dir), "message": result.message,
-                          "resumable": result.resumable}))
+        print(json.dumps(_json_result(result)))
     else:
         if result.status != "complete" or result.message:
             print(f"\nRUN {result.status.upper()}: {result.message}", file=err)
