@@ -73,5 +73,6 @@ def main(argv: list[str] | None = None) -> int:
         code, message = exit_code_of(exc)
         if debug():
             traceback.print_exc()
-        print(f"benchctl {args.command}: {message}", file=sys.stderr)
+        name = getattr(args._module, "error_prefix", lambda a: a.command)(args)
+        print(f"benchctl {name}: {message}", file=sys.stderr)
         return code

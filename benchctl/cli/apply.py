@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import argparse
-import sys
 
-from benchctl.errors import BenchctlError
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
@@ -18,15 +16,8 @@ def run(args: argparse.Namespace) -> int:
     from benchctl.apply import apply_to_csv
     from benchctl.exporters import load_calibration
 
-    try:
-        doc = load_calibration(args.calibration)
-        n = apply_to_csv(doc, args.input, args.output)
-    except BenchctlError as exc:
-        print(f"benchctl apply: {exc}", file=sys.stderr)
-        return exc.exit_code
-    except OSError as exc:
-        print(f"benchctl apply: {exc}", file=sys.stderr)
-        return 2
+    doc = load_calibration(args.calibration)  # errors: one line and their exit code from benchctl.cli.main
+    n = apply_to_csv(doc, args.input, args.output)
     g = " + G f" if doc.G is not None else ""
     print(f"wrote {args.output}: {n} samples calibrated (f = S_f f' + b_f, w = S_w w' + b_w{g}; raw units "
           f"{doc.raw_units['accelerometer']}, {doc.raw_units['gyroscope']}: {doc.raw_units_from})")

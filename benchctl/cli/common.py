@@ -74,14 +74,17 @@ def bus_option(text: str) -> tuple[str, object]:
 def add_detector_options(p: argparse.ArgumentParser) -> None:
     """The static-interval detector's options (benchctl/segmentation.py), for ``segment`` and ``import``."""
     g = p.add_argument_group("static-interval detector (segments for data without them)")
-    g.add_argument("--rest", type=float, metavar="S", help="length of the initial rest, s (default: found from the "
-                   "first window; the thresholds come from its noise)")
-    g.add_argument("--threshold", type=float, metavar="K", help="static when the windowed noise power is below K x "
-                   "the rest's (default 5)")
+    g.add_argument("--rest", type=number("--rest", low=0, low_open=True, high=86400, unit="s"), metavar="S",
+                   help="length of the initial rest, s (default: found from the first window; the thresholds come "
+                        "from its noise)")
+    g.add_argument("--threshold", type=number("--threshold", low=0, low_open=True, high=1e6), metavar="K",
+                   help="static when the windowed noise power is below K x the rest's (default 5)")
     g.add_argument("--sweep", action="store_true", help="choose K by Tedaldi's sweep (K = 2..10, smallest "
                    "accelerometer fit residual)")
-    g.add_argument("--window", type=float, metavar="S", help="window of the moving statistics, s (default 1)")
-    g.add_argument("--min-pose", type=float, metavar="S", help="shortest pose kept, s (default 1)")
+    g.add_argument("--window", type=number("--window", low=0, low_open=True, high=3600, unit="s"), metavar="S",
+                   help="window of the moving statistics, s (default 1)")
+    g.add_argument("--min-pose", type=number("--min-pose", low=0, low_open=True, high=86400, unit="s"), metavar="S",
+                   help="shortest pose kept, s (default 1)")
 
 
 def detector_options(args: argparse.Namespace):

@@ -8,7 +8,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from benchctl.errors import BenchctlError
+from benchctl.cli.common import number
+from benchctl.errors import InputError
 
 SUFFIX = {"imucal": ".imucal.json", "kalibr": ".kalibr.yaml", "c-header": ".h", "json": ".json"}
 
@@ -21,7 +22,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", metavar="FILE", help="file to write (default: beside CAL, e.g. calibration.imucal.json; "
                    "- for standard output)")
     p.add_argument("--gyr-unit", choices=("deg/s", "rad/s"), help="imucal: its gyro unit (default deg/s, imucal's)")
-    p.add_argument("--rate", type=float, metavar="HZ", help="kalibr: update_rate (default: the run's sample rate)")
+    p.add_argument("--rate", type=number("--rate", low=0, low_open=True, high=100_000, unit="Hz"), metavar="HZ",
+                   help="kalibr: update_rate (default: the run's sample rate)")
     p.add_argument("--topic", help="kalibr: rostopic (default /imu0)")
     p.add_argument("--prefix", help="c-header: prefix of the names (default BENCHCTL_IMU)")
     p.add_argument("--ctype", choices=("float", "double"), help="c-header: type of the constants (default float)")
@@ -30,13 +32,9 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from benchctl.exporters import export, load_calibration
 
-    try:
-        doc = load_calibration(args.calibration)
-        text, notes = export(doc, args.format, gyr_unit=args.gyr_unit, rate_hz=args.rate, topic=args.topic,
-                             prefix=args.prefix, ctype=args.ctype)
-    except BenchctlError as exc:
-        print(f"benchctl export: {exc}", file=sys.stderr)
-        return exc.exit_code
+    doc = load_calibration(args.calibration)  # errors: one line and their exit code from benchctl.cli.main
+    text, notes = export(doc, args.format, gyr_unit=args.gyr_unit, rate_hz=args.rate, topic=args.topic,
+                         prefix=args.prefix, ctype=args.ctype)
     if args.out == "-":
         sys.stdout.write(text)
         for note in notes:
@@ -45,13 +43,8 @@ def run(args: argparse.Namespace) -> int:
     cal_path = Path(args.calibration)
     out = Path(args.out) if args.out else cal_path.with_name(cal_path.stem + SUFFIX[args.format])
     if out.resolve() == cal_path.resolve():
-        print(f"benchctl export: {out}: is the calibration itself; choose another --out", file=sys.stderr)
-        return 2
-    try:
-        out.write_text(text, encoding="utf-8")
-    except OSError as exc:
-        print(f"benchctl export: {exc}", file=sys.stderr)
-        return 2
+        raise InputError(f"{out}: is the calibration itself; choose another --out")
+    out.write_text(text, encoding="utf-8")
     print(f"wrote {out} ({args.format})")
     for note in notes:
         print(f"  note: {note}")

@@ -8,10 +8,10 @@ come from the source (imucal's section list) or from the static-interval detecto
 from __future__ import annotations
 
 import argparse
-import sys
 
-from benchctl.cli.common import add_detector_options, detector_options
-from benchctl.errors import BenchctlError
+from benchctl.cli.common import add_detector_options, detector_options, number
+
+RATE = number("--rate", low=0, low_open=True, high=100_000, unit="Hz")
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
@@ -22,9 +22,10 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                        "with its section list (x_p .. z_a poses, x_rot .. z_rot full turns)")
     s.add_argument("session", metavar="SESSION.csv")
     s.add_argument("--sections", required=True, metavar="LIST.json", help="imucal's section list (JSON or CSV)")
-    s.add_argument("--rate", type=float, required=True, metavar="HZ", help="sample rate, Hz")
+    s.add_argument("--rate", type=RATE, required=True, metavar="HZ", help="sample rate, Hz")
     s.add_argument("--units", metavar="acc=U,gyro=U", help="the session's units (default acc=m/s^2,gyro=deg/s)")
-    s.add_argument("--angle-deg", type=float, default=-360.0, help="the turn of x_rot, y_rot, z_rot about their "
+    s.add_argument("--angle-deg", type=number("--angle-deg", low=-3600, high=3600, unit="deg"), default=-360.0,
+                   help="the turn of x_rot, y_rot, z_rot about their "
                    "axis, deg (imucal's expected_angle; default -360: clockwise seen from above)")
     s.add_argument("--detect", action="store_true", help="also the detector's poses outside the listed sections, "
                    "the listed turns widened from the pose before to the pose after (default: the list's segments)")
@@ -34,12 +35,12 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                        "kept (the calibration maps counts to SI)")
     s.add_argument("acc", metavar="ACC.mat")
     s.add_argument("gyro", metavar="GYRO.mat")
-    s.add_argument("--rate", type=float, metavar="HZ", help="sample rate, Hz (default: from the times)")
+    s.add_argument("--rate", type=RATE, metavar="HZ", help="sample rate, Hz (default: from the times)")
 
     s = sub.add_parser("csv", help="any logger's CSV, its columns and units stated",
                        description="a CSV (or ; tab whitespace separated) file of IMU samples")
     s.add_argument("file", metavar="FILE")
-    s.add_argument("--rate", type=float, metavar="HZ", help="sample rate, Hz (needed without a time column)")
+    s.add_argument("--rate", type=RATE, metavar="HZ", help="sample rate, Hz (needed without a time column)")
     s.add_argument("--columns", metavar="ROLES", help="role of each column in file order (t,ax,ay,az,gx,gy,gz; - "
                    "skips; temp, counter, status kept) or NAME=ROLE by header name (default: the header's names)")
     s.add_argument("--units", metavar="acc=U,gyro=U,t=U", help="units of the file (acc: m/s^2 g mg counts; gyro: "
@@ -54,10 +55,16 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
 
     for name, s in sub.choices.items():
         s.add_argument("--out", required=True, metavar="RUN", help="run directory to write (must not hold a recording)")
-        s.add_argument("--gravity", type=float, default=9.81, metavar="G",
+        s.add_argument("--gravity", type=number("--gravity", low=9.7, high=9.9, unit="m/s^2"), default=9.81,
+                       metavar="G",
                        help="the site's gravity, m/s^2 (default 9.81; imu_tk's example used 9.81744)")
         s.add_argument("--serial", help="the IMU's serial number, for run.yaml")
         add_detector_options(s)
+
+
+def error_prefix(args: argparse.Namespace) -> str:
+    """What :func:`benchctl.cli.main` names in an error line: ``import imucal``."""
+    return f"import {args.source}"
 
 
 def _read(args: argparse.Namespace):
@@ -83,17 +90,10 @@ def _read(args: argparse.Namespace):
 def run(args: argparse.Namespace) -> int:
     from benchctl.importers import describe, write_run
 
-    try:
-        data = _read(args)
-        if args.serial:
-            data.imu["serial"] = args.serial
-        out = write_run(data, args.out, gravity=args.gravity, detect=detector_options(args))
-    except BenchctlError as exc:
-        print(f"benchctl import {args.source}: {exc}", file=sys.stderr)
-        return exc.exit_code
-    except OSError as exc:
-        print(f"benchctl import {args.source}: {exc}", file=sys.stderr)
-        return 2
+    data = _read(args)  # errors: one line and their exit code from benchctl.cli.main
+    if args.serial:
+        data.imu["serial"] = args.serial
+    out = write_run(data, args.out, gravity=args.gravity, detect=detector_options(args))
     print(describe(data, out))
     print(f"site gravity {args.gravity:g} m/s^2 (--gravity)")
     return 0

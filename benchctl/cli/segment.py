@@ -8,12 +8,11 @@ segment (no initial rest).
 from __future__ import annotations
 
 import argparse
-import sys
 
 import numpy as np
 
 from benchctl.cli.common import add_detector_options
-from benchctl.errors import BenchctlError
+from benchctl.errors import InputError
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
@@ -45,22 +44,18 @@ def describe_segments(recording, segments, rest_gyro_mean) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from benchctl.cli.common import detector_options
-    from benchctl.recording import RecordingError, RecordingWriter, read_recording
+    from benchctl.recording import RecordingWriter, read_recording
 
-    try:
-        recording = read_recording(args.run, segments_required=False)
-        if recording.segments and not (args.replace or args.dry_run):
-            print(f"benchctl segment: {args.run} already has {len(recording.segments)} segments; --replace to "
-                  "replace them with the detector's, --dry-run to see what it finds", file=sys.stderr)
-            return 2
-        from benchctl.importers import ImportedData
+    # errors: one line and their exit code from benchctl.cli.main
+    recording = read_recording(args.run, segments_required=False)
+    if recording.segments and not (args.replace or args.dry_run):
+        raise InputError(f"{args.run} already has {len(recording.segments)} segments; --replace to replace them "
+                         "with the detector's, --dry-run to see what it finds")
+    from benchctl.importers import ImportedData
 
-        data = ImportedData(source="run", files=[recording.path / "imu.csv"], t=recording.t, accel=recording.accel,
-                            gyro=recording.gyro, sample_rate_hz=recording.sample_rate_hz, units={})
-        detection = detector_options(args).run(data, recording.site.gravity)
-    except (BenchctlError, RecordingError) as exc:
-        print(f"benchctl segment: {exc}", file=sys.stderr)
-        return getattr(exc, "exit_code", 2)
+    data = ImportedData(source="run", files=[recording.path / "imu.csv"], t=recording.t, accel=recording.accel,
+                        gyro=recording.gyro, sample_rate_hz=recording.sample_rate_hz, units={})
+    detection = detector_options(args).run(data, recording.site.gravity)
     rest = detection.rest
     print(f"initial rest {rest.start:.2f}-{rest.end:.2f} s ({'given' if rest.given else 'found'}): noise "
           f"accelerometer {_vec(rest.accel_std)}, gyro {_vec(rest.gyro_std)} (1 sigma, raw units)")
@@ -72,13 +67,9 @@ def run(args: argparse.Namespace) -> int:
     if args.dry_run:
         print("dry run: nothing written")
         return 0
-    try:
-        with RecordingWriter.reopen(recording.path) as writer:
-            writer.replace_segments(detection.segments)
-            writer.update_meta(segmentation=detection.meta())
-    except (RecordingError, OSError, ValueError) as exc:
-        print(f"benchctl segment: {exc}", file=sys.stderr)
-        return 2
+    with RecordingWriter.reopen(recording.path) as writer:
+        writer.replace_segments(detection.segments)
+        writer.update_meta(segmentation=detection.meta())
     print(f"wrote {len(detection.segments)} segments into {recording.path / 'run.yaml'}")
     return 0
 
