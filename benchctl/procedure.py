@@ -409,14 +409,15 @@ def parse_procedure(doc: YamlDocument) -> Procedure:
 
 def _parse_site(v: _Validator, raw: Any) -> dict:
     site = v.mapping(raw or {}, ("site",), _SITE_KEYS)
-    gravity = v.quantity(site, ("site", "gravity"), "acceleration", default=9.81, check=lambda x: x > 0,
-                         check_text="a gravity > 0 m/s^2")
+    gravity = v.quantity(site, ("site", "gravity"), "acceleration", default=9.81, check=lambda x: 9.7 <= x <= 9.9,
+                         check_text="the local gravity in m/s^2 (9.7 to 9.9)")
     latitude = site.get("latitude_deg")
     if latitude is not None and (not _is_number(latitude) or not -90 <= latitude <= 90):
         raise v.fail(("site", "latitude_deg"), f"expected a latitude in degrees, -90 to 90, got {_show(latitude)}")
     azimuth = site.get("shaft_azimuth_deg")
-    if azimuth is not None and (not _is_number(azimuth) or not math.isfinite(azimuth)):
-        raise v.fail(("site", "shaft_azimuth_deg"), f"expected degrees clockwise from North, got {_show(azimuth)}")
+    if azimuth is not None and (not _is_number(azimuth) or not -360 <= azimuth <= 360):
+        raise v.fail(("site", "shaft_azimuth_deg"), f"expected degrees clockwise from North (-360 to 360), got "
+                                                    f"{_show(azimuth)}")
     earth_rate = site.get("earth_rate", False)
     if earth_rate is None:
         earth_rate = False

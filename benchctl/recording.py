@@ -35,6 +35,8 @@ FORMAT = "benchctl-recording/1"
 REQUIRED_COLUMNS = ("t", "ax", "ay", "az", "gx", "gy", "gz")
 TABLE_COLUMNS = ("t", "angle_rad", "rate_rad_s")
 INTEGER_COLUMNS = ("counter", "status")  # optional columns read back as int64 when every value is integral
+GRAVITY_RANGE = (9.7, 9.9)  # m/s^2: the local gravity anywhere a bench stands (a value outside is a unit slip)
+MAX_TABLE_RATE_RAD_S = 1000.0  # a segment's commanded rate beyond this is no turntable's (a unit slip, a typo)
 SEGMENT_KINDS = ("stop", "spin", "pose", "rotation")
 MOUNTED_KINDS = ("stop", "spin")  # the turntable protocol's kinds: these need their mounting number
 SHAFT_DIRECTIONS = ("horizontal", "vertical")
@@ -238,6 +240,9 @@ def _site(doc: YamlDocument, meta: dict) -> Site:
         raise doc.error(("site",), f"expected a mapping (gravity, latitude_deg, shaft_azimuth_deg, earth_rate, "
                                    f"shaft), got {site!r}")
     gravity = _number(doc, site, ("site", "gravity"), positive=True, required=False, default=9.81)
+    if not GRAVITY_RANGE[0] <= gravity <= GRAVITY_RANGE[1]:
+        raise doc.error(("site", "gravity"), f"expected the local gravity in m/s^2 ({GRAVITY_RANGE[0]:g} to "
+                                             f"{GRAVITY_RANGE[1]:g}), got {gravity!r}")
     latitude = _number(doc, site, ("site", "latitude_deg"), required=False)
     if latitude is not None and not -90.0 <= latitude <= 90.0:
         raise doc.error(("site", "latitude_deg"), f"expected a latitude in [-90, 90] deg, got {latitude!r}")
@@ -298,6 +303,9 @@ def _segments(doc: YamlDocument, raw: Any) -> list[Segment]:
             rate = _number(doc, item, path + ("rate",))
         elif item.get("rate") is not None:
             rate = _number(doc, item, path + ("rate",))
+        if rate is not None and not abs(rate) <= MAX_TABLE_RATE_RAD_S:
+            raise doc.error(path + ("rate",), f"expected a table rate in rad/s (|rate| <= {MAX_TABLE_RATE_RAD_S:g}), "
+                                              f"got {rate!r}")
         angle = axis = None
         if kind == "rotation":  # angle and axis belong to rotations; on other kinds they are extra keys
             angle = _number(doc, item, path + ("angle",), required=False)

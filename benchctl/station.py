@@ -62,13 +62,14 @@ SIM_DEFAULTS: dict[str, Any] = {"speed": 50.0, "seed": 1, "grade": "mems", "tilt
                                 "imus": None}
 MAX_SIM_IMUS = 8
 IMU_FAULT_POLICIES = ("abort-dut", "abort-run")
-# simulated: number -> (low, high, what is expected); the speed's bound keeps a virtual second at least 1 ms of
-# wall time (the emulators' threads must still get their turn)
-SIM_RANGES = {"speed": (0.0, 1000.0, "a speed-up factor > 0 and <= 1000"),
+# simulated: number -> (low, high, what is expected). The speed's bounds: a virtual second gets at least 1 ms of
+# wall time (the emulators' threads must still get their turn) and at most 10 s (a run must end); the noise's:
+# the solvers weigh by it (zero noise would be infinite weight)
+SIM_RANGES = {"speed": (0.1, 1000.0, "a speed-up factor from 0.1 to 1000"),
               "tilt_deg": (-90.0, 90.0, "a shaft elevation in degrees, -90 to 90"),
               "fixture_deg": (0.0, 45.0, "a fixture error 1-sigma in degrees, 0 to 45"),
-              "sigma_f": (0.0, 1.0, "an accelerometer noise per sample in m/s^2, 0 to 1"),
-              "sigma_w": (0.0, 0.1, "a gyro noise per sample in rad/s, 0 to 0.1"),
+              "sigma_f": (1e-9, 1.0, "an accelerometer noise per sample in m/s^2, 1e-9 to 1"),
+              "sigma_w": (1e-9, 0.1, "a gyro noise per sample in rad/s, 1e-9 to 0.1"),
               "wobble_rad": (0.0, 0.5, "a table angle non-uniformity in rad, 0 to 0.5")}
 # Options a station file may not set: the station itself provides them.
 _RESERVED_OPTIONS = {"clock", "bus", "self", "limits"}
@@ -203,6 +204,12 @@ def _table_limits(doc: YamlDocument, raw: dict, defaults: TableLimits) -> TableL
 
 def _is_number(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _annotation_is(param: inspect.Parameter, name: str) -> bool:
+    """True when a driver's parameter is annotated with exactly ``name`` (as text under postponed annotations)."""
+    annotation = param.annotation
+    return annotation == name or getattr(annotation, "__name__", None) == name
 
 
 def _sim_value_problem(key: str, value: Any) -> str | None:
@@ -363,6 +370,8 @@ def _driver_spec(doc: YamlDocument, key, raw: Any, registry: dict, loader, what:
             raise doc.error(path + (option,), f"unknown option {option!r} for driver {name}; expected one of "
                                            f"{', '.join(known)}")
         default = params[option].default
+        if _annotation_is(params[option], "str") and not isinstance(value, str):
+            raise doc.error(path + (option,), f"expected a text (the driver's {option}), got {value!r}")
         if default is not inspect.Parameter.empty and default is not None:
             if isinstance(default, bool):
                 ok = isinstance(value, bool)

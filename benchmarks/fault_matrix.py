@@ -5,7 +5,7 @@
 Cases: uninterrupted reference runs; SIGKILL of the controller process at N random points of a run (each a run
 of its own, killed once and resumed), and one run killed at N points in turn; power cuts at random journal
 events (only what was fsynced survives); a full disk on each file of the run directory; the results database
-unwritable. Columns: the faulted run's exit code, samples published before the fault and missing after, the
+unwritable; a checksum-valid corrupted SampleTimeFine every 500 frames. Columns: the faulted run's exit code, samples published before the fault and missing after, the
 table at rest after the fault, the resume's exit code, the recording complete, and the final result's RMS and
 largest error against sim-truth.yaml in its own sigma (about 1 and below ~3.5 for an uninterrupted run of 54
 parameters). The harness is the tests' (tests/fault_harness.py, tests/fault_cases.py).
@@ -37,8 +37,8 @@ def main() -> None:
     import pytest
 
     from fast_runs import FAST, fast_procedure
-    from fault_cases import (database_case, disk_full_case, power_cut_case, reference_run, sigkill_case,
-                             sigkill_chain)
+    from fault_cases import (corrupted_frames_case, database_case, disk_full_case, power_cut_case, reference_run,
+                             sigkill_case, sigkill_chain)
     from fault_harness import Bench, journal_lines, reference_points
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -92,6 +92,8 @@ def main() -> None:
             record(disk_full_case, procedure, base / f"full-{k}" / "run", mp, name, budget)
     (base / "db").mkdir()
     record(database_case, procedure, base / "db" / "run")
+    for k in range(3):
+        record(corrupted_frames_case, procedure, base / f"corrupt-{k}" / "run", 500, args.seed + k)
 
     faulted = [c for c in cases if not c.fault.startswith("none")]
     z_faulted = np.concatenate([c.z for c in faulted if c.z is not None])

@@ -186,3 +186,25 @@ def database_case(procedure, run_dir: Path, seed=3) -> Case:
     case.resume_exit = None
     case.notes.append(f"verdict {result.verdict}")
     return _finish(case, run_dir, [], result.calibration)
+
+
+def corrupted_frames_case(procedure, run_dir: Path, every: int = 500, seed=3) -> Case:
+    """Every ``every``-th Xbus frame from the emulated MTi carries a corrupted SampleTimeFine that still passes
+    the checksum (devices' emulator option): the driver's time-base check repairs each from the packet counter,
+    the run completes with no sample lost and every time on the grid."""
+    case = Case(f"checksum-valid corrupted SampleTimeFine every {every} frames")
+
+    def corrupt(entry, events):
+        if entry["event"] == "run_start":
+            events.station.imu_emulator.corrupt_valid_every(every, "sample_time_fine", seed)
+
+    result, snapshot, events = run_sim(procedure, run_dir, reporter=Events(corrupt), seed=seed)
+    case.fault_exit = case.resume_exit = result.exit_code
+    case.message = result.message
+    case.at_rest = snapshot.idle and snapshot.rate_rad_s == 0.0
+    corrupted = len(events.station.imu_emulator.valid_corrupted_counters)
+    repaired = [e for e in events.events if e["event"].startswith("imu_time_")]
+    case.notes.append(f"{corrupted} frames corrupted, {len(repaired)} time stamps repaired or dropped")
+    if corrupted == 0:
+        case.notes.append("nothing was corrupted")
+    return _finish(case, run_dir, [], result.calibration)

@@ -144,7 +144,7 @@ def test_wrong_types_and_numbers_in_a_procedure(tmp_path, capsys, edit, where, w
 
 
 @pytest.mark.parametrize("argv, what", [
-    (["run", PAPER, "--yes", "--speed", "nan"], "--speed: expected a number > 0 and <= 1000, got 'nan'"),
+    (["run", PAPER, "--yes", "--speed", "nan"], "--speed: expected a number >= 0.1 and <= 1000, got 'nan'"),
     (["run", PAPER, "--yes", "--speed", "1e999"], "--speed: expected a number"),
     (["run", PAPER, "--yes", "--seed", "-3"], "--seed: expected a whole number >= 0"),
     (["simulate", PAPER, "--out", "x", "--tilt-deg", "inf"], "--tilt-deg: expected a number >= -90 deg"),

@@ -11,8 +11,8 @@ import pytest
 
 from benchctl.errors import EXIT_BENCH_FAULT, EXIT_PASS
 from fast_runs import FAST, fast_procedure, journal
-from fault_cases import (database_case, disk_full_case, power_cut_case, reference_run, sigkill_case,
-                         sigkill_chain)
+from fault_cases import (corrupted_frames_case, database_case, disk_full_case, power_cut_case, reference_run,
+                         sigkill_case, sigkill_chain)
 from fault_harness import Bench, journal_lines, reference_points
 
 N_KILLS = 20
@@ -97,3 +97,11 @@ def test_a_results_database_that_cannot_be_written_is_not_a_pass(tmp_path):
     assert [e for e in journal(tmp_path / "run") if e["event"] == "store_error"][0]["level"] == "error"
     case.resume_exit = EXIT_PASS  # nothing to resume: the run's own directory holds the result
     _held(case)
+
+
+# ------------------------------------------------------------------------------------------ corrupted frames
+def test_a_checksum_valid_corrupted_frame_every_500_loses_nothing(tmp_path):
+    case = corrupted_frames_case(fast_procedure(tmp_path), tmp_path / "run", every=500)
+    corrupted = int(case.notes[0].split()[0])
+    assert corrupted >= 10, case.notes  # about 6000 frames in the run
+    _held(case)  # each time stamp repaired from the counter: every mounting's samples on the grid, none lost

@@ -89,7 +89,7 @@ def test_malformed_station_file(tmp_path, edit, line, message):
 
 
 @pytest.mark.parametrize("sim, message", [
-    ("{speed: 0}", "simulated.speed: expected a speed-up factor > 0 and <= 1000, got 0"),
+    ("{speed: 0}", "simulated.speed: expected a speed-up factor from 0.1 to 1000, got 0"),
     ("{grade: consumer}", "simulated.grade: expected one of mems, tactical, got 'consumer'"),
     ("{seed: -1}", "simulated.seed: expected an integer >= 0 (below 2^32), got -1"),
     ("{sped: 50}", "simulated.sped: unknown key 'sped'; expected one of speed, seed, grade, tilt_deg, fixture_deg, "

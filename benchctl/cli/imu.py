@@ -56,7 +56,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     rec.add_argument("--out", help="CSV file to write")
     p.add_argument("--timeout", type=number("--timeout", low=0, low_open=True, high=3600, unit="s"), default=2.0,
                    help="bound of every wait for the device, s (also of wall time with a fast --sim-speed)")
-    p.add_argument("--sim-speed", type=number("--sim-speed", low=0, low_open=True, high=1000), default=1.0,
+    p.add_argument("--sim-speed", type=number("--sim-speed", low=0.1, high=1000), default=1.0,
                    help="with 'sim': virtual clock speed (1 = real time)")
     p.add_argument("--sim-seed", type=number("--sim-seed", low=0, high=2**32 - 1, integer=True), default=1,
                    help="with 'sim': seed of the simulated sensor errors")

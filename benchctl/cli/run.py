@@ -37,7 +37,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--yes", action="store_true", help="confirm every mounting prompt (CI, automatic fixtures)")
     p.add_argument("--answers", metavar="FILE", help="answers to the prompts, a YAML list like [yes, yes, abort]")
     p.add_argument("--realtime", action="store_true", help="simulated station at wall-clock pace")
-    p.add_argument("--speed", type=number("--speed", low=0, low_open=True, high=1000), default=None, metavar="X",
+    p.add_argument("--speed", type=number("--speed", low=0.1, high=1000), default=None, metavar="X",
                    help="simulated station: virtual clock speed-up (default 50; lower it on a slow machine)")
     p.add_argument("--seed", type=number("--seed", low=0, high=2**32 - 1, integer=True), default=None,
                    help="simulated station: seed of the simulated IMU")
@@ -178,8 +178,11 @@ def run(args: argparse.Namespace) -> int:
         try:
             station = build_station(config, procedure.site, realtime=args.realtime,
                                     sample_rate_hz=procedure.sample_rate_hz)
-        except Exception as exc:  # noqa: BLE001 - a station that cannot start is the bench's fault, said plainly
-            raise BenchFault(f"cannot start station {config.id!r}: {exit_code_of(exc)[1]}") from exc
+        except Exception as exc:  # noqa: BLE001 - a station that cannot start is said plainly
+            where = f"{config.path}: " if config.path else ""
+            if isinstance(exc, ValueError):  # a driver refused an option of the station file: bad input
+                raise InputError(f"{where}cannot start station {config.id!r}: {exc}") from exc
+            raise BenchFault(f"{where}cannot start station {config.id!r}: {exit_code_of(exc)[1]}") from exc
         with station:
             if not args.json:
                 where = "simulated station" if station.simulated else f"station {config.id}"
