@@ -27,6 +27,7 @@ MIN_SEGMENT_SAMPLES = 20
 # The bound evaluates every sample of a spin at once: about 800 bytes each (measured, benchmarks/README_reliability.md).
 BOUND_BYTES_PER_SAMPLE = 800
 MAX_BOUND_BYTES = 1 << 30
+MAX_BOUND_SAMPLES = 20_000_000  # samples of a whole plan (some bounds simulate it), about 1.6 GB in all
 
 
 @dataclass(frozen=True)
@@ -135,11 +136,17 @@ def _imu_rate_problem(rate_hz: float, driver, options: dict) -> str | None:
 
 
 def bound_work_problems(procedure) -> list[PlanProblem]:
-    """Plans whose accuracy bound would need more than MAX_BOUND_BYTES: the bound evaluates each spin's samples
-    at once. Checked from the plan's numbers alone, before anything is allocated."""
+    """Plans whose accuracy bound would need more than MAX_BOUND_BYTES (the bound evaluates each spin's samples
+    at once) or more than MAX_BOUND_SAMPLES in all. Checked from the plan's numbers alone, before anything is
+    allocated."""
     where = _Locator(procedure)
     rate_hz = float(procedure.sample_rate_hz)
     problems = []
+    total = procedure.bench_time_s() * rate_hz
+    if not total <= MAX_BOUND_SAMPLES:  # a plan the multi-position bound simulates whole (calib/multipos_crlb.py)
+        problems.append(PlanProblem(where(("mountings",)), (
+            f"the accuracy bound cannot be computed for this plan: it holds {total:.3g} samples in all (at most "
+            f"{MAX_BOUND_SAMPLES:.3g}); expected a shorter plan or a lower sample rate")))
     for m, mounting in enumerate(procedure.mountings):
         for j, step in enumerate(mounting.steps):
             n = step.duration_s * rate_hz

@@ -18,10 +18,11 @@ without one). The simulated station instead says::
 
     format: benchctl-station/1
     id: sim
-    simulated: {speed: 50, seed: 1, grade: mems}
+    simulated: {speed: 50, seed: 1, grade: mems}      # table: odrive-can (default) | cia402
     table: {max_rate: 5 rad/s}        # optional: limits only (default: 80 % of the emulated gyro's range)
 
-and runs the emulated MTi (Xbus on a pty) and the emulated ODrive (CAN Simple on a python-can virtual bus)
+and runs the emulated MTi (Xbus on a pty) and the emulated ODrive (CAN Simple on a python-can virtual bus; or
+the emulated CiA 402 drive, PDOs over CANopen, with ``table: cia402``)
 behind the *real* drivers, all on one :class:`benchctl.clock.VirtualClock` (``realtime``: the wall clock).
 With no station file, :func:`simulated_station_config` gives that station.
 
@@ -56,10 +57,11 @@ FORMAT = "benchctl-station/1"
 MAX_FILE_BYTES = 1 << 20  # a station file is a few hundred bytes
 SITE_KEYS = ("gravity", "latitude_deg", "shaft_azimuth_deg", "earth_rate")
 SIM_KEYS = ("speed", "seed", "grade", "tilt_deg", "fixture_deg", "sigma_f", "sigma_w", "wobble_rad",
-            "device_id", "imus")
+            "device_id", "imus", "table")
 SIM_DEFAULTS: dict[str, Any] = {"speed": 50.0, "seed": 1, "grade": "mems", "tilt_deg": 0.0, "fixture_deg": 2.0,
                                 "sigma_f": 1e-3, "sigma_w": 1e-3, "wobble_rad": 0.0, "device_id": None,
-                                "imus": None}
+                                "imus": None, "table": "odrive-can"}
+SIM_TABLES = ("odrive-can", "cia402")  # the emulated drive behind the real driver of that name
 MAX_SIM_IMUS = 8
 IMU_FAULT_POLICIES = ("abort-dut", "abort-run")
 # simulated: number -> (low, high, what is expected). The speed's bounds: a virtual second gets at least 1 ms of
@@ -77,9 +79,6 @@ _RESERVED_OPTIONS = {"clock", "bus", "self", "limits"}
 LIMIT_KEYS = {"max_rate": ("max_rate_rad_s", "rate"), "max_accel": ("max_accel_rad_s2", "accel"),
               "min_accel": ("min_accel_rad_s2", "accel"), "max_segment": ("max_segment_s", "duration"),
               "max_run": ("max_run_s", "duration")}
-# The simulated table may spin up to this fraction of the emulated gyro's full scale: room for the gyro's scale
-# and bias errors (a few %) and the rate ripple before a sample clips.
-SIM_RATE_FRACTION_OF_GYRO_RANGE = 0.8
 # Firmware endpoint id of axis0.controller.config.vel_ramp_rate used by the simulated ODrive: with it the
 # drive ramps by itself at the commanded acceleration (drivers/odrive_can.py module docstring).
 SIM_VEL_RAMP_RATE_ENDPOINT = 402
@@ -112,6 +111,9 @@ class StationConfig:
     table_limits: TableLimits = field(default_factory=TableLimits)
     imus: tuple["ImuSlot", ...] = ()  # several IMUs on the fixture (``imus:``); empty for a single ``imu:``
     on_imu_fault: str = "abort-dut"
+    store: str | None = None  # results database: SQLite path (relative to the file) or postgresql:// URL
+    outbox: str | None = None  # where results wait while the database cannot be reached
+    self_check: dict | None = None  # {reference: SERIAL, every_days: N}: the station's reference IMU
 
     @property
     def multi(self) -> bool:
@@ -136,7 +138,8 @@ class StationConfig:
             out["sha256"] = self.sha256
         if self.simulated is not None:
             # the real drivers, talking to emulated devices (MTi on a pty, ODrive on a virtual CAN bus)
-            out.update(imu="xsens-serial", table="odrive-can", simulated=dict(self.simulated))
+            out.update(imu="xsens-serial", table=self.simulated.get("table", "odrive-can"),
+                       simulated=dict(self.simulated))
         elif self.imus:
             out.update(imus=[{"position": slot.position, "driver": slot.spec.name, **slot.spec.options}
                              for slot in self.imus], table=self.table.name, table_options=dict(self.table.options))
@@ -168,15 +171,17 @@ def simulated_station_config(**overrides) -> StationConfig:
                          table_limits=simulated_table_limits())
 
 
-def simulated_table_limits(**given) -> TableLimits:
-    """The simulated table's limits: ``given`` (TableLimits fields) over the defaults, the rate from the
-    emulated gyro's full scale (``sim.xsens_device.SensorModel``)."""
-    import inspect as _inspect
+def simulated_table_limits(gyro_range_rad_s: float | None = None, base: TableLimits | None = None) -> TableLimits:
+    """The simulated station's table limits: ``base`` (the station file's; default TableLimits()) with the rate
+    kept where the emulated gyro of full scale ``gyro_range_rad_s`` (rad/s; default the emulator's own default
+    range) still reads unclipped (:func:`drivers.table_base.limits_within_gyro_range`)."""
+    from drivers.table_base import limits_within_gyro_range
 
-    from sim.xsens_device import SensorModel
+    if gyro_range_rad_s is None:
+        from sim.xsens_device import SensorModel
 
-    gyro_range = _inspect.signature(SensorModel).parameters["gyro_range_rad_s"].default
-    return TableLimits(**{"max_rate_rad_s": SIM_RATE_FRACTION_OF_GYRO_RANGE * float(gyro_range), **given})
+        gyro_range_rad_s = float(inspect.signature(SensorModel).parameters["gyro_range_rad_s"].default)
+    return limits_within_gyro_range(gyro_range_rad_s, base=base)
 
 
 def _table_limits(doc: YamlDocument, raw: dict, defaults: TableLimits) -> TableLimits:
@@ -194,12 +199,12 @@ def _table_limits(doc: YamlDocument, raw: dict, defaults: TableLimits) -> TableL
         if not value > 0:
             raise doc.error(("table", key), f"expected a limit > 0, got {raw[key]!r}")
         given[name] = value
-    limits = TableLimits(**{**vars(defaults), **given})
-    if limits.min_accel_rad_s2 > limits.max_accel_rad_s2:
+    values = {**vars(defaults), **given}
+    if values["min_accel_rad_s2"] > values["max_accel_rad_s2"]:
         raise doc.error(("table", "min_accel" if "min_accel" in raw else "max_accel"),
-                        f"min_accel {limits.min_accel_rad_s2:g} rad/s^2 is above max_accel "
-                        f"{limits.max_accel_rad_s2:g} rad/s^2; expected min_accel <= max_accel")
-    return limits
+                        f"min_accel {values['min_accel_rad_s2']:g} rad/s^2 is above max_accel "
+                        f"{values['max_accel_rad_s2']:g} rad/s^2; expected min_accel <= max_accel")
+    return TableLimits(**values)
 
 
 def _is_number(value: Any) -> bool:
@@ -219,6 +224,9 @@ def _sim_value_problem(key: str, value: Any) -> str | None:
 
         if value not in SensorErrors.GRADES:
             return f"expected one of {', '.join(SensorErrors.GRADES)}, got {value!r}"
+    elif key == "table":
+        if value not in SIM_TABLES:
+            return f"expected one of {', '.join(SIM_TABLES)}, got {value!r}"
     elif key in ("device_id", "imus") and value is None:
         return None
     elif key == "imus":
@@ -241,7 +249,8 @@ def load_station(path: str | os.PathLike) -> StationConfig:
     doc = YamlDocument.from_file(path, StationError, what="station file", max_bytes=MAX_FILE_BYTES)
     raw = doc.raw
     data = doc.data
-    allowed = ("format", "id", "description", "site", "imu", "imus", "on_imu_fault", "table", "simulated")
+    allowed = ("format", "id", "description", "site", "imu", "imus", "on_imu_fault", "table", "simulated", "store",
+               "outbox", "self_check")
     if not isinstance(data, dict):
         raise doc.error((), f"expected a mapping with keys {', '.join(allowed)}, got {type(data).__name__}")
     for key in data:
@@ -260,6 +269,7 @@ def load_station(path: str | os.PathLike) -> StationConfig:
     on_imu_fault = data.get("on_imu_fault", "abort-dut")
     if on_imu_fault not in IMU_FAULT_POLICIES:
         raise doc.error(("on_imu_fault",), f"expected one of {', '.join(IMU_FAULT_POLICIES)}, got {on_imu_fault!r}")
+    common = {"on_imu_fault": on_imu_fault, **_line_keys(doc, data, path)}
 
     if "simulated" in data:
         table = data.get("table")
@@ -267,7 +277,7 @@ def load_station(path: str | os.PathLike) -> StationConfig:
             key = "imu" if "imu" in data else "imus" if "imus" in data else "table"
             raise doc.error((key,), "a simulated station has no real drivers; expected either 'simulated' (with "
                                     f"at most table limits: {', '.join(LIMIT_KEYS)}) or 'imu' and 'table'")
-        limits = _table_limits(doc, table or {}, simulated_table_limits())
+        limits = simulated_table_limits(base=_table_limits(doc, table or {}, TableLimits()))
         sim = data["simulated"] if data["simulated"] is not None else {}
         if not isinstance(sim, dict):
             raise doc.error(("simulated",), f"expected a mapping of {', '.join(SIM_KEYS)}, got {sim!r}")
@@ -278,8 +288,7 @@ def load_station(path: str | os.PathLike) -> StationConfig:
             if problem:
                 raise doc.error(("simulated", key), problem)
         return StationConfig(id=str(station_id), imu=None, table=None, site=site,
-                             simulated={**SIM_DEFAULTS, **sim}, path=path, sha256=sha, table_limits=limits,
-                             on_imu_fault=on_imu_fault)
+                             simulated={**SIM_DEFAULTS, **sim}, path=path, sha256=sha, table_limits=limits, **common)
 
     from drivers import IMU_DRIVERS, TABLE_DRIVERS, load_imu_driver, load_table_driver
 
@@ -316,7 +325,30 @@ def load_station(path: str | os.PathLike) -> StationConfig:
     defaults = getattr(load_table_driver(table.name), "default_limits", None) or TableLimits()
     limits = _table_limits(doc, data["table"], defaults)
     return StationConfig(id=str(station_id), imu=imu, table=table, site=site, simulated=None,
-                         path=path, sha256=sha, imus=tuple(slots), on_imu_fault=on_imu_fault, table_limits=limits)
+                         path=path, sha256=sha, imus=tuple(slots), table_limits=limits, **common)
+
+
+def _line_keys(doc: YamlDocument, data: dict, path: Path) -> dict:
+    """``store`` (an SQLite path, relative to the station file, or a database URL), ``outbox`` (a folder) and
+    ``self_check: {reference: SERIAL, every_days: N}``."""
+    out: dict[str, Any] = {}
+    for key in ("store", "outbox"):
+        if key in data:
+            value = data[key]
+            if not isinstance(value, str) or not value.strip():
+                raise doc.error((key,), f"expected a {'database path or URL' if key == 'store' else 'folder'}, "
+                                        f"got {value!r}")
+            out[key] = value if "://" in value else str((path.parent / value).resolve())
+    if "self_check" in data:
+        raw = data["self_check"]
+        if not isinstance(raw, dict) or not isinstance(raw.get("reference"), (str, int)) or isinstance(
+                raw.get("reference"), bool):
+            raise doc.error(("self_check",), f"expected {{reference: SERIAL, every_days: N}}, got {raw!r}")
+        every = raw.get("every_days", 7)
+        if not _is_number(every) or every <= 0 or set(raw) - {"reference", "every_days"}:
+            raise doc.error(("self_check",), f"expected {{reference: SERIAL, every_days: N > 0}}, got {raw!r}")
+        out["self_check"] = {"reference": str(raw["reference"]), "every_days": float(every)}
+    return out
 
 
 def _site(doc: YamlDocument, raw: Any) -> dict:
@@ -551,16 +583,17 @@ def _build_simulated(config: StationConfig, clock, site: dict, sample_rate_hz: f
         channel = f"benchctl-sim-{uuid.uuid4().hex}"
         drive_bus = can.Bus(interface="virtual", channel=channel)
         closers.append(drive_bus.shutdown)
-        drive = EmulatedODrive(drive_bus, node=0, clock=clock, shaft=world.shaft,
-                               vel_ramp_rate_endpoint=SIM_VEL_RAMP_RATE_ENDPOINT, watchdog_timeout_s=2 * timeout,
-                               heartbeat_period_s=period, encoder_period_s=period / 2)
+        cia402 = sim.get("table", "odrive-can") == "cia402"
+        if cia402:
+            from sim.cia402_device import EmulatedCia402Drive
+
+            drive = EmulatedCia402Drive(drive_bus, node=1, clock=clock, shaft=world.shaft, heartbeat_period_s=period)
+        else:
+            drive = EmulatedODrive(drive_bus, node=0, clock=clock, shaft=world.shaft,
+                                   vel_ramp_rate_endpoint=SIM_VEL_RAMP_RATE_ENDPOINT, watchdog_timeout_s=2 * timeout,
+                                   heartbeat_period_s=period, encoder_period_s=period / 2)
         drive.start()
         closers.append(drive.close)
-        table = ODriveCanTable(interface="virtual", channel=channel, node=0, clock=clock,
-                               vel_ramp_rate_endpoint=SIM_VEL_RAMP_RATE_ENDPOINT, heartbeat_timeout_s=timeout,
-                               feed_period_s=period / 2, connect_timeout_s=4 * timeout, estimate_max_age_s=period,
-                               **_limits_option(ODriveCanTable, config.table_limits))
-        closers.append(table.close)
         device_id = sim.get("device_id")
         if device_id is None:
             device_id = 0x03700000 + int(sim["seed"]) % 0x10000
@@ -574,6 +607,21 @@ def _build_simulated(config: StationConfig, clock, site: dict, sample_rate_hz: f
                                  min_wall_timeout_s=2.0)
             closers.append(imu.close)
             slots.append(StationImu(position, imu, emulator, w))
+        # the simulated table may spin as fast as the emulated gyros read unclipped (drivers.table_base)
+        limits = simulated_table_limits(min(slot.emulator.sensor.gyro_range_rad_s for slot in slots),
+                                        base=config.table_limits)
+        if cia402:
+            from drivers.cia402 import Cia402Table
+
+            # the drive's heartbeat consumer holds at most 65.535 s (0x1016: 16-bit ms)
+            table = Cia402Table(interface="virtual", channel=channel, node=1, clock=clock, limits=limits,
+                                heartbeat_timeout_s=timeout, sync_period_s=period / 2, connect_timeout_s=4 * timeout,
+                                host_heartbeat_period_s=period / 2, drive_consumer_timeout_s=min(2 * timeout, 65.0))
+        else:
+            table = ODriveCanTable(interface="virtual", channel=channel, node=0, clock=clock, limits=limits,
+                                   vel_ramp_rate_endpoint=SIM_VEL_RAMP_RATE_ENDPOINT, heartbeat_timeout_s=timeout,
+                                   feed_period_s=period / 2, connect_timeout_s=4 * timeout, estimate_max_age_s=period)
+        closers.append(table.close)
     except BaseException:
         for closer in reversed(closers):
             try:

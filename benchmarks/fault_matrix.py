@@ -5,7 +5,7 @@
 Cases: uninterrupted reference runs; SIGKILL of the controller process at N random points of a run (each a run
 of its own, killed once and resumed), and one run killed at N points in turn; power cuts at random journal
 events (only what was fsynced survives); a full disk on each file of the run directory; the results database
-unwritable; a checksum-valid corrupted SampleTimeFine every 500 frames. Columns: the faulted run's exit code, samples published before the fault and missing after, the
+out of reach (with the local outbox, and without one); a checksum-valid corrupted SampleTimeFine every 500 frames. Columns: the faulted run's exit code, samples published before the fault and missing after, the
 table at rest after the fault, the resume's exit code, the recording complete, and the final result's RMS and
 largest error against sim-truth.yaml in its own sigma (about 1 and below ~3.5 for an uninterrupted run of 54
 parameters). The harness is the tests' (tests/fault_harness.py, tests/fault_cases.py).
@@ -77,7 +77,7 @@ def main() -> None:
             record(sigkill_case, bench, proc_file, base / f"kill-{k}", points, int(point),
                    f"line {point}/{lines}: {names.get(int(point), '?')}")
         record(sigkill_chain, bench, proc_file, base / "kill-chain", points,
-               np.sort(rng.integers(1, lines + 1, size=args.kills)))
+               np.sort(rng.integers(1, lines - 2, size=args.kills)))
     finally:
         bench.close()
     events = ["step_end", "segment_start", "rate_reached", "mounting_end", "prompt", "run_end", "solved"]
@@ -90,8 +90,9 @@ def main() -> None:
                                             ("run.yaml.tmp", 8_000), ("calibration.yaml", 0)]):
             (base / f"full-{k}").mkdir()
             record(disk_full_case, procedure, base / f"full-{k}" / "run", mp, name, budget)
-    (base / "db").mkdir()
-    record(database_case, procedure, base / "db" / "run")
+    for outbox in (True, False):
+        (base / f"db-{outbox}").mkdir()
+        record(database_case, procedure, base / f"db-{outbox}" / "run", outbox)
     for k in range(3):
         record(corrupted_frames_case, procedure, base / f"corrupt-{k}" / "run", 500, args.seed + k)
 

@@ -1,6 +1,7 @@
 """Short simulated runs for the durability and fault tests: three mountings of 5 s stops and a 5 s spin at 6 rad/s
 (about 60 s of bench time, 1-2 s of wall time on the virtual clock), enough for the FFT solver to give a result
-whose error against the truth is within its own sigma (RMS error/sigma about 1)."""
+whose error against the truth is within its own sigma (RMS error/sigma about 1). Settling 2 s: the segment
+starts from the host's estimate of the IMU clock, which a loaded host's latency makes early by as much."""
 
 from __future__ import annotations
 
@@ -23,7 +24,7 @@ FAST = """\
 format: benchctl-procedure/1
 name: fast-3
 sample_rate: 100 Hz
-defaults: {accel: 6 rad/s^2, settle: 0.5 s}
+defaults: {accel: 6 rad/s^2, settle: 2 s}
 mountings:
 """ + "".join(f"""  - name: m{axis}
     axis: "{axis}"
@@ -66,7 +67,7 @@ class Events:
 
 
 def run_sim(procedure, run_dir, *, seed=3, reporter=None, operator=None, resume=False, store_path=None,
-            speed=50.0, interrupts=None):
+            outbox_dir=None, speed=30.0, interrupts=None):
     """One run (or, ``resume=True``, the resume of ``run_dir``) on the simulated station. Returns (result,
     drive snapshot once the shaft is at rest, reporter)."""
     reporter = reporter or Events()
@@ -77,7 +78,7 @@ def run_sim(procedure, run_dir, *, seed=3, reporter=None, operator=None, resume=
     with station:
         runner = Runner(procedure, station, run_dir, operator=operator or AutoOperator(), reporter=reporter,
                         interrupts=interrupts or Interrupts(), operator_name="test", resume=state,
-                        store_path=store_path)
+                        store_path=store_path, outbox_dir=outbox_dir)
         result = runner.run()
         snapshot = wait_at_rest(station)
     return result, snapshot, reporter

@@ -71,7 +71,7 @@ def reference_run(bench: Bench, procedure_file: Path, run_dir: Path) -> Case:
     bench.write_truth(run_dir)
     case = Case("none (uninterrupted)")
     case.resume_exit = bench.start_controller(procedure_file, run_dir, resume=False).wait()
-    case.at_rest = bench.at_rest().idle
+    case.at_rest = bench.at_rest(idle=True).idle
     return _finish(case, run_dir, [])
 
 
@@ -82,7 +82,7 @@ def sigkill_case(bench: Bench, procedure_file: Path, run_dir: Path, points: dict
     if not kill_at_point(bench.start_controller(procedure_file, run_dir, resume=False), run_dir, points, point):
         case.notes.append("the run ended before the point")
     before = published(run_dir)
-    snap = bench.at_rest()
+    snap = bench.at_rest(idle=True)  # one kill: wait for the watchdog to leave the drive unpowered too
     case.at_rest = snap.idle and snap.rate_rad_s == 0.0
     case.resume_exit = _resume_until_done(bench, procedure_file, run_dir)
     return _finish(case, run_dir, [before])
@@ -100,9 +100,10 @@ def sigkill_chain(bench: Bench, procedure_file: Path, run_dir: Path, points: dic
             break
         case.kills += 1
         befores.append(published(run_dir))
-        snap = bench.at_rest()
-        case.at_rest &= snap.idle and snap.rate_rad_s == 0.0
+        snap = bench.at_rest()  # the shaft at rest (a drive left in closed loop at rate 0 is taken over next)
+        case.at_rest &= snap.rate_rad_s == 0.0
     case.resume_exit = _resume_until_done(bench, procedure_file, run_dir)
+    case.at_rest &= bench.at_rest(idle=True).idle
     return _finish(case, run_dir, befores)
 
 
@@ -174,17 +175,24 @@ def disk_full_case(procedure, run_dir: Path, monkeypatch, name: str, budget: int
     return _finish(case, run_dir, [before], result.calibration)
 
 
-def database_case(procedure, run_dir: Path, seed=3) -> Case:
-    """The results database cannot be written (its directory is a file): nothing keeps the result for the
-    line, so the run is the bench's fault (exit 3), with the verdict and calibration.yaml kept in the run."""
-    blocker = run_dir.parent / "not-a-directory"
-    blocker.write_text("a file where the database's directory should be")
-    case = Case("results database unwritable")
-    result, snapshot, _ = run_sim(procedure, run_dir, store_path=blocker / "results.sqlite", seed=seed)
+def database_case(procedure, run_dir: Path, outbox: bool, seed=3) -> Case:
+    """The results database cannot be written (its directory is a file). With the local outbox (``outbox``) the
+    result waits there: exit by the verdict, a warning in the journal (TEAM.md's rule). Without one (the outbox's
+    directory a file too) nothing keeps the result for the line: the bench's fault, exit 3, with the verdict and
+    calibration.yaml kept in the run directory."""
+    base = run_dir.parent
+    blocker = base / "not-a-directory"
+    blocker.write_text("a file where a directory should be")
+    outbox_dir = base / "outbox" if outbox else blocker / "outbox"
+    case = Case("results database unreachable, " + ("the outbox keeps the result" if outbox else "no outbox"))
+    result, snapshot, _ = run_sim(procedure, run_dir, store_path=blocker / "results.sqlite", outbox_dir=outbox_dir,
+                                  seed=seed)
     case.fault_exit, case.message = result.exit_code, result.message
     case.at_rest = snapshot.idle and snapshot.rate_rad_s == 0.0
     case.resume_exit = None
     case.notes.append(f"verdict {result.verdict}")
+    if outbox:
+        case.notes.append(f"{len(list(outbox_dir.glob('*')))} result(s) waiting in the outbox")
     return _finish(case, run_dir, [], result.calibration)
 
 

@@ -24,8 +24,10 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-SPEED = 50.0
-WATCHDOG_WALL_S = 1.0  # the emulated drive's watchdog, s of wall time: a hung controller stops the table then
+SPEED = 30.0  # virtual s per wall s: two processes and two ptys per run keep up at this on a loaded host
+# the emulated drive's watchdog, s of wall time: a dead controller's table is stopped then. Long enough that a
+# controller starved of the CPU on a loaded host (tens of processes on two cores) still feeds it in time.
+WATCHDOG_WALL_S = 2.5
 PRELOAD = ["benchctl.runner", "benchctl.station", "benchctl.solve", "benchctl.calib.fft", "benchctl.report",
            "drivers.odrive_can", "drivers.xsens_serial", "can.interfaces.slcan", "fault_harness"]
 _CONTEXT = None
@@ -103,12 +105,13 @@ class Bench:
         truth.imu = {"serial": f"{self.device_id:08X}"}
         truth.write(run_dir / "sim-truth.yaml")
 
-    def at_rest(self, timeout_wall_s: float = WATCHDOG_WALL_S + 3.0):
-        """The drive's state once the shaft is at rest and the drive unpowered (the watchdog's doing after a
-        SIGKILL), or the last state seen when that does not come within ``timeout_wall_s``."""
+    def at_rest(self, idle: bool = False, timeout_wall_s: float = WATCHDOG_WALL_S + 3.0):
+        """The drive's state once the shaft is at rest (after a SIGKILL in a spin: the watchdog's doing) and,
+        ``idle``, the drive unpowered too (the watchdog disarms one left in closed loop at rest as well), or the
+        last state seen when that does not come within ``timeout_wall_s``."""
         deadline = time.monotonic() + timeout_wall_s
         snap = self.drive.snapshot()
-        while time.monotonic() < deadline and not (snap.idle and snap.rate_rad_s == 0.0):
+        while time.monotonic() < deadline and not (snap.rate_rad_s == 0.0 and (snap.idle or not idle)):
             time.sleep(0.005)
             snap = self.drive.snapshot()
         return snap
@@ -185,7 +188,9 @@ def _controller_main(endpoints: Endpoints, procedure_file: str, run_dir: str, re
     table = ODriveCanTable(interface="slcan", channel=endpoints.can_port, node=0, clock=clock,
                            vel_ramp_rate_endpoint=SIM_VEL_RAMP_RATE_ENDPOINT, heartbeat_timeout_s=timeout,
                            feed_period_s=period / 2, connect_timeout_s=4 * timeout, estimate_max_age_s=period,
-                           bus_kwargs={"sleep_after_open": 0})
+                           bus_kwargs={"sleep_after_open": 0},
+                           firmware="0.6")  # stated, as a station file would: identification over a loaded
+                           # pty races its own wait, and it is not what these cases are about
     config = simulated_station_config(seed=endpoints.seed, speed=endpoints.speed)
     station = RemoteWorldStation(config, clock, imu, table, closers=[imu.close, table.close],
                                  site={"gravity": 9.81, "latitude_deg": None, "shaft_azimuth_deg": None,

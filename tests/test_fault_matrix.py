@@ -34,20 +34,25 @@ def _held(case) -> None:
     _z_ok(case.z)
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def bench():
+    """A bench of its own for each case (what one case leaves in the emulated devices is not the next one's)."""
     b = Bench(seed=3)
     yield b
     b.close()
 
 
 @pytest.fixture(scope="module")
-def reference(bench, tmp_path_factory):
-    """An uninterrupted run on the bench: where its journal's events are, and its errors in sigma."""
+def reference(tmp_path_factory):
+    """An uninterrupted run on a bench: where its journal's events are, and its errors in sigma."""
     base = tmp_path_factory.mktemp("reference")
     proc = base / "fast-3.yaml"
     proc.write_text(FAST)
-    case = reference_run(bench, proc, base / "run")
+    b = Bench(seed=3)
+    try:
+        case = reference_run(b, proc, base / "run")
+    finally:
+        b.close()
     _held(case)
     return {"lines": journal_lines(base / "run"), "points": reference_points(base / "run"), "procedure": proc}
 
@@ -57,7 +62,9 @@ def test_sigkill_at_20_random_points_of_a_run(bench, reference, tmp_path):
     """One run killed 20 times at random points (its startup, prompts, ramps, segments, the solve), each resume
     killed at the next point, the last let finish: after every kill the table comes to rest by the drive's own
     watchdog, and what run.yaml had published is in the final recording sample for sample."""
-    points = np.sort(np.random.default_rng(20).integers(1, reference["lines"] + 1, size=N_KILLS))
+    # up to the run's end; the solve's own lines (solved, report, verdict) come too close together to be sure of
+    # a kill between them, and once the verdict is written there is nothing left to kill
+    points = np.sort(np.random.default_rng(20).integers(1, reference["lines"] - 2, size=N_KILLS))
     case = sigkill_chain(bench, reference["procedure"], tmp_path / "run", reference["points"], points)
     assert case.kills == N_KILLS
     _held(case)
@@ -90,10 +97,19 @@ def test_a_full_disk_is_the_benchs_fault_and_the_run_resumes_once_there_is_room(
 
 
 # ------------------------------------------------------------------------------------------ database
-def test_a_results_database_that_cannot_be_written_is_not_a_pass(tmp_path):
-    case = database_case(fast_procedure(tmp_path), tmp_path / "run")
+def test_a_results_database_out_of_reach_is_a_warning_while_the_outbox_keeps_the_result(tmp_path):
+    case = database_case(fast_procedure(tmp_path), tmp_path / "run", outbox=True)
+    assert case.fault_exit == EXIT_PASS and case.notes == ["verdict PASS", "1 result(s) waiting in the outbox"], case
+    deferred = [e for e in journal(tmp_path / "run") if e["event"] == "store_deferred"]
+    assert len(deferred) == 1 and deferred[0]["level"] == "warning"
+    case.resume_exit = EXIT_PASS  # nothing to resume: the result is kept
+    _held(case)
+
+
+def test_a_result_kept_nowhere_is_the_benchs_fault_not_a_pass(tmp_path):
+    case = database_case(fast_procedure(tmp_path), tmp_path / "run", outbox=False)
     assert case.fault_exit == EXIT_BENCH_FAULT and case.notes == ["verdict PASS"], case
-    assert "result not stored in" in case.message and "the result is in" in case.message
+    assert "kept nowhere" in case.message or "not kept" in case.message, case.message
     assert [e for e in journal(tmp_path / "run") if e["event"] == "store_error"][0]["level"] == "error"
     case.resume_exit = EXIT_PASS  # nothing to resume: the run's own directory holds the result
     _held(case)

@@ -64,10 +64,13 @@ def test_station_limits_with_units_and_defaults(tmp_path):
                                            max_segment_s=600.0, max_run_s=7200.0)
     assert "max_rate" not in cfg.table.options  # limits are not driver options
     assert cfg.describe()["table_limits"]["max_run_s"] == 7200.0
-    assert load_station(_station(tmp_path, "")).table_limits == TableLimits()  # the driver's defaults
-    # the simulated station: from the emulated gyro's full scale (2000 deg/s), 80 % of it
+    from drivers.odrive_can import ODriveCanTable
+    from drivers.table_base import GYRO_RANGE_MARGIN
+
+    assert load_station(_station(tmp_path, "")).table_limits == ODriveCanTable.default_limits  # the driver's own
+    # the simulated station: from the emulated gyro's full scale (2000 deg/s)
     sim = simulated_station_config().table_limits
-    assert sim.max_rate_rad_s == pytest.approx(0.8 * math.radians(2000.0))
+    assert sim.max_rate_rad_s == pytest.approx(GYRO_RANGE_MARGIN * math.radians(2000.0))
     assert load_station(_station(tmp_path, "max_rate: 3 rad/s", simulated=True)).table_limits.max_rate_rad_s == 3.0
 
 

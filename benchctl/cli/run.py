@@ -44,8 +44,11 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--imus", type=number("--imus", low=1, high=8, integer=True), default=None, metavar="N",
                    help="simulated station: N emulated IMUs on the fixture (1-8; each DUT in RUN/<serial>/)")
     p.add_argument("--no-solve", action="store_true", help="record only; solve later with benchctl solve")
-    p.add_argument("--store", metavar="DB", help="results database (SQLite) to add the result to (default: "
-                   "results.sqlite beside the run directory; 'none' to skip)")
+    p.add_argument("--store", metavar="DB", help="results database to add the result to: an SQLite file or a "
+                   "postgresql://USER@HOST:PORT/DB URL (default: the station file's store, else results.sqlite "
+                   "beside the run directory; 'none' to skip)")
+    p.add_argument("--outbox", metavar="DIR", help="where results wait while the database cannot be reached "
+                   "(default: the station file's outbox, else outbox/ beside the run directory)")
     p.add_argument("--json", action="store_true", help="one JSON object per event on stdout, for automation")
 
 
@@ -195,7 +198,8 @@ def run(args: argparse.Namespace) -> int:
                             dut=args.dut or ((meta.get("imu") or {}).get("serial") if resume else None),
                             resume=resume, solve=not args.no_solve,
                             store_path=None if args.store == "none" else (
-                                args.store or Path(run_dir).resolve().parent / "results.sqlite"))
+                                args.store or config.store or Path(run_dir).resolve().parent / "results.sqlite"),
+                            outbox_dir=args.outbox or config.outbox)
             result = runner.run()
     finally:
         reporter.close()

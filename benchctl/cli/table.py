@@ -1,8 +1,8 @@
 """`benchctl table status|spin|stop`: drive the turntable by hand.
 
 ``spin`` runs at ``--rate`` for ``--seconds``, then brings the table to rest (rate feedback near zero) and leaves
-it idle before it exits. The rate, acceleration and duration must lie within the driver's ``default_limits``
-(:class:`drivers.base.TableLimits`); anything beyond them is refused before the drive is touched. Exit codes
+it idle before it exits. The rate, acceleration and duration must lie within the driver's limits
+(:class:`drivers.base.TableLimits`); anything beyond them is refused before anything moves. Exit codes
 (:mod:`benchctl.errors`): 0 done, 2 a setting refused or a signal (the table brought to rest), 3 a drive fault. Ctrl-C (SIGINT) and SIGTERM do the same at once and say so; if the controlled stop fails
 the drive is emergency-stopped. If the process is killed outright, the drive's own watchdog (ODrive) or
 heartbeat consumer (CiA 402) stops the motor. ``--channel sim`` runs against an emulated drive in this process.
@@ -19,7 +19,7 @@ import uuid
 from benchctl.cli.common import bus_option, number
 from benchctl.errors import EXIT_ABORTED, InputError
 from drivers import load_table_driver
-from drivers.base import DriverError, TableLimits, table_safe_state
+from drivers.base import DriverError, LimitExceeded, table_safe_state
 
 
 class Terminated(Exception):
@@ -85,26 +85,10 @@ def _on_sigterm(signum, frame):
     raise Terminated()
 
 
-def check_limits(args, limits: TableLimits) -> None:
-    """Refuse a command beyond the driver's limits (InputError naming the option and the limit)."""
-    if args.action == "spin" and not abs(args.rate) <= limits.max_rate_rad_s:
-        raise InputError(f"--rate {args.rate:g} rad/s is beyond the {args.driver} limit max_rate "
-                         f"{limits.max_rate_rad_s:g} rad/s; expected |rate| <= {limits.max_rate_rad_s:g} rad/s")
-    if not limits.min_accel_rad_s2 <= args.accel <= limits.max_accel_rad_s2:
-        raise InputError(f"--accel {args.accel:g} rad/s^2 is outside the {args.driver} limits; expected "
-                         f"{limits.min_accel_rad_s2:g} to {limits.max_accel_rad_s2:g} rad/s^2")
-    if args.action == "spin" and not args.seconds <= limits.max_segment_s:
-        raise InputError(f"--seconds {args.seconds:g} s is beyond the {args.driver} limit max_segment "
-                         f"{limits.max_segment_s:g} s; expected at most {limits.max_segment_s:g} s")
-    if args.gear_ratio == 0:
-        raise InputError("--gear-ratio: expected a non-zero number of motor turns per table turn, got 0")
-
-
 def run(args) -> int:
     if args.action == "spin" and (args.rate is None or args.seconds is None):
         raise InputError("spin: --rate RAD_S and --seconds S are required")
     cls = load_table_driver(args.driver)
-    check_limits(args, getattr(cls, "default_limits", None) or TableLimits())
     node = args.node if args.node is not None else (0 if args.driver == "odrive-can" else 1)
     interface, channel, close_sim = args.interface, args.channel, None
     extra = {}
@@ -117,8 +101,20 @@ def run(args) -> int:
             from sim.odrive_device import VEL_RAMP_RATE_ENDPOINT
 
             extra["vel_ramp_rate_endpoint"] = VEL_RAMP_RATE_ENDPOINT
-    table = cls(interface=interface, channel=channel, bitrate=args.bitrate, node=node,
-                gear_ratio=args.gear_ratio, bus_kwargs=dict(args.bus_opt), **extra)
+    table = None
+    try:
+        table = cls(interface=interface, channel=channel, bitrate=args.bitrate, node=node,
+                    gear_ratio=args.gear_ratio, bus_kwargs=dict(args.bus_opt), **extra)
+        if args.action == "spin":  # refused before anything moves (the driver refuses it again in set_rate)
+            table.limits.check_rate(args.rate)
+            table.limits.check_accel(args.accel)
+            table.limits.check_segment(args.seconds, "--seconds")
+    except (LimitExceeded, ValueError) as exc:  # bad input: exit 2 with the line, from benchctl.cli.main
+        if table is not None:
+            table.close()
+        if close_sim:
+            close_sim()
+        raise InputError(f"{args.action}: {exc}") from exc
     previous = signal.signal(signal.SIGTERM, _on_sigterm)
     # Ctrl-C must bring the table to rest even when the parent started us with SIGINT ignored (a background
     # job of a non-interactive shell, nohup): Python keeps an inherited SIG_IGN, so ask for the default handler.
