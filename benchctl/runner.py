@@ -603,8 +603,9 @@ class Runner:
 
     def _resume_recording(self, ch: DutChannel, number: int) -> None:
         if ch.recorder is not None and ch.recorder.paused:
-            dropped = ch.recorder.resume()
-            self.event("recording_resumed", ch=ch, mounting=number, t=ch.recorder.latest_t, dropped_samples=dropped)
+            t_now = ch.recorder.imu_time_of(self.clock.now())  # samples measured before now are the pause's
+            dropped = ch.recorder.resume(t_now)
+            self.event("recording_resumed", ch=ch, mounting=number, t=t_now, dropped_samples=dropped, latest_t=ch.recorder.latest_t)
 
     def _steps(self, index: int, mounting: Mounting, participants: list[DutChannel]) -> None:
         number = index + 1
@@ -894,9 +895,14 @@ class Runner:
         from benchctl.solve import solve_recording
 
         proc = self.procedure
+        ekf_history = None
+        if "ekf" in proc.methods:  # the report plots the EKF's estimates over time
+            from benchctl.calib.ekf import EstimateHistory
+
+            ekf_history = EstimateHistory()
         try:
             recording = read_recording(ch.run_dir)
-            cal = solve_recording(recording, method=proc.methods[0], gauge=proc.gauge)
+            cal = solve_recording(recording, method=proc.methods[0], gauge=proc.gauge, history=ekf_history)
             path = ch.run_dir / "calibration.yaml"
             cal.write(path)
             fsync_path(path)  # the result is on the disk before run.yaml gives its verdict
@@ -914,7 +920,7 @@ class Runner:
         comparisons = []
         for method in proc.methods[1:]:
             try:
-                other = solve_recording(recording, method=method, gauge=proc.gauge)
+                other = solve_recording(recording, method=method, gauge=proc.gauge, history=ekf_history)
                 path = ch.run_dir / f"calibration-{method}.yaml"
                 other.write(path)
                 comparisons.append(other)
@@ -933,14 +939,10 @@ class Runner:
             self._bookkeeping(self.event, "fault", ch=ch, level="error", message=message)
             return RunResult(EXIT_BENCH_FAULT, "complete", verdict, verdicts, ch.run_dir, cal, message=message)
         try:
-            from benchctl.calib.model import Calibration
-            from benchctl.report import write_report
-            from benchctl.solve import trace_record
+            from benchctl.report import write_run_report
 
-            truth_path = ch.run_dir / "sim-truth.yaml"
-            truth = Calibration.read(truth_path) if truth_path.exists() else None
-            report = write_report(ch.run_dir / "report.html", cal, verdicts, verdict, recording,
-                                  trace_record(recording), comparisons, truth)
+            report = write_run_report(ch.run_dir / "report.html", cal, recording, verdicts, verdict, comparisons,
+                                      limits=proc.limits, ekf_history=ekf_history, store_path=self.store_path)
             self.event("report", ch=ch, file=str(report))
         except Exception as exc:  # noqa: BLE001 - the result stands without its HTML page
             self.event("report_error", ch=ch, level="warning", message=f"report.html not written: {exc}")
@@ -990,3 +992,27 @@ def unsteady_segment(target: float, rate_at_start: float | None, rate_at_end: fl
                             f"{rate_at_end:.4f} rad/s at the end (commanded {target} rad/s): not steady; "
                             "recording it again")
     return None
+
+
+def run_dir_name(procedure_name: str) -> str:
+    """A directory name from a procedure's name: letters, digits, '.', '_' and '-' only, no leading dot, at most
+    64 characters (a name such as ``../../x`` or ``a/b`` must not place the run outside ``runs/``)."""
+    import re
+
+    name = re.sub(r"[^A-Za-z0-9._-]+", "-", procedure_name).strip("-.") or "run"
+    return name[:64]
+
+
+def new_run_dir(root: str | Path, procedure_name: str, taken=()) -> Path:
+    """A fresh run directory under ``root``: ``<UTC time>-<procedure>`` (the name sanitised by
+    :func:`run_dir_name`), with ``-2``, ``-3`` ... when taken (on disk or in ``taken``, names of runs not written
+    yet)."""
+    import datetime as _dt
+
+    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    base = Path(root) / f"{stamp}-{run_dir_name(procedure_name)}"
+    path, k = base, 1
+    while path.exists() or path.name in taken:
+        k += 1
+        path = Path(f"{base}-{k}")
+    return path

@@ -10,9 +10,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import datetime as _dt
 import json
-import re
 import sys
 from pathlib import Path
 
@@ -24,7 +22,7 @@ from benchctl.operators import AutoOperator, ConsoleOperator, load_answers
 from benchctl.plan_check import refusal, station_plan_problems
 from benchctl.reporters import ConsoleReporter, JsonReporter
 from benchctl.resume import resume_info
-from benchctl.runner import ResumeState, Runner, RunResult
+from benchctl.runner import ResumeState, Runner, RunResult, new_run_dir, run_dir_name  # noqa: F401  run_dir_name: re-exported
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
@@ -53,21 +51,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
 
 
 # ============================================================================================== run
-def run_dir_name(procedure_name: str) -> str:
-    """A directory name from a procedure's name: letters, digits, '.', '_' and '-' only, no leading dot, at most
-    64 characters (a name such as ``../../x`` or ``a/b`` must not place the run outside ``runs/``)."""
-    name = re.sub(r"[^A-Za-z0-9._-]+", "-", procedure_name).strip("-.") or "run"
-    return name[:64]
-
-
 def _default_run_dir(procedure_name: str) -> Path:
-    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
-    base = Path("runs") / f"{stamp}-{run_dir_name(procedure_name)}"
-    path, k = base, 1
-    while path.exists():
-        k += 1
-        path = Path(f"{base}-{k}")
-    return path
+    return new_run_dir("runs", procedure_name)
 
 
 def _print_result(result: RunResult, station, out) -> None:

@@ -49,6 +49,38 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                    help="gyro white noise per sample, rad/s")
     p.add_argument("--fixture-deg", type=number("--fixture-deg", low=0, high=45, unit="deg"), default=2.0,
                    help="1-sigma fixture error per axis, deg")
+    p.add_argument("--g-sensitivity", type=number("--g-sensitivity", low=0, high=0.01, unit="(rad/s)/(m/s^2)"),
+                   default=0.0, metavar="X",
+                   help="gyro g-sensitivity G, entries ~ N(0, X) (rad/s)/(m/s^2) (0.1 deg/s/g is about 1.8e-4)")
+    p.add_argument("--bias-rw", type=_pair("--bias-rw", high=0.1), default=(0.0, 0.0), metavar="F[,W]",
+                   help="bias random walk of the accelerometers (m/s^2/sqrt(s)) and gyros (rad/s/sqrt(s)); one "
+                   "number for both")
+    p.add_argument("--self-heating", type=number("--self-heating", low=0, high=100, unit="K"), default=0.0,
+                   metavar="K", help="the IMU warms by K kelvin from power-on (time constant 300 s); its biases "
+                   "follow with random temperature coefficients")
+    p.add_argument("--temp-coeff", type=_pair("--temp-coeff", high=0.1), default=None, metavar="F,W",
+                   help="1-sigma of the bias temperature coefficients, m/s^2/K and rad/s/K (default by grade)")
+    p.add_argument("--accel-range", type=number("--accel-range", low=1, high=10_000, unit="m/s^2"), default=None,
+                   metavar="M_S2", help="accelerometer measurement range, m/s^2 (outputs saturate, status bits 8-10 "
+                   "set)")
+    p.add_argument("--gyro-range", type=number("--gyro-range", low=0.1, high=1000, unit="rad/s"), default=None,
+                   metavar="RAD_S", help="gyro measurement range, rad/s (outputs saturate, status bits 11-13 set)")
+
+
+def _pair(name: str, high: float):
+    """argparse type of ``F`` or ``F,W``: one or two finite numbers in [0, high] (one number serves both)."""
+    one = number(name, low=0, high=high)
+
+    def parse(text: str) -> tuple[float, float]:
+        parts = text.split(",")
+        if len(parts) not in (1, 2):
+            raise argparse.ArgumentTypeError(f"{name}: expected F or F,W (numbers >= 0 and <= {high:g}), "
+                                             f"got {text!r}")
+        values = [one(x) for x in parts]
+        return (values[0], values[-1])
+
+    parse.__name__ = name
+    return parse
 
 
 def run(args: argparse.Namespace) -> int:
@@ -67,7 +99,9 @@ def run(args: argparse.Namespace) -> int:
     recording, truth = simulate_procedure(
         procedure, seed=args.seed, grade=args.grade, earth_rate=args.earth_rate, tilt_deg=args.tilt_deg,
         lever_arm_m=args.lever_arm, wobble_rad=args.wobble, sigma_f=args.sigma_f, sigma_w=args.sigma_w,
-        fixture_deg=args.fixture_deg)
+        fixture_deg=args.fixture_deg, g_sensitivity=args.g_sensitivity, bias_rw=args.bias_rw,
+        self_heating_k=args.self_heating, temp_coeff=args.temp_coeff, accel_range=args.accel_range,
+        gyro_range=args.gyro_range)
     out = Path(args.out)
     write_recording(out, recording.meta, recording.t, recording.accel, recording.gyro, recording.segments,
                     extra=recording.extra)
