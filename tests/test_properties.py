@@ -278,8 +278,9 @@ def _number_options():
     for name in COMMANDS:
         sub_parser = build_parser(name)._subparsers._group_actions[0].choices[name]
         for action in sub_parser._actions:
+            assert action.type not in (int, float), f"{name} {action.dest}: a bare {action.type.__name__}"
             if hasattr(action.type, "bounds"):
-                out.append((name, action.option_strings[0], action.type))
+                out.append((name, (action.option_strings or [action.dest])[0], action.type))
     return out
 
 
@@ -294,7 +295,8 @@ def test_every_number_option_is_bounded():
     assert len(NUMBER_OPTIONS) >= 20
     names = {(c, o) for c, o, _ in NUMBER_OPTIONS}
     for must in [("run", "--speed"), ("run", "--seed"), ("simulate", "--tilt-deg"), ("crlb", "--harmonics"),
-                 ("table", "--rate"), ("table", "--seconds"), ("table", "--accel"), ("imu", "--rate")]:
+                 ("table", "--rate"), ("table", "--seconds"), ("table", "--accel"), ("imu", "--rate"),
+                 ("serve", "--port"), ("results", "--every-days"), ("simulate", "--gyro-range")]:
         assert must in names
     for _, _, parse in NUMBER_OPTIONS:  # only number() types: no bare float/int left on a number option
         assert parse.bounds
@@ -321,6 +323,6 @@ def test_a_refused_number_is_exit_2_with_the_option_named(capsys):
     for command, name, _ in NUMBER_OPTIONS:
         argv = {"run": ["run", "p.yaml"], "check": ["check", "p.yaml"], "simulate": ["simulate", "p.yaml", "--out", "x"],
                 "solve": ["solve", "x"], "crlb": ["crlb", "p.yaml"], "imu": ["imu", "info"],
-                "table": ["table", "status"]}.get(command, [command])
-        assert main(argv + [name, "nan"]) == 2
+                "table": ["table", "status"], "results": ["results", "show"]}.get(command, [command])
+        assert main(argv + ([name, "nan"] if name.startswith("-") else ["nan"])) == 2
         assert f"{name}: expected a" in capsys.readouterr().err

@@ -9,6 +9,7 @@ import json
 import sys
 from pathlib import Path
 
+from benchctl.cli.common import number
 from benchctl.errors import EXIT_ABORTED, EXIT_FAIL, EXIT_PASS, BenchctlError
 
 ACTIONS = ("list", "show", "history", "export", "chart", "selfcheck", "sync")
@@ -17,21 +18,23 @@ ACTIONS = ("list", "show", "history", "export", "chart", "selfcheck", "sync")
 def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("action", choices=ACTIONS, help="list results, show one, a DUT's history, export with every "
                    "parameter, control charts (HTML), the station self-check, deliver an outbox")
-    p.add_argument("id", nargs="?", type=int, help="show: the result id")
+    p.add_argument("id", nargs="?", type=number("id", low=1, high=2**63 - 1, integer=True), help="show: the result id")
     p.add_argument("--store", metavar="DB", default="runs/results.sqlite",
                    help="SQLite file or postgresql:// URL (default runs/results.sqlite)")
     p.add_argument("--dut", metavar="SERIAL")
     p.add_argument("--station", metavar="ID")
     p.add_argument("--procedure", metavar="NAME")
     p.add_argument("--since", metavar="DATE", help="ISO date or time (UTC), on the time the run made the result")
-    p.add_argument("--limit", type=int, help="at most this many (list: the newest)")
+    p.add_argument("--limit", type=number("--limit", low=1, high=10**9, integer=True), help="at most this many (list: the newest)")
     fmt = p.add_mutually_exclusive_group()
     fmt.add_argument("--json", action="store_true")
     fmt.add_argument("--csv", action="store_true")
     p.add_argument("--out", metavar="FILE", help="chart: the HTML page (default control-charts.html)")
-    p.add_argument("--baseline", type=int, default=20, help="chart, selfcheck: results that set the limits")
+    p.add_argument("--baseline", type=number("--baseline", low=2, high=10**6, integer=True), default=20,
+                   help="chart, selfcheck: results that set the limits")
     p.add_argument("--reference", metavar="SERIAL", help="chart, selfcheck: the station's reference IMU")
-    p.add_argument("--every-days", type=float, default=7.0, help="selfcheck: its schedule (default 7 days)")
+    p.add_argument("--every-days", type=number("--every-days", low=0, high=3650, low_open=True, unit="days"),
+                   default=7.0, help="selfcheck: its schedule (default 7 days)")
     p.add_argument("--station-file", metavar="FILE", help="selfcheck: take --station, --reference, --every-days "
                    "and --store from a station file (self_check: {reference, every_days}, store)")
     p.add_argument("--outbox", metavar="DIR", default="runs/outbox", help="sync: the outbox to deliver")

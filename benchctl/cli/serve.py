@@ -10,13 +10,14 @@ import argparse
 import os
 import sys
 
+from benchctl.cli.common import number
 from benchctl.errors import EXIT_ABORTED
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--station", metavar="FILE", help="station file (default: the simulated station)")
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine)")
-    p.add_argument("--port", type=int, default=8000, help="TCP port (default 8000; 0: any free port)")
+    p.add_argument("--port", type=number("--port", low=0, high=65535, integer=True), default=8000, help="TCP port (default 8000; 0: any free port)")
     p.add_argument("--allow-remote", action="store_true",
                    help="allow a --host other than this machine (needs --token)")
     p.add_argument("--token", default=None, help="access token every request must carry (default: "
@@ -25,7 +26,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--procedures", default="procedures", metavar="DIR",
                    help="the procedures the page offers (default procedures/)")
     p.add_argument("--store", metavar="DB", help="results database (default: results.sqlite in --runs; 'none')")
-    p.add_argument("--speed", type=float, default=None, metavar="X", help="simulated station: clock speed-up")
+    p.add_argument("--speed", type=number("--speed", low=0.1, high=1000), default=None, metavar="X",
+                   help="simulated station: clock speed-up")
 
 
 def run(args: argparse.Namespace) -> int:
