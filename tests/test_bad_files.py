@@ -11,6 +11,7 @@ import pytest
 
 from benchctl.cli import main
 from benchctl.cli.run import _default_run_dir, run_dir_name
+from benchctl.runner import new_run_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "procedures" / "paper-T40.yaml"
@@ -173,7 +174,7 @@ def test_table_spin_beyond_the_drivers_limits_is_refused_before_the_drive_is_tou
     assert "1e-09" in capsys.readouterr().err
 
 
-def test_run_directory_names_stay_inside_runs():
+def test_run_directory_names_stay_inside_runs(tmp_path):
     assert run_dir_name("../../x") == "x"
     assert run_dir_name("a/b\\c d") == "a-b-c-d"
     assert run_dir_name("...") == "run" and run_dir_name("") == "run"
@@ -181,3 +182,5 @@ def test_run_directory_names_stay_inside_runs():
     for name in ("../../x", "/etc/passwd", "..", "a/../../b", "\x00"):
         path = _default_run_dir(name)
         assert path.parent == Path("runs") and ".." not in path.parts and "/" not in path.name
+        served = new_run_dir(tmp_path, name, taken=())  # the web station's runs: the same rule
+        assert served.parent == tmp_path and ".." not in served.parts and "\x00" not in served.name, served
