@@ -86,9 +86,9 @@ def simulate_plan(plan: str, seed: int = 1, grade: str = "mems", sigma_f: float 
                                              shaft_azimuth_deg=site.shaft_azimuth_deg, earth_rate=earth_rate,
                                              shaft=shaft),
                           table=run.table)
-    truth = truth_calibration(S_f, b_f, S_w, b_w, imu={"serial": meta["imu"]["serial"]},
+    truth = truth_calibration(S_f, b_f, S_w, b_w, G=G if g_sensitivity else None, imu={"serial": meta["imu"]["serial"]},
                               source={"simulation": meta["simulation"], "created": meta["created"]})
-    truth.extra = {"sigma_f": sigma_f, "sigma_w": sigma_w, "g_sensitivity": G.tolist()}
+    truth.extra = {"sigma_f": sigma_f, "sigma_w": sigma_w}
     return recording, truth
 
 

@@ -83,7 +83,7 @@ def _fmt(x, digits=".5f"):
 
 
 def imucal_table(work: Path) -> list[str]:
-    from benchctl.calib.consistency import calibrated, consistency_scores
+    from benchctl.calib.consistency import consistency_scores
     from benchctl.recording import read_recording
 
     run = work / "imucal"
@@ -112,7 +112,7 @@ def imucal_table(work: Path) -> list[str]:
                  + " | ".join(_fmt(s["rotation_max_error_deg"], ".4f") for s in scores) + " |")
     for name in rots:  # imucal's own rule: sum of the samples [start, end) / rate (its fit makes this -360 exactly)
         start, end = listed_sections[name]["start"], listed_sections[name]["end"]
-        angles = [np.degrees(np.linalg.norm(calibrated(cal, scoring.accel[start:end], scoring.gyro[start:end])[1]
+        angles = [np.degrees(np.linalg.norm(cal.apply(scoring.accel[start:end], scoring.gyro[start:end])[1]
                                             .sum(axis=0) / RATE_IMUCAL)) for cal, _, _ in results]
         lines.append(f"| {name}: integrated by imucal's rule, sum / rate over [start, end) (deg) | "
                      + " | ".join(f"{a:.4f}" for a in angles) + " |")

@@ -128,6 +128,22 @@ def test_monte_carlo_within_the_bound():
         assert not 0.8 <= worse["z_rms"] <= 1.2
 
 
+def test_g_sensitivity_is_the_calibrations_own_with_its_covariance_block(tmp_path):
+    """G of a plan that determines it lands in Calibration.G with its std and its 9x9 block of the covariance
+    (carried through the gauge map like the other parameters), in the file as gyroscope.g_sensitivity, nowhere
+    in extra; within its own sigma of the truth's G."""
+    from benchctl.calib.model import Calibration
+
+    rec, truth = simulate_plan("multipos", seed=12, g_sensitivity=1e-3, **dict(SMALL, n_poses=16))
+    cal = mp.solve_multipos(rec, g_sensitivity=True)
+    assert cal.G is not None and cal.covariance.shape == (33, 33) and cal.layout()["G"] == slice(24, 33)
+    assert np.allclose(cal.G_std, np.sqrt(np.diag(cal.covariance)[24:33]).reshape(3, 3))
+    assert "g_sensitivity" not in cal.extra and "g_sensitivity_std" not in cal.extra
+    assert np.max(np.abs(cal.G - truth.G) / cal.G_std) < 4.5
+    back = Calibration.read(cal.write(tmp_path / "cal.yaml"))
+    assert np.allclose(back.G, cal.G) and np.allclose(back.G_std, cal.G_std)
+
+
 def test_model_groups_and_offsets_roundtrip():
     """The raw offsets the model takes off the data come back in the result: the state of a calibration maps
     to the same calibration."""

@@ -19,18 +19,6 @@ from benchctl.calib import strapdown as sd
 from benchctl.calib.experiment import as_experiment, poses_and_motions
 
 
-def calibrated(calibration, accel: np.ndarray, gyro: np.ndarray):
-    """(f, w) calibrated, the g-sensitivity included whether the Calibration holds it as G or in extra."""
-    f = accel @ calibration.S_f.T + calibration.b_f
-    w = gyro @ calibration.S_w.T + calibration.b_w
-    G = getattr(calibration, "G", None)
-    if G is None and calibration.extra.get("g_sensitivity") is not None:
-        G = np.asarray(calibration.extra["g_sensitivity"], float)
-    if G is not None:
-        w = w + f @ np.asarray(G).T
-    return f, w
-
-
 def consistency_scores(recording, calibration, gravity: float | None = None) -> dict:
     """The scores of the module docstring for one recording and calibration; plain floats and lists."""
     exp = as_experiment(recording)
@@ -38,14 +26,14 @@ def consistency_scores(recording, calibration, gravity: float | None = None) -> 
     poses, motions = poses_and_motions(exp)
     up, norm_err = [], []
     for p in poses:
-        f, _ = calibrated(calibration, exp.accel[p.samples], exp.gyro[p.samples])
+        f, _ = calibration.apply(exp.accel[p.samples], exp.gyro[p.samples])
         m = f.mean(axis=0)
         norm_err.append(float(np.linalg.norm(m) - g))
         up.append(m / np.linalg.norm(m))
     transport, rotations = [], []
     for mo in motions:
         t = exp.t[mo.samples]
-        _, w = calibrated(calibration, exp.accel[mo.samples], exp.gyro[mo.samples])
+        _, w = calibration.apply(exp.accel[mo.samples], exp.gyro[mo.samples])
         if mo.before is not None and mo.after is not None:
             R = sd.net_rotation(w, t)
             c = float(np.clip((R.T @ up[mo.before]) @ up[mo.after], -1.0, 1.0))

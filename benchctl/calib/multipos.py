@@ -458,10 +458,7 @@ def state_from_calibration(prep: Prepared, cal: Calibration) -> State:
         cal = cal.rotated(U)
     else:
         cal = cal.in_gauge(model.gauge)
-    G = getattr(cal, "G", None)
-    if G is None and cal.extra.get("g_sensitivity") is not None:
-        G = cal.extra["g_sensitivity"]
-    G = np.zeros((3, 3)) if G is None else np.asarray(G, float)
+    G = np.zeros((3, 3)) if cal.G is None else cal.G
     b_f = cal.b_f + cal.S_f @ model.offset_f  # the biases of the offset raw data
     b_w = cal.b_w + cal.S_w @ model.offset_w
     return initial_state(model, cal.S_f, b_f, 1.0, prep.rest, gyro=(cal.S_w, b_w, G))
@@ -533,14 +530,12 @@ def _calibration(exp, model: Model, st: State, r, cov_x, gauge, frame, notes, sc
     if model.drift:
         extra["bias_drift"] = {"accelerometer_m_s2_per_s": st.k_f.tolist(), "gyroscope_rad_s_per_s": st.k_w.tolist(),
                                "reference_time_s": float(model.t_ref)}
-    if model.g_sensitivity:
-        extra["g_sensitivity"] = st.G.tolist()
-        extra["g_sensitivity_std"] = np.sqrt(np.diag(cov)[24:33]).reshape(3, 3).tolist()
-        cov = cov[:24, :24]  # the calibration file's vector carries G once model.py has it (sensor engineer)
-    S_f, b_f, S_w, b_w, _ = model.calibration_of(st)
+    S_f, b_f, S_w, b_w, G = model.calibration_of(st)
     if not model.gyro:
         S_w, b_w = np.eye(3), np.zeros(3)
-    cal = Calibration(S_f=S_f, b_f=b_f, S_w=S_w, b_w=b_w, gauge="symmetric" if frame == "symmetric" else
+    # the output vector is Calibration's (S_f, b_f, S_w, b_w[, G]): G and its block of the covariance go in
+    cal = Calibration(S_f=S_f, b_f=b_f, S_w=S_w, b_w=b_w, G=G if model.g_sensitivity else None,
+                      gauge="symmetric" if frame == "symmetric" else
                       gauge, method="multipos", covariance=cov if model.gyro else None,
                       residuals={"accel_norm_rms_m_s2": float(np.sqrt(np.mean(np.square(residual_f))))},
                       extra=extra)

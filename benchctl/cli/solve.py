@@ -129,21 +129,13 @@ def _solve_one(args: argparse.Namespace, run_dir: Path) -> int:
 
 
 def _print_multipos(cal, recording) -> None:
-    """What the multi-position solver decided (frame, gyros, g-sensitivity, motions left out) and the consistency
+    """What the multi-position solver decided (frame, gyros, motions left out) and the consistency
     scores on the recording's own poses and motions."""
     from benchctl.calib.consistency import consistency_scores, format_scores
 
     if not cal.extra.get("gyroscope_calibrated", True):
         print("ACCELEROMETER ONLY: the motions of this recording do not determine the gyros; the gyroscope "
               "section of the file is the identity and is not a calibration")
-    G = cal.extra.get("g_sensitivity")
-    if G is not None and getattr(cal, "G", None) is None:  # the summary shows it once model.py has G
-        import numpy as np
-
-        k = np.degrees(1) * 3600 * 9.80665  # (rad/s)/(m/s^2) -> (deg/h)/g
-        G, G_std = np.asarray(G) * k, np.asarray(cal.extra["g_sensitivity_std"]) * k
-        print("g-sensitivity (deg/h per g): " + "; ".join(
-            ", ".join(f"{G[i, j]:+.3g} +- {G_std[i, j]:.2g}" for j in range(3)) for i in range(3)))
     for note in cal.extra.get("notes", []):
         print(f"note: {note}")
     print(format_scores(consistency_scores(recording, cal)))

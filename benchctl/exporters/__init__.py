@@ -44,29 +44,15 @@ class CalibrationDoc:
     @property
     def G(self) -> np.ndarray | None:
         """The gyro's g-sensitivity, (rad/s)/(m/s^2), when the calibration has it."""
-        G = getattr(self.cal, "G", None)
-        if G is None and self.document is not None:  # a Calibration class without G: the file's own entry
-            G = (self.document.get("gyroscope") or {}).get("g_sensitivity")
-        if G is None:  # where a solver keeps it beside a Calibration class without G
-            G = self.cal.extra.get("g_sensitivity")
-        return None if G is None else np.asarray(G, float)
+        return self.cal.G
 
     @property
     def noise(self) -> dict | None:
-        noise = getattr(self.cal, "noise", None)
-        if noise is None and self.document is not None:
-            noise = self.document.get("noise")
-        return noise if isinstance(noise, dict) else None
+        return self.cal.noise
 
     def apply(self, accel_raw: np.ndarray, gyro_raw: np.ndarray, temperature_c=None):
         """Calibrated f (m/s^2) and w (rad/s): f = S_f f' + b_f, w = S_w w' + b_w + G f (DESIGN.md section 8)."""
-        if hasattr(self.cal, "G") and (self.cal.G is not None or self.G is None):
-            # the model's own apply knows G (and temperature coefficients)
-            return self.cal.apply(accel_raw, gyro_raw, temperature_c=temperature_c)
-        f, w = self.cal.apply(accel_raw, gyro_raw)
-        if self.G is not None:
-            w = w + f @ self.G.T
-        return f, w
+        return self.cal.apply(accel_raw, gyro_raw, temperature_c=temperature_c)
 
 
 def load_calibration(path: str | Path) -> CalibrationDoc:

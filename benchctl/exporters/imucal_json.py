@@ -120,11 +120,9 @@ def from_imucal(info: dict, path: Path) -> CalibrationDoc:
     M_g = np.linalg.inv(mats["R_g"]) @ np.linalg.inv(mats["K_g"])
     S_f, S_w = M_a, M_g / (c_out * c_in)
     G = -M_g @ mats["K_ga"] / c_out
-    # a Calibration class without G keeps it in extra (where the solvers and the scoring read it then)
-    kwargs = {"G": G} if "G" in Calibration.__dataclass_fields__ else {"extra": {"g_sensitivity": G.tolist()}}
     cal = Calibration(S_f=S_f, b_f=-M_a @ mats["b_a"], S_w=S_w, b_w=-M_g @ mats["b_g"] / c_out, gauge="imucal",
                       method=f"imucal {info['cal_type']}", source={"file": str(path), "comment": info.get("comment")},
-                      **kwargs)
+                      G=G)
     raw = {"accelerometer": info.get("from_acc_unit") or "counts",
            "gyroscope": "rad/s" if from_gyr in RAD_PER else from_gyr}
     return CalibrationDoc(cal=cal, path=path, raw_units=raw, raw_units_from=f"{path} (from_acc_unit, from_gyr_unit)")
