@@ -65,7 +65,11 @@ def solve_recording(recording, method: str = "auto", gauge: str = "symmetric", i
     if method == "multipos" or misfit:
         from benchctl.calib.multipos import solve_multipos
 
-        cal = solve_multipos(recording, gauge=gauge)
+        # the noise at rest of a multi-position recording is its poses' (and stops'). The linear bias drift only
+        # when asked for: the random-walk test flags both peers' sessions, where a linear drift is not what the
+        # biases do (README, deviations)
+        noise_analysis = analyse_noise(recording, kinds=("stop", "pose"))
+        cal = solve_multipos(recording, gauge=gauge, g_sensitivity=g_sensitivity, drift=drift is True)
         cal.extra["pipeline"] = f"multipos ({misfit})" if misfit else "multipos"
     elif method == "fft":
         cal = solve_fft(recording, gauge=gauge, lever_arm=lever_arm, g_sensitivity=g_sensitivity)

@@ -16,7 +16,13 @@ Steps:
 4. variance components: a residual group (pose accelerometers, pose gyros, motions) whose chi-square exceeds
    its 99 % point gets its noise scaled to its own residuals and the fit repeated, so that the reported sigma
    never claims more than the data support;
-5. covariance from the inverse Fisher information; the bound of the same model (:func:`bound`).
+5. covariance from the inverse Fisher information; the bound of the same model (:func:`bound`);
+6. a result that never lies (:func:`check_result`, the residual test of ``sanity`` in this model's terms): per
+   channel the residual RMS per pose sample (its scatter about the pose mean plus the fitted mean's misfit)
+   over the white noise the poses show (first differences) must not exceed ``sanity.RESIDUAL_RATIO_MAX``
+   (1.5); per motion group (rotations, transports) the whitened residual RMS per degree of freedom (angle
+   errors over the gyro white noise integrated through each motion) must not exceed MOTION_RATIO_MAX (5).
+   A result that fails is refused (``sanity.ResultRejected``), never returned.
 
 The gauge: with poses only the common rotation of the frame is free, as on the turntable; the result is given in
 the symmetric or upper-triangular gauge of DESIGN.md 3. A Ferraris plan (six poses, +-x, +-y, +-z of the raw
@@ -39,6 +45,8 @@ from scipy.stats import chi2
 from benchctl.calib import strapdown as sd
 from benchctl.calib.experiment import NotObservable, as_experiment, poses_and_motions
 from benchctl.calib.model import Calibration
+from benchctl.calib.noise import white_sigma
+from benchctl.calib.sanity import RESIDUAL_RATIO_MAX, ResultRejected
 from benchctl.calib.multipos_model import MotionData, Model, PoseData, State, earth_up
 
 MIN_POSE_SAMPLES = 10
@@ -47,8 +55,12 @@ FERRARIS_AXIS_DEG = 15.0  # poses within this of +-x, +-y, +-z of the raw axes m
 BOX_SIGMA_RAD = 1e-3  # a Ferraris plan's box: its faces square and flat to this (1 sigma); scaled up by the data
 SIGMA_FLOOR = 1e-12
 SCALE_SEARCH_MOTIONS = 8  # motions joining two poses that the start's gyro-scale search integrates
-GROUP_TEST = 0.99
-TRANSPORT_SCALE_LIMIT = 5.0  # motions between poses whose residuals exceed the noise this many times are not used  # chi-square quantile above which a residual group's noise is scaled to its residuals
+GROUP_TEST = 0.99  # chi-square quantile above which a residual group's noise is scaled to its residuals
+TRANSPORT_SCALE_LIMIT = 5.0  # motions between poses whose residuals exceed the noise this many times are not used
+# the honesty bound of a motion group: its whitened RMS per degree of freedom at the gyro's own white noise (a
+# motion's residual is the integrated angle error; in per-sample rate terms 5x over a motion of n >= 20 samples is
+# stricter than the poses' 1.5, sqrt(1 + (5^2 - 1) / n) <= 1.5, and it is where transports are already dropped)
+MOTION_RATIO_MAX = TRANSPORT_SCALE_LIMIT
 
 
 class MultiposResult:
@@ -307,8 +319,10 @@ def _ferraris_axes(poses: list[PoseData], motions: list[MotionData], S_f0, b_f0)
 class Prepared:
     """The model of an experiment, its start and the structural decisions (frame, gyro, g-sensitivity)."""
 
-    def __init__(self, exp, model: Model, start: State, frame: str, notes: list[str], rest: np.ndarray):
+    def __init__(self, exp, model: Model, start: State, frame: str, notes: list[str], rest: np.ndarray,
+                 poses_seg=()):
         self.exp, self.model, self.start, self.frame, self.notes, self.rest = exp, model, start, frame, notes, rest
+        self.poses_seg = list(poses_seg)  # the experiment's pose segments, in the model's pose order
 
 
 def prepare(recording, gauge: str = "symmetric", g_sensitivity="auto", sigma=None, drift=False,
@@ -389,7 +403,7 @@ def prepare(recording, gauge: str = "symmetric", g_sensitivity="auto", sigma=Non
             raise NotObservable("the plan does not determine the gyro g-sensitivity: " + ", ".join(G_problems))
         else:
             notes.append("g-sensitivity not estimated: the plan does not determine it")
-    return Prepared(exp, model, st0, frame, notes, rest)
+    return Prepared(exp, model, st0, frame, notes, rest, poses_seg)
 
 
 def fit(prep: Prepared, reweight: bool = True):
@@ -437,9 +451,11 @@ def solve_multipos(recording, gauge: str = "symmetric", g_sensitivity="auto", dr
             prep.notes.append(f"the motions between poses disagree with the gyro noise {excess:.0f} times over "
                               f"(above {TRANSPORT_SCALE_LIMIT:g}: faster than the gyro's sampling resolves, or beyond "
                               "its range?): not used; the rotations about the vertical determine the gyro")
+    check = check_result(prep, r, J, scales)
     cov_x = _inverse_fisher(J)
     cal = _calibration(prep.exp, prep.model, st, r, cov_x, gauge, prep.frame, prep.notes, scales, iterations,
                        time.perf_counter() - t0)
+    cal.extra["result_check"] = check
     return (cal, prep) if details else cal
 
 
@@ -475,32 +491,84 @@ def _inverse_fisher(J: np.ndarray) -> np.ndarray:
     return np.linalg.inv(A / np.outer(D, D)) / np.outer(D, D)
 
 
+def _pose_scatter(exp, poses_seg):
+    """(sum of squared deviations from each pose's mean, their degrees of freedom, the pieces (n, 6) at rest)
+    per channel (accelerometer 3, gyro 3), pooled over the poses."""
+    pieces = [np.hstack(exp.samples(p)[1:]) for p in poses_seg]
+    ss = sum(((y - y.mean(axis=0)) ** 2).sum(axis=0) for y in pieces)
+    return ss, sum(len(y) - 1 for y in pieces), pieces
+
+
 def _pose_noise(exp, poses_seg):
     """Per-channel white-noise std (accel 3, gyro 3) pooled over the scatter inside the poses."""
-    ss, dof = np.zeros(6), 0
-    for p in poses_seg:
-        _, f, w = exp.samples(p)
-        y = np.hstack([f, w])
-        ss += ((y - y.mean(axis=0)) ** 2).sum(axis=0)
-        dof += p.n - 1
+    ss, dof, _ = _pose_scatter(exp, poses_seg)
     sigma = np.maximum(np.sqrt(ss / max(dof, 1)), SIGMA_FLOOR)
     return sigma[:3], sigma[3:]
 
 
-def _group_scales(model: Model, r, J, scales: dict) -> bool:
-    """Update the noise multipliers of residual groups whose chi-square exceeds its GROUP_TEST point (degrees
-    of freedom: rows minus the trace of the hat matrix over them). Returns whether any changed by > 2 %."""
+def _group_chi2(model: Model, r, J) -> dict:
+    """Per residual group (chi-square at the current noise scales, degrees of freedom: rows minus the trace of
+    the hat matrix over them)."""
     A = J.T @ J
     D = np.sqrt(np.diag(A))
     D[D == 0] = 1.0
     Js = J / D
     H_diag = np.einsum("ij,jk,ik->i", Js, np.linalg.pinv(Js.T @ Js, hermitian=True), Js)
+    return {name: (float(r[rows] @ r[rows]), max(len(rows) - float(H_diag[rows].sum()), 1.0))
+            for name, rows in model.groups().items() if len(rows)}
+
+
+CHANNELS = ("accelerometer x", "accelerometer y", "accelerometer z", "gyroscope x", "gyroscope y", "gyroscope z")
+
+
+def check_result(prep: Prepared, r, J, scales: dict) -> dict:
+    """The multi-position result's residuals against the noise the recording shows (module docstring, step 6);
+    returns the figures (``extra.result_check``), raises ResultRejected naming the channel or group that fails.
+
+    Per pose sample the residual is y - yhat (yhat the fitted pose mean), so its mean square over the poses is
+    (scatter about the means + sum n (ybar - yhat)^2) / N, compared with the white noise of first differences
+    inside the poses (``noise.white_sigma``, the sanity test's noise at rest). A motion group's ratio is
+    sqrt(chi^2 / dof) with its residuals whitened by the gyro's own noise (the variance components undone)."""
+    model = prep.model
+    ss, _, pieces = _pose_scatter(prep.exp, prep.poses_seg)
+    n_total = sum(len(y) for y in pieces)
+    white = white_sigma(pieces)
+    misfit_f, misfit_w = model.pose_misfit_ss(r)
+    misfit = np.concatenate([misfit_f.sum(axis=0), misfit_w.sum(axis=0) if misfit_w is not None else np.zeros(3)])
+    n_ch = 6 if model.gyro else 3
+    resid = np.sqrt((ss + misfit) / n_total)[:n_ch]
+    ratio = resid / white[:n_ch]
+    groups = _group_chi2(model, r, J)
+    motion = {name: float(np.sqrt(chi * scales.get(name, 1.0) ** 2 / dof)) for name, (chi, dof) in groups.items()
+              if name in ("rotation", "transport")}
+    means = {name: float(np.sqrt(chi * scales.get(name, 1.0) ** 2 / dof)) for name, (chi, dof) in groups.items()
+             if name.startswith("pose")}
+    out = {"test": f"per channel residual RMS per pose sample / white noise in the poses <= {RESIDUAL_RATIO_MAX:g}; "
+                   f"per motion group whitened RMS per degree of freedom at the gyro noise <= {MOTION_RATIO_MAX:g}",
+           "ratio": ratio.tolist(), "residual_std": resid.tolist(), "white_noise_std": white[:n_ch].tolist(),
+           "motion_ratio": motion, "pose_mean_ratio": means}
+    worst = int(np.argmax(ratio))
+    if ratio[worst] > RESIDUAL_RATIO_MAX:
+        raise ResultRejected(
+            f"multipos: the residuals do not match the noise the poses show ({CHANNELS[worst]}: residual RMS "
+            f"{resid[worst]:.3g} per sample against {white[worst]:.3g} white noise, {ratio[worst]:.2f}x; bound "
+            f"{RESIDUAL_RATIO_MAX:g}x): a pose that is not at rest, or a segment that is not what it says; no "
+            "calibration written")
+    for name, value in motion.items():
+        if value > MOTION_RATIO_MAX:
+            raise ResultRejected(
+                f"multipos: the {name} residuals disagree with the gyro noise integrated through each motion "
+                f"{value:.3g}x (RMS per degree of freedom; bound {MOTION_RATIO_MAX:g}x): a motion that is not what "
+                "its segment says (angle, axis, times), a gyro out of step with the accelerometer, or motions "
+                "faster than the gyro's sampling resolves; no calibration written")
+    return out
+
+
+def _group_scales(model: Model, r, J, scales: dict) -> bool:
+    """Update the noise multipliers of residual groups whose chi-square exceeds its GROUP_TEST point
+    (:func:`_group_chi2`). Returns whether any changed by > 2 %."""
     changed = False
-    for name, rows in model.groups().items():
-        if not len(rows):
-            continue
-        dof = max(len(rows) - float(H_diag[rows].sum()), 1.0)
-        chi = float(r[rows] @ r[rows])
+    for name, (chi, dof) in _group_chi2(model, r, J).items():
         old = scales.get(name, 1.0)
         if chi > chi2.ppf(GROUP_TEST, dof) or old > 1.0:
             new = old * np.sqrt(max(chi / dof, 1.0 / old**2))

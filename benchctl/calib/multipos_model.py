@@ -194,6 +194,16 @@ class Model:
         """Residual rows of each group ('pose accelerometer', 'pose gyroscope', 'rotation', 'transport')."""
         return self._groups
 
+    def pose_misfit_ss(self, r: np.ndarray):
+        """Per pose and channel n (ybar - yhat)^2 (raw units^2) of the accelerometer and (None without the gyros)
+        gyro pose means: the share of the fitted mean's misfit in the squared residuals of the pose's samples
+        (the rows of :meth:`evaluate`: the poses' accelerometer means first, then their gyro means)."""
+        P, sc = len(self.poses), self.group_scale
+        f = (r[:3 * P].reshape(P, 3) * self.sigma_f * sc.get("pose accelerometer", 1.0)) ** 2
+        if not self.gyro:
+            return f, None
+        return f, (r[3 * P:6 * P].reshape(P, 3) * self.sigma_w * sc.get("pose gyroscope", 1.0)) ** 2
+
     def set_reference_time(self, t_ref: float, pose_times: list[float]) -> None:
         """Times of the poses and motions from ``t_ref`` (s): the biases are those at t_ref (the drift model)."""
         self.t_ref = t_ref

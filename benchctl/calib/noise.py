@@ -54,6 +54,7 @@ class NoiseAnalysis:
     drift: dict = field(default_factory=dict)  # per triad: intensity (shared), lr, p_value, significant
     n_stops: int = 0
     n_samples: int = 0
+    kinds: tuple = ("stop",)  # the segment kinds the pieces at rest came from
 
     def drift_intensity(self, triad: str) -> float:
         """The triad's random-walk intensity (per sqrt(s)) when the drift test found one, else 0."""
@@ -71,7 +72,8 @@ class NoiseAnalysis:
                           "allan_deviation": self.allan_deviation[:, c].tolist(),
                           "drift_test": {k: _plain(v) for k, v in self.drift.get(triad, {}).items()}}
         out["tau_s"] = self.tau_s.tolist()
-        out["source"] = f"{self.n_stops} stops, {self.n_samples} samples at {self.sample_rate_hz:g} Hz"
+        what = "stops" if self.kinds == ("stop",) else "static intervals (" + ", ".join(self.kinds) + ")"
+        out["source"] = f"{self.n_stops} {what}, {self.n_samples} samples at {self.sample_rate_hz:g} Hz"
         return out
 
 
@@ -178,6 +180,13 @@ def drift_p_value(lr: float) -> float:
     return 1.0 if lr <= 0 else 0.5 * float(chi2.sf(lr, 1))
 
 
+def white_sigma(pieces: list[np.ndarray]) -> np.ndarray:
+    """White noise per sample per channel from first differences within each piece at rest (module docstring:
+    var(y[i+1] - y[i]) = 2 sigma^2, insensitive to a slow drift of the mean)."""
+    d1 = np.vstack([np.diff(y, axis=0) for y in pieces])
+    return np.maximum(np.sqrt(np.mean(d1**2, axis=0) / 2.0), 1e-12)
+
+
 # ----------------------------------------------------------------------------------------------- entry point
 def recording_temperature(recording) -> np.ndarray | None:
     extra = getattr(recording, "extra", None) or {}
@@ -190,15 +199,16 @@ def recording_temperature(recording) -> np.ndarray | None:
     return temp if temp.shape == np.shape(recording.t) and np.all(np.isfinite(temp)) else None
 
 
-def stop_pieces(recording, mask=None, with_temperature: bool = False):
+def stop_pieces(recording, mask=None, with_temperature: bool = False, kinds=("stop",)):
     """Raw samples (n, 6) of each stop of a recording (accelerometer, then gyro), clipped samples removed
-    when ``mask`` (per sample, True = usable) is given; with_temperature: also each stop's temperatures."""
+    when ``mask`` (per sample, True = usable) is given; with_temperature: also each stop's temperatures.
+    ``kinds``: the segment kinds at rest to take (("stop", "pose") for the multi-position solver)."""
     temp = recording_temperature(recording) if with_temperature else None
     pieces, temps = [], []
     t = np.asarray(recording.t, float)
     for seg in recording.segments:
         kind = seg.get("kind") if isinstance(seg, dict) else seg.kind
-        if kind != "stop":
+        if kind not in kinds:
             continue
         if hasattr(recording, "segment_samples"):
             sl = recording.segment_samples(seg)
@@ -213,21 +223,20 @@ def stop_pieces(recording, mask=None, with_temperature: bool = False):
     return (pieces, temps) if with_temperature else pieces
 
 
-def analyse_noise(recording, mask=None, temperature_span_k: float = 2.0) -> NoiseAnalysis | None:
+def analyse_noise(recording, mask=None, temperature_span_k: float = 2.0, kinds=("stop",)) -> NoiseAnalysis | None:
     """The noise analysis of a recording's stops (module docstring); None when it has no stop long enough.
     When the recording's temperature spans ``temperature_span_k`` or more (the solvers then model the biases'
     temperature coefficients), the random-walk likelihood uses only block contrasts orthogonal to each stop's
-    temperature, so that a warming IMU is not taken for a drifting one."""
-    pieces, temps = stop_pieces(recording, mask, with_temperature=True)
+    temperature, so that a warming IMU is not taken for a drifting one. ``kinds``: as :func:`stop_pieces` (the
+    multi-position solver's recordings rest in poses)."""
+    pieces, temps = stop_pieces(recording, mask, with_temperature=True, kinds=kinds)
     if not pieces:
         return None
     all_t = [x for x in temps if x is not None]
     warming = len(all_t) == len(temps) and np.ptp(np.concatenate(all_t)) >= temperature_span_k
     fs = float(getattr(recording, "sample_rate_hz", 0.0) or 1.0 / np.median(np.diff(recording.t)))
     dt = 1.0 / fs
-    d1 = np.vstack([np.diff(y, axis=0) for y in pieces])
-    sigma = np.sqrt(np.mean(d1**2, axis=0) / 2.0)
-    sigma = np.maximum(sigma, 1e-12)
+    sigma = white_sigma(pieces)
     longest = max(len(y) for y in pieces)
     ms = 2 ** np.arange(0, max(1, int(np.log2(max(longest // 3, 1))) + 1))
     adev, counts = pooled_allan_deviation(pieces, fs, ms)
@@ -255,12 +264,12 @@ def analyse_noise(recording, mask=None, temperature_span_k: float = 2.0) -> Nois
                         "test": f"likelihood ratio, 1/2 chi2_0 + 1/2 chi2_1, level {DRIFT_TEST_ALPHA:g}"}
     return NoiseAnalysis(sample_rate_hz=fs, sigma=sigma, white_density=white, bias_instability=instability,
                          random_walk=rw, tau_s=tau, allan_deviation=adev, drift=drift, n_stops=len(pieces),
-                         n_samples=int(sum(len(y) for y in pieces)))
+                         n_samples=int(sum(len(y) for y in pieces)), kinds=tuple(kinds))
 
 
 def noise_summary(noise: dict) -> list[str]:
     """Console lines for a result's ``noise`` section (units a technician reads beside SI)."""
-    lines = [f"noise from the stops ({noise.get('source', '')}):"]
+    lines = [f"noise at rest ({noise.get('source', '')}):"]
     for triad, (u_white, k_white, u_rw, k_rw) in (
             ("accelerometer", ("ug/sqrt(Hz)", 1e6 / 9.80665, "m/s^2/sqrt(s)", 1.0)),
             ("gyroscope", ("deg/sqrt(h)", np.degrees(1) * 60, "deg/h/sqrt(s)", np.degrees(1) * 3600))):
