@@ -115,7 +115,8 @@ def solve_recording(recording, method: str = "auto", gauge: str = "symmetric", i
             raise SolveError(f"{method}: the FFT refused the recording ({fft_refusal}) and the fallback, maximum "
                              f"likelihood from the nominal start, failed too: {exc}") from None
         cal.extra["pipeline"] = pipeline
-    cal.extra.setdefault("result_check", sanity.check_result(cal, noise_analysis))
+    if "result_check" not in cal.extra:  # multipos judges itself against its poses (calib.multipos.check_result)
+        cal.extra["result_check"] = sanity.check_result(cal, noise_analysis)
     if noise_analysis is not None:
         cal.noise = noise_analysis.to_dict()
     cal.extra["clipping"] = clip_report

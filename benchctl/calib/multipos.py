@@ -61,6 +61,14 @@ TRANSPORT_SCALE_LIMIT = 5.0  # motions between poses whose residuals exceed the 
 # motion's residual is the integrated angle error; in per-sample rate terms 5x over a motion of n >= 20 samples is
 # stricter than the poses' 1.5, sqrt(1 + (5^2 - 1) / n) <= 1.5, and it is where transports are already dropped)
 MOTION_RATIO_MAX = TRANSPORT_SCALE_LIMIT
+# the model's own resolution per sample (sampled-rate integration, the poses' transients): residuals below it are no
+# evidence against the fit. 1e-6 m/s^2 and 1e-8 rad/s per sample are 2-3 orders below the white noise of any real
+# accelerometer or gyro (navigation grade at 100 Hz: ~1e-4 m/s^2, ~1e-6 rad/s); only noise-free simulations meet it
+RESOLUTION_SI = np.array([1e-6, 1e-6, 1e-6, 1e-8, 1e-8, 1e-8])
+# through a motion the strapdown integration of the sampled rate (100 Hz, a hand-like motion of ~1 s) misses the
+# path by what a gyro noise of ~2e-5 rad/s per sample would (noise-free simulations); MEMS and tactical gyros at
+# 100 Hz show 1e-4 rad/s and more per sample: the motion groups are judged at the gyro noise floored here
+MOTION_RESOLUTION_RAD_S = 1e-5
 
 
 class MultiposResult:
@@ -451,7 +459,7 @@ def solve_multipos(recording, gauge: str = "symmetric", g_sensitivity="auto", dr
             prep.notes.append(f"the motions between poses disagree with the gyro noise {excess:.0f} times over "
                               f"(above {TRANSPORT_SCALE_LIMIT:g}: faster than the gyro's sampling resolves, or beyond "
                               "its range?): not used; the rotations about the vertical determine the gyro")
-    check = check_result(prep, r, J, scales)
+    check = check_result(prep, st, r, J, scales)
     cov_x = _inverse_fisher(J)
     cal = _calibration(prep.exp, prep.model, st, r, cov_x, gauge, prep.frame, prep.notes, scales, iterations,
                        time.perf_counter() - t0)
@@ -521,7 +529,7 @@ def _group_chi2(model: Model, r, J) -> dict:
 CHANNELS = ("accelerometer x", "accelerometer y", "accelerometer z", "gyroscope x", "gyroscope y", "gyroscope z")
 
 
-def check_result(prep: Prepared, r, J, scales: dict) -> dict:
+def check_result(prep: Prepared, st: State, r, J, scales: dict) -> dict:
     """The multi-position result's residuals against the noise the recording shows (module docstring, step 6);
     returns the figures (``extra.result_check``), raises ResultRejected naming the channel or group that fails.
 
@@ -532,21 +540,27 @@ def check_result(prep: Prepared, r, J, scales: dict) -> dict:
     model = prep.model
     ss, _, pieces = _pose_scatter(prep.exp, prep.poses_seg)
     n_total = sum(len(y) for y in pieces)
-    white = white_sigma(pieces)
+    # the white noise, floored at the model's resolution (RESOLUTION_SI) in raw units through the fitted scales
+    raw_per_si = 1.0 / np.concatenate([np.linalg.norm(st.S_f, axis=0), np.linalg.norm(st.S_w, axis=0)])
+    white = np.maximum(white_sigma(pieces), RESOLUTION_SI * raw_per_si)
     misfit_f, misfit_w = model.pose_misfit_ss(r)
     misfit = np.concatenate([misfit_f.sum(axis=0), misfit_w.sum(axis=0) if misfit_w is not None else np.zeros(3)])
     n_ch = 6 if model.gyro else 3
     resid = np.sqrt((ss + misfit) / n_total)[:n_ch]
     ratio = resid / white[:n_ch]
     groups = _group_chi2(model, r, J)
-    motion = {name: float(np.sqrt(chi * scales.get(name, 1.0) ** 2 / dof)) for name, (chi, dof) in groups.items()
-              if name in ("rotation", "transport")}
+    # at the gyro noise of the model (the variance components undone), floored at MOTION_RESOLUTION_RAD_S
+    sigma_w = np.asarray(model.sigma_w, float)
+    to_floor = float(np.max(sigma_w / np.maximum(sigma_w, MOTION_RESOLUTION_RAD_S * raw_per_si[3:])))
+    motion = {name: to_floor * float(np.sqrt(chi * scales.get(name, 1.0) ** 2 / dof))
+              for name, (chi, dof) in groups.items() if name in ("rotation", "transport")}
     means = {name: float(np.sqrt(chi * scales.get(name, 1.0) ** 2 / dof)) for name, (chi, dof) in groups.items()
              if name.startswith("pose")}
     out = {"test": f"per channel residual RMS per pose sample / white noise in the poses <= {RESIDUAL_RATIO_MAX:g}; "
                    f"per motion group whitened RMS per degree of freedom at the gyro noise <= {MOTION_RATIO_MAX:g}",
            "ratio": ratio.tolist(), "residual_std": resid.tolist(), "white_noise_std": white[:n_ch].tolist(),
-           "motion_ratio": motion, "pose_mean_ratio": means}
+           "motion_ratio": motion, "pose_mean_ratio": means,
+           "resolution": {"pose_si": RESOLUTION_SI.tolist(), "motion_rad_s": MOTION_RESOLUTION_RAD_S}}
     worst = int(np.argmax(ratio))
     if ratio[worst] > RESIDUAL_RATIO_MAX:
         raise ResultRejected(
