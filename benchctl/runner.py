@@ -263,6 +263,7 @@ class Runner:
             self.event("run_resume" if self.resume else "run_start", procedure=self.procedure.name,
                        station=self.station.config.id, run=str(self.run_dir),
                        completed_mountings=completed)
+            self._warn_self_check()
             self._execute()
             status = "complete"
         except KeyboardInterrupt:
@@ -304,6 +305,16 @@ class Runner:
             self.writer.close()
             return result
         return self._multi_result(status, message)
+
+    def _warn_self_check(self) -> None:
+        """A station with a self-check schedule warns at run start when it is overdue or out of control."""
+        schedule = getattr(self.station.config, "self_check", None)
+        if schedule and self.store_path is not None:
+            from benchctl.control import run_start_warning
+
+            warning = run_start_warning(self.store_path, self.station.config.id, schedule)
+            if warning:
+                self.event("self_check_due", level="warning", **warning)
 
     def _finish_channels(self, status: str, message: str) -> None:
         """Stop every recorder and IMU; mark each DUT that was still recording complete or aborted."""
@@ -831,9 +842,10 @@ class Runner:
     # ------------------------------------------------------------------ solve and verdict
     def _solve(self, ch: DutChannel) -> RunResult:
         """Solve one DUT's recording, judge it, write its report and store it."""
-        from benchctl.solve import solve_recording
+        from benchctl.solve import SharedWork, solve_recording
 
         proc = self.procedure
+        shared = SharedWork()  # auto's FFT start is the fft comparison's, the noise analysis every method's
         ekf_history = None
         if "ekf" in proc.methods:  # the report plots the EKF's estimates over time
             from benchctl.calib.ekf import EstimateHistory
@@ -841,7 +853,8 @@ class Runner:
             ekf_history = EstimateHistory()
         try:
             recording = read_recording(ch.run_dir)
-            cal = solve_recording(recording, method=proc.methods[0], gauge=proc.gauge, history=ekf_history)
+            cal = solve_recording(recording, method=proc.methods[0], gauge=proc.gauge, history=ekf_history,
+                                  shared=shared)
             path = ch.run_dir / "calibration.yaml"
             cal.write(path)
             self.event("solved", ch=ch, method=proc.methods[0], file=str(path), residuals=dict(cal.residuals))
@@ -854,7 +867,8 @@ class Runner:
         comparisons = []
         for method in proc.methods[1:]:
             try:
-                other = solve_recording(recording, method=method, gauge=proc.gauge, history=ekf_history)
+                other = solve_recording(recording, method=method, gauge=proc.gauge, history=ekf_history,
+                                        shared=shared)
                 path = ch.run_dir / f"calibration-{method}.yaml"
                 other.write(path)
                 comparisons.append(other)
