@@ -105,7 +105,7 @@ def solve_recording(recording, method: str = "auto", gauge: str = "symmetric", i
         # the noise at rest of a multi-position recording is its poses' (and stops'). The linear bias drift only
         # when asked for: the random-walk test flags both peers' sessions, where a linear drift is not what the
         # biases do (README, deviations)
-        noise_analysis = analyse_noise(recording, kinds=("stop", "pose"))
+        noise_analysis = shared.get("noise at rest", lambda: analyse_noise(recording, kinds=("stop", "pose")))
         cal = solve_multipos(recording, gauge=gauge, g_sensitivity=g_sensitivity, drift=drift is True)
         cal.extra["pipeline"] = f"multipos ({misfit})" if misfit else "multipos"
     elif method == "fft":
