@@ -301,6 +301,7 @@ class Runner:
                 self.event("repair", level="warning", **repair,
                            message=f"{repair['file']}: {repair['removed_bytes']} byte(s) removed after its last "
                                    f"valid line ({repair['reason']})")
+            self._warn_self_check()
             if self.multi or len(self.channels[0].completed) < len(self.procedure.mountings):
                 self._execute()
             else:  # every mounting is on disk (a run cut while it was solved): only the solve is left
@@ -355,6 +356,16 @@ class Runner:
             fn(*args, **kwargs)
         except OSError as exc:
             log.warning("run bookkeeping not written: %s", exc)
+
+    def _warn_self_check(self) -> None:
+        """A station with a self-check schedule warns at run start when it is overdue or out of control."""
+        schedule = getattr(self.station.config, "self_check", None)
+        if schedule and self.store_path is not None:
+            from benchctl.control import run_start_warning
+
+            warning = run_start_warning(self.store_path, self.station.config.id, schedule)
+            if warning:
+                self.event("self_check_due", level="warning", **warning)
 
     def _finish_channels(self, status: str, message: str) -> None:
         """Stop every recorder and IMU; mark each DUT that was still recording complete or aborted."""
@@ -892,9 +903,10 @@ class Runner:
     # ------------------------------------------------------------------ solve and verdict
     def _solve(self, ch: DutChannel) -> RunResult:
         """Solve one DUT's recording, judge it, write its report and store it."""
-        from benchctl.solve import solve_recording
+        from benchctl.solve import SharedWork, solve_recording
 
         proc = self.procedure
+        shared = SharedWork()  # auto's FFT start is the fft comparison's, the noise analysis every method's
         ekf_history = None
         if "ekf" in proc.methods:  # the report plots the EKF's estimates over time
             from benchctl.calib.ekf import EstimateHistory
@@ -902,7 +914,8 @@ class Runner:
             ekf_history = EstimateHistory()
         try:
             recording = read_recording(ch.run_dir)
-            cal = solve_recording(recording, method=proc.methods[0], gauge=proc.gauge, history=ekf_history)
+            cal = solve_recording(recording, method=proc.methods[0], gauge=proc.gauge, history=ekf_history,
+                                  shared=shared)
             path = ch.run_dir / "calibration.yaml"
             cal.write(path)
             fsync_path(path)  # the result is on the disk before run.yaml gives its verdict
@@ -920,7 +933,8 @@ class Runner:
         comparisons = []
         for method in proc.methods[1:]:
             try:
-                other = solve_recording(recording, method=method, gauge=proc.gauge, history=ekf_history)
+                other = solve_recording(recording, method=method, gauge=proc.gauge, history=ekf_history,
+                                        shared=shared)
                 path = ch.run_dir / f"calibration-{method}.yaml"
                 other.write(path)
                 comparisons.append(other)

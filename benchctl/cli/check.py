@@ -18,6 +18,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", help="procedure file (benchctl-procedure/1) or station file (benchctl-station/1)")
     p.add_argument("--station", metavar="FILE", help="station whose limits the plan must keep (default: the "
                    "simulated station)")
+    p.add_argument("--json", action="store_true", help="print the procedure's bench time, predicted J's and "
+                   "problems as JSON (format benchctl-check/1, benchctl/planner/predict.py) instead of the text")
 
 
 def _fmt_s(seconds: float) -> str:
@@ -58,24 +60,34 @@ def describe_procedure(proc) -> str:
 
 
 def predicted_accuracy(proc) -> tuple[str, list[str]]:
-    """(text, problems): the Cramer-Rao bound of the plan (benchctl.calib.crlb.check_plan) with the paper's
-    noise (1e-3 per sample), and why the plan cannot calibrate, if it cannot."""
+    """(text, problems): the Cramer-Rao bound of the plan (benchctl.planner.predict: with the noise and model a
+    planned procedure says, else the paper's noise of 1e-3 per sample), and why the plan cannot calibrate, if it
+    cannot (a missed planned target among them)."""
     try:
-        from benchctl.calib.crlb import check_plan
+        from benchctl.planner.predict import predict
     except ImportError as exc:
         problem = f"the predicted accuracy could not be computed (the Cramer-Rao module does not import: {exc})"
         return f"  ! {problem}", [problem]
     try:
-        result = check_plan(proc)
+        report, result = predict(proc)
     except Exception as exc:  # noqa: BLE001 - a plan whose bound cannot be computed is not a checked plan
         problem = f"the predicted accuracy could not be computed ({type(exc).__name__}: {exc})"
         return f"  ! {problem}", [problem]
     units = {"accelerometer": ("", "rad", "m/s^2"), "gyroscope": ("", "rad", "rad/s")}
-    lines = ["  predicted accuracy (Cramer-Rao bound, RMS 1-sigma, noise 1e-3 per sample):"]
+    noise = report["noise"]
+    lines = [f"  predicted accuracy (Cramer-Rao bound, RMS 1-sigma, noise per sample accelerometer "
+             f"{max(noise['accelerometer']):.3g} m/s^2, gyroscope {max(noise['gyroscope']):.3g} rad/s; "
+             f"{noise['source']}):"]
     for triad, values in result.J.items():
         u = units.get(triad, ("", "", ""))
         lines.append(f"    {triad}: " + ", ".join(f"{k} {v:.3g}{' ' + unit if unit else ''}"
                                              for (k, v), unit in zip(values.items(), u)))
+    for t in report["targets"]:
+        lines.append(f"    target {t['label']}: predicted {t['predicted']:.3g} against {t['target']:.3g} "
+                     f"{t['unit']} {'met' if t['met'] else 'MISSED'}".rstrip())
+    if report["remount_s"] is not None:
+        lines.append(f"  bench time with remounting ({report['mountings']} x {report['remount_s']:g} s): "
+                     f"{_fmt_s(report['bench_time_s'])}")
     for problem in result.problems:
         lines.append(f"    ! {problem}")
     return "\n".join(lines), (list(result.problems) if not result.ok else [])
@@ -96,6 +108,22 @@ def describe_station(cfg) -> str:
     return "\n".join(lines)
 
 
+def _print_json(proc) -> int:
+    """``check --json``: the prediction report; exit 2 (and ``ok`` false) when the plan cannot calibrate."""
+    import json
+
+    from benchctl.errors import InputError
+    from benchctl.planner.predict import predict
+
+    try:
+        report, result = predict(proc)
+    except Exception as exc:  # noqa: BLE001 - a plan whose bound cannot be computed is not a checked plan
+        raise InputError(f"{proc.path}: the predicted accuracy could not be computed ({type(exc).__name__}: "
+                         f"{exc})") from exc
+    print(json.dumps(report, indent=2))
+    return 0 if result.ok else 2
+
+
 def run(args: argparse.Namespace) -> int:
     from benchctl.errors import InputError
     from benchctl.plan_check import bound_work_problems, station_plan_problems
@@ -110,17 +138,22 @@ def run(args: argparse.Namespace) -> int:
         return 0
     proc = load_procedure(path)
     station = load_station(args.station) if args.station else simulated_station_config()
-    print(describe_procedure(proc))
+    json_out = getattr(args, "json", False)
+    if not json_out:
+        print(describe_procedure(proc))
     problems = station_plan_problems(proc, station)
     if problems:
-        print(f"  ! the station {station.id} cannot run this plan:")
-        for problem in problems:
-            print(f"    ! {problem}")
+        if not json_out:
+            print(f"  ! the station {station.id} cannot run this plan:")
+            for problem in problems:
+                print(f"    ! {problem}")
         raise InputError(f"{problems[0]}" + (f" (and {len(problems) - 1} more, marked ! above)"
-                                             if len(problems) > 1 else ""))
+                                             if len(problems) > 1 and not json_out else ""))
     work = bound_work_problems(proc)
     if work:
         raise InputError(str(work[0]))
+    if json_out:
+        return _print_json(proc)
     text, problems = predicted_accuracy(proc)
     print(text)
     if problems:
