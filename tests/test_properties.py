@@ -323,6 +323,6 @@ def test_a_refused_number_is_exit_2_with_the_option_named(capsys):
     for command, name, _ in NUMBER_OPTIONS:
         argv = {"run": ["run", "p.yaml"], "check": ["check", "p.yaml"], "simulate": ["simulate", "p.yaml", "--out", "x"],
                 "solve": ["solve", "x"], "crlb": ["crlb", "p.yaml"], "imu": ["imu", "info"],
-                "table": ["table", "status"], "results": ["results", "show"]}.get(command, [command])
+                "table": ["table", "status"], "results": ["results", "show"], "plan": ["plan", "s.yaml", "--out", "p.yaml"]}.get(command, [command])
         assert main(argv + ([name, "nan"] if name.startswith("-") else ["nan"])) == 2
         assert f"{name}: expected a" in capsys.readouterr().err

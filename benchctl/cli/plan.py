@@ -19,19 +19,22 @@ import sys
 import time
 from pathlib import Path
 
+from benchctl.cli.common import number
+
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("spec", help="plan spec (benchctl-plan-spec/1)")
     p.add_argument("--out", required=True, metavar="PROCEDURE.yaml", help="procedure file to write")
     p.add_argument("--station", metavar="FILE", help="station whose table limits (max_rate, max_accel, "
                    "max_segment, max_run) bound the plan")
-    p.add_argument("--verify", type=int, default=0, metavar="N", help="Monte Carlo of N simulated and solved runs "
-                   "of the plan (default 0: none)")
-    p.add_argument("--jobs", type=int, default=None, metavar="N", help="--verify: local processes (default: every "
-                   "core)")
+    p.add_argument("--verify", type=number("--verify", low=0, high=100_000, integer=True), default=0, metavar="N",
+                   help="Monte Carlo of N simulated and solved runs of the plan (default 0: none)")
+    p.add_argument("--jobs", type=number("--jobs", low=1, high=1024, integer=True), default=None, metavar="N",
+                   help="--verify: local processes (default: every core)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="--verify: run the trials on this Dask scheduler "
                    "(e.g. tcp://10.0.0.5:8786) instead of local processes")
-    p.add_argument("--seed", type=int, default=1, help="--verify: seed of the first trial (default 1)")
+    p.add_argument("--seed", type=number("--seed", low=0, high=2**32 - 1, integer=True), default=1,
+                   help="--verify: seed of the first trial (default 1)")
     p.add_argument("--no-compare", action="store_true", help="skip the paper-shaped comparison")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
 
