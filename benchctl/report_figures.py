@@ -46,9 +46,26 @@ def _pyplot():
     return plt
 
 
+def _fixed_layout(fig) -> None:
+    """Margins and gaps in inches (room for the tick labels, axis labels and titles at the page's 9 pt font),
+    instead of ``tight_layout``, which lays every tick label out once more before the drawing does: it was
+    ~40 % of the page's drawing time (benchmarks/README_report.md)."""
+    w, h = fig.get_size_inches()
+    axes = [ax for ax in fig.axes if ax.get_visible()]
+    if not axes:
+        return
+    spec = axes[0].get_subplotspec()
+    rows, cols = spec.get_gridspec().get_geometry() if spec is not None else (1, 1)
+    left, right, bottom, top, gap_w, gap_h = 0.9, 0.15, 0.5, 0.35, 0.95, 0.6
+    ax_w = (w - left - right - gap_w * (cols - 1)) / cols
+    ax_h = (h - bottom - top - gap_h * (rows - 1)) / rows
+    fig.subplots_adjust(left=left / w, right=1 - right / w, bottom=bottom / h, top=1 - top / h,
+                        wspace=gap_w / ax_w, hspace=gap_h / ax_h)
+
+
 def _svg(fig) -> str:
     buf = io.StringIO()
-    fig.tight_layout()  # (bbox_inches="tight" draws the figure twice: ~2x the time on log axes)
+    _fixed_layout(fig)
     fig.savefig(buf, format="svg")
     import matplotlib.pyplot as plt
 
