@@ -139,6 +139,7 @@ class Runner:
         self.dut = dut
         self.resume = resume
         self.solve_at_end = solve
+        self._ekf_warmup = None  # the background compile of the EKF's kernel (calib/ekf_warmup.py)
         self.clock = station.clock
         config = station.config
         self.multi = bool(getattr(config, "multi", False))
@@ -264,6 +265,10 @@ class Runner:
                        station=self.station.config.id, run=str(self.run_dir),
                        completed_mountings=completed)
             self._warn_self_check()
+            if self.solve_at_end and "ekf" in self.procedure.methods:  # numba's compile while the bench records
+                from benchctl.calib import ekf_warmup
+
+                self._ekf_warmup = ekf_warmup.start_background()
             self._execute()
             status = "complete"
         except KeyboardInterrupt:
@@ -845,6 +850,11 @@ class Runner:
         from benchctl.solve import SharedWork, solve_recording
 
         proc = self.procedure
+        if self._ekf_warmup is not None:
+            from benchctl.calib import ekf_warmup
+
+            ekf_warmup.wait(self._ekf_warmup)  # the EKF solve below then loads the compiled kernel
+            self._ekf_warmup = None
         shared = SharedWork()  # auto's FFT start is the fft comparison's, the noise analysis every method's
         ekf_history = None
         if "ekf" in proc.methods:  # the report plots the EKF's estimates over time

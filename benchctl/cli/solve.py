@@ -89,8 +89,12 @@ def _solve_one(args: argparse.Namespace, run_dir: Path) -> int:
         history = None
         if args.method == "ekf":  # the report plots the EKF's estimates over time
             from benchctl.calib.ekf import EstimateHistory
+            from benchctl.calib.ekf_warmup import cache_is_warm
 
             history = EstimateHistory()
+            if not cache_is_warm():
+                print("benchctl solve: compiling the EKF's kernel once (about 20 s; "
+                      "'python -m benchctl.calib.ekf_warmup' does it ahead)", file=sys.stderr)
         cal = solve_recording(recording, args.method, args.gauge, args.init, lever, noise=args.noise,
                               g_sensitivity=args.g_sensitivity, drift=args.drift, temperature=args.temperature,
                               warn=lambda line: print(f"benchctl solve: warning: {line}", file=sys.stderr),
