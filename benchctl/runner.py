@@ -149,6 +149,7 @@ class Runner:
         self.dut = dut
         self.resume = resume
         self.solve_at_end = solve
+        self._ekf_warmup = None  # the background compile of the EKF's kernel (calib/ekf_warmup.py)
         self.clock = station.clock
         config = station.config
         self.multi = bool(getattr(config, "multi", False))
@@ -302,6 +303,10 @@ class Runner:
                            message=f"{repair['file']}: {repair['removed_bytes']} byte(s) removed after its last "
                                    f"valid line ({repair['reason']})")
             self._warn_self_check()
+            if self.solve_at_end and "ekf" in self.procedure.methods:  # numba's compile while the bench records
+                from benchctl.calib import ekf_warmup
+
+                self._ekf_warmup = ekf_warmup.start_background()
             if self.multi or len(self.channels[0].completed) < len(self.procedure.mountings):
                 self._execute()
             else:  # every mounting is on disk (a run cut while it was solved): only the solve is left
@@ -906,6 +911,11 @@ class Runner:
         from benchctl.solve import SharedWork, solve_recording
 
         proc = self.procedure
+        if self._ekf_warmup is not None:
+            from benchctl.calib import ekf_warmup
+
+            ekf_warmup.wait(self._ekf_warmup)  # the EKF solve below then loads the compiled kernel
+            self._ekf_warmup = None
         shared = SharedWork()  # auto's FFT start is the fft comparison's, the noise analysis every method's
         ekf_history = None
         if "ekf" in proc.methods:  # the report plots the EKF's estimates over time
