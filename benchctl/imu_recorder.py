@@ -11,7 +11,7 @@ from typing import Callable
 
 import numpy as np
 
-from benchctl.errors import RunAborted
+from benchctl.errors import BenchFault, RunAborted
 from benchctl.recording import RecordingWriter
 
 class ImuRecorder:
@@ -193,7 +193,7 @@ class ImuRecorder:
     def wait_after(self, t_mark: float | None, timeout_wall_s: float, check: Callable[[], None]) -> float:
         """The time of the first sample after ``t_mark`` (any sample if None), waiting for it if need be.
 
-        Raises RunAborted when no sample at all arrives for ``timeout_wall_s`` of wall time (the IMU went silent);
+        Raises BenchFault when no sample at all arrives for ``timeout_wall_s`` of wall time (the IMU went silent);
         an IMU whose samples still arrive, only late (a loaded host behind a fast virtual clock), is waited for:
         the deadline restarts with every sample that arrives."""
         deadline = time.monotonic() + timeout_wall_s
@@ -211,7 +211,8 @@ class ImuRecorder:
                     seen, deadline = self.n_samples, time.monotonic() + timeout_wall_s
             check()
             if time.monotonic() > deadline:
-                raise RunAborted(f"no IMU sample after t = {t_mark} s: none arrived for {timeout_wall_s} s of wall "
+                # the IMU went silent: the bench's fault (exit 3), not the DUT's
+                raise BenchFault(f"no IMU sample after t = {t_mark} s: none arrived for {timeout_wall_s} s of wall "
                                  "time")
 
     def mean_rate(self, t0: float, t1: float) -> float | None:

@@ -99,7 +99,11 @@ def solve_recording(recording, method: str = "auto", gauge: str = "symmetric", i
     if method == "multipos" or misfit:
         from benchctl.calib.multipos import solve_multipos
 
-        cal = solve_multipos(recording, gauge=gauge)
+        # the noise at rest of a multi-position recording is its poses' (and stops'). The linear bias drift only
+        # when asked for: the random-walk test flags both peers' sessions, where a linear drift is not what the
+        # biases do (README, deviations)
+        noise_analysis = shared.get("noise at rest", lambda: analyse_noise(recording, kinds=("stop", "pose")))
+        cal = solve_multipos(recording, gauge=gauge, g_sensitivity=g_sensitivity, drift=drift is True)
         cal.extra["pipeline"] = f"multipos ({misfit})" if misfit else "multipos"
     elif method == "fft":
         from benchctl.calib.mle import drift_intensities
@@ -166,7 +170,8 @@ def solve_recording(recording, method: str = "auto", gauge: str = "symmetric", i
             raise SolveError(f"{method}: the FFT refused the recording ({fft_refusal}) and the fallback, maximum "
                              f"likelihood from the nominal start, failed too: {exc}") from None
         cal.extra["pipeline"] = pipeline
-    cal.extra.setdefault("result_check", sanity.check_result(cal, noise_analysis))
+    if "result_check" not in cal.extra:  # multipos judges itself against its poses (calib.multipos.check_result)
+        cal.extra["result_check"] = sanity.check_result(cal, noise_analysis)
     if noise_analysis is not None:
         cal.noise = noise_analysis.to_dict()
     cal.extra["clipping"] = clip_report
