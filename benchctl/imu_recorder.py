@@ -11,7 +11,7 @@ from typing import Callable
 
 import numpy as np
 
-from benchctl.errors import RunAborted
+from benchctl.errors import BenchFault, RunAborted
 from benchctl.recording import RecordingWriter
 
 class ImuRecorder:
@@ -43,6 +43,7 @@ class ImuRecorder:
         self.error: BaseException | None = None
         self.gaps: list[tuple[float | None, float]] = []  # (last sample before, first sample after), IMU clock s
         self.n_samples = 0
+        self.n_arrived = 0  # every sample the driver delivered, written, paused or dropped (wait_after's progress)
         self.n_gaps = 0
         self.lost_samples = 0
         self.latest_t: float | None = None
@@ -124,6 +125,7 @@ class ImuRecorder:
         t = float(s.t) + self.time_offset_s
         arrival = self.clock.now() if self.clock is not None else None
         with self._cond:
+            self.n_arrived += 1
             self.last_sample = (t, s.accel, s.gyro)
             if arrival is not None:
                 offset = arrival - t
@@ -193,11 +195,11 @@ class ImuRecorder:
     def wait_after(self, t_mark: float | None, timeout_wall_s: float, check: Callable[[], None]) -> float:
         """The time of the first sample after ``t_mark`` (any sample if None), waiting for it if need be.
 
-        Raises RunAborted when no sample at all arrives for ``timeout_wall_s`` of wall time (the IMU went silent);
+        Raises BenchFault when no sample at all arrives for ``timeout_wall_s`` of wall time (the IMU went silent);
         an IMU whose samples still arrive, only late (a loaded host behind a fast virtual clock), is waited for:
         the deadline restarts with every sample that arrives."""
         deadline = time.monotonic() + timeout_wall_s
-        seen = self.n_samples
+        seen = self.n_arrived
         while True:
             with self._cond:
                 if self.latest_t is not None and (t_mark is None or self.latest_t > t_mark):
@@ -207,11 +209,12 @@ class ImuRecorder:
                         if t > t_mark:
                             return t
                 self._cond.wait(0.02)
-                if self.n_samples != seen:
-                    seen, deadline = self.n_samples, time.monotonic() + timeout_wall_s
+                if self.n_arrived != seen:  # paused samples too: a resumed recorder skips those before its start
+                    seen, deadline = self.n_arrived, time.monotonic() + timeout_wall_s
             check()
             if time.monotonic() > deadline:
-                raise RunAborted(f"no IMU sample after t = {t_mark} s: none arrived for {timeout_wall_s} s of wall "
+                # the IMU went silent: the bench's fault (exit 3), not the DUT's
+                raise BenchFault(f"no IMU sample after t = {t_mark} s: none arrived for {timeout_wall_s} s of wall "
                                  "time")
 
     def mean_rate(self, t0: float, t1: float) -> float | None:

@@ -12,6 +12,8 @@ Schema (``format: benchctl-procedure/1``)::
     description: "..."                   # optional
     sample_rate: 100 Hz                  # required (frequency)
     site: {gravity: 9.81, latitude_deg: 55.7, shaft_azimuth_deg: 0.0, earth_rate: false}   # optional
+    imu: {gyro_range: 500 deg/s, accel_range: 16 g}   # optional: the IMU's measurement range (check refuses a
+                                                      # spin at or beyond the gyro's)
     defaults: {accel: 1 rad/s^2, settle: 2 s}     # optional; per-step values override them
     mountings:                           # required, at least one
       - name: x-along-shaft              # required, unique
@@ -48,6 +50,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from benchctl.errors import InputError
 from benchctl.yamlpos import YamlDocument
 
 FORMAT = "benchctl-procedure/1"
@@ -56,9 +59,10 @@ from benchctl.solve import METHODS  # noqa: E402  auto, fft, ekf, mle: the solve
 GAUGES = ("symmetric", "upper-triangular")
 DEFAULT_ACCEL_RAD_S2 = 1.0
 DEFAULT_SETTLE_S = 2.0
+MAX_FILE_BYTES = 1 << 20  # a procedure is a few kB; anything near this is not one
 
 
-class ProcedureError(ValueError):
+class ProcedureError(InputError):
     """A procedure file that does not follow the schema; the message says file:line: key: what was expected."""
 
 
@@ -250,6 +254,7 @@ class Procedure:
     limits: Limits
     sha256: str
     path: Path | None = None
+    imu_range: dict = field(default_factory=dict)  # {gyroscope_rad_s, accelerometer_m_s2} as stated (imu:)
     planned: Any = None  # benchctl.planner.spec.Planned: what ``benchctl plan`` planned it for, when it did
 
     def plan(self) -> list[dict]:
@@ -331,8 +336,8 @@ def _show(value: Any) -> str:
     return repr(value) if not isinstance(value, (dict, list)) else type(value).__name__.replace("dict", "a mapping").replace("list", "a list")
 
 
-_TOP_KEYS = ("format", "name", "description", "sample_rate", "site", "defaults", "mountings", "solve", "limits",
-             "planned")
+_TOP_KEYS = ("format", "name", "description", "sample_rate", "site", "imu", "defaults", "mountings", "solve",
+             "limits", "planned")
 _SITE_KEYS = ("gravity", "latitude_deg", "shaft_azimuth_deg", "earth_rate")
 _TRIAD_KEYS = ("scale_error", "misalignment", "bias", "bias_std")
 
@@ -340,17 +345,9 @@ _TRIAD_KEYS = ("scale_error", "misalignment", "bias", "bias_std")
 def load_procedure(path: str | os.PathLike) -> Procedure:
     """Read and validate a procedure file; raises ProcedureError naming file, line and key."""
     path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise ProcedureError(f"{path}: cannot read the procedure file ({exc.strerror})") from None
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise ProcedureError(f"{path}: expected UTF-8 text ({exc.reason} at byte {exc.start})") from None
-    doc = YamlDocument(text, str(path), ProcedureError)
+    doc = YamlDocument.from_file(path, ProcedureError, what="procedure file", max_bytes=MAX_FILE_BYTES)
     proc = parse_procedure(doc)
-    return Procedure(**{**proc.__dict__, "sha256": hashlib.sha256(raw).hexdigest(), "path": path})
+    return Procedure(**{**proc.__dict__, "sha256": hashlib.sha256(doc.raw).hexdigest(), "path": path})
 
 
 def parse_procedure(doc: YamlDocument) -> Procedure:
@@ -367,6 +364,12 @@ def parse_procedure(doc: YamlDocument) -> Procedure:
         raise v.fail(("sample_rate",), "expected a frequency such as '100 Hz', got None")
 
     site = _parse_site(v, data.get("site"))
+    imu = v.mapping(data.get("imu") or {}, ("imu",), ("gyro_range", "accel_range"))
+    imu_range = {name: value for name, value in (
+        ("gyroscope_rad_s", v.quantity(imu, ("imu", "gyro_range"), "rate", check=lambda x: x > 0,
+                                       check_text="a range > 0 such as '500 deg/s'")),
+        ("accelerometer_m_s2", v.quantity(imu, ("imu", "accel_range"), "acceleration", check=lambda x: x > 0,
+                                          check_text="a range > 0 such as '16 g'"))) if value is not None}
 
     defaults = v.mapping(data.get("defaults") or {}, ("defaults",), ("accel", "settle"))
     default_accel = v.quantity(defaults, ("defaults", "accel"), "accel", default=DEFAULT_ACCEL_RAD_S2,
@@ -420,19 +423,20 @@ def parse_procedure(doc: YamlDocument) -> Procedure:
         planned = parse_planned(v, data["planned"])
     return Procedure(name=name, description=description, sample_rate_hz=sample_rate, site=site,
                      mountings=tuple(mountings), methods=tuple(methods), gauge=gauge, limits=limits, sha256="",
-                     path=None, planned=planned)
+                     path=None, imu_range=imu_range, planned=planned)
 
 
 def _parse_site(v: _Validator, raw: Any) -> dict:
     site = v.mapping(raw or {}, ("site",), _SITE_KEYS)
-    gravity = v.quantity(site, ("site", "gravity"), "acceleration", default=9.81, check=lambda x: x > 0,
-                         check_text="a gravity > 0 m/s^2")
+    gravity = v.quantity(site, ("site", "gravity"), "acceleration", default=9.81, check=lambda x: 9.7 <= x <= 9.9,
+                         check_text="the local gravity in m/s^2 (9.7 to 9.9)")
     latitude = site.get("latitude_deg")
     if latitude is not None and (not _is_number(latitude) or not -90 <= latitude <= 90):
         raise v.fail(("site", "latitude_deg"), f"expected a latitude in degrees, -90 to 90, got {_show(latitude)}")
     azimuth = site.get("shaft_azimuth_deg")
-    if azimuth is not None and (not _is_number(azimuth) or not math.isfinite(azimuth)):
-        raise v.fail(("site", "shaft_azimuth_deg"), f"expected degrees clockwise from North, got {_show(azimuth)}")
+    if azimuth is not None and (not _is_number(azimuth) or not -360 <= azimuth <= 360):
+        raise v.fail(("site", "shaft_azimuth_deg"), f"expected degrees clockwise from North (-360 to 360), got "
+                                                    f"{_show(azimuth)}")
     earth_rate = site.get("earth_rate", False)
     if earth_rate is None:
         earth_rate = False

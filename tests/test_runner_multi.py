@@ -64,7 +64,9 @@ def test_four_imus_one_disconnected_aborts_only_its_dut_then_resume_finishes_it(
     hook = Hook(2, lambda st: st.imus[2].emulator.disconnect())
     result, snapshot, _ = _run_multi(short_procedure, run, hook=hook)
     assert hook.fired and snapshot.idle and snapshot.rate_rad_s == 0.0
-    assert result.status == "aborted" and result.exit_code == EXIT_ABORTED
+    # the IMU's own fault is the bench's (exit 3), for its DUT and so for the run; the others' verdicts stand
+    assert result.status == "aborted" and result.exit_code == EXIT_BENCH_FAULT and result.resumable
+    assert [d.exit_code for d in result.duts] == [EXIT_PASS, EXIT_PASS, EXIT_BENCH_FAULT, EXIT_PASS]
     assert [d.position for d in result.duts] == ["P1", "P2", "P3", "P4"]
     assert [d.status for d in result.duts] == ["complete", "complete", "aborted", "complete"], \
         [(d.position, d.message) for d in result.duts]
@@ -161,21 +163,23 @@ def test_cli_run_with_two_imus_json_then_solve_each_dut(tmp_path, capsys):
         _assert_within_own_sigma(run / d["serial"])
 
 
-@pytest.mark.parametrize("status, codes, verdicts, code, verdict", [
-    ("complete", [0, 0, 0], ["PASS", "MARGINAL", "PASS"], EXIT_PASS, "MARGINAL"),
-    ("complete", [0, 1, 0], ["PASS", "FAIL", "PASS"], EXIT_FAIL, "FAIL"),
-    ("aborted", [0, 2, 0], ["PASS", None, "PASS"], EXIT_ABORTED, None),   # one DUT aborted, the others pass
-    ("aborted", [1, 2], ["FAIL", None], EXIT_ABORTED, None),             # aborted outranks FAIL: resume first
-    ("complete", [0, 3], ["PASS", None], EXIT_BENCH_FAULT, None),        # a result nowhere kept: the bench's fault
-    ("aborted", [0, 0], [None, None], EXIT_ABORTED, None),               # the run stopped (table fault, Ctrl-C)
+@pytest.mark.parametrize("codes, run_code, verdicts, code, verdict", [
+    ([0, 0, 0], None, ["PASS", "MARGINAL", "PASS"], EXIT_PASS, "MARGINAL"),
+    ([0, 1, 0], None, ["PASS", "FAIL", "PASS"], EXIT_FAIL, "FAIL"),
+    ([0, 2, 0], EXIT_ABORTED, ["PASS", None, "PASS"], EXIT_ABORTED, None),  # one DUT aborted, the others pass
+    ([1, 2], EXIT_ABORTED, ["FAIL", None], EXIT_ABORTED, None),            # aborted outranks FAIL: resume first
+    ([0, 3, 0], EXIT_ABORTED, ["PASS", None, "PASS"], EXIT_BENCH_FAULT, None),  # its IMU failed: the bench's
+    ([0, 0], EXIT_BENCH_FAULT, [None, None], EXIT_BENCH_FAULT, None),      # the run stopped: a table fault
+    ([0, 0], EXIT_ABORTED, [None, None], EXIT_ABORTED, None),              # the run stopped: Ctrl-C
 ])
-def test_run_exit_code_is_the_worst_duts(status, codes, verdicts, code, verdict):
-    assert run_exit_code(status, codes) == code and run_verdict(verdicts) == verdict
+def test_run_exit_code_is_the_worst_duts(codes, run_code, verdicts, code, verdict):
+    assert run_exit_code(codes, run_code) == code and run_verdict(verdicts) == verdict
 
 
 def test_cli_one_dut_aborted_others_pass_exits_2_with_each_duts_code(tmp_path, capsys, monkeypatch):
-    """What a line script sees when one IMU of a fixture is pulled mid-run: exit 2 (resume the run), and in
-    --json's result the DUT that passed with exit_code 0 and its verdict, the aborted one with 2 and why."""
+    """What a line script sees when one IMU of a fixture is pulled mid-run: exit 3 (the bench's fault: the IMU
+    failed, not the DUT's calibration; resume the run), and in --json's result the DUT that passed with exit_code 0
+    and its verdict, the aborted one with 3 and why."""
     import benchctl.cli.run as cli_run
     import benchctl.station
     from benchctl.cli import main
@@ -205,10 +209,11 @@ def test_cli_one_dut_aborted_others_pass_exits_2_with_each_duts_code(tmp_path, c
                  "--store", "none"])
     result = json.loads(capsys.readouterr().out.splitlines()[-1])
     assert PullingReporter.hook.fired
-    assert code == EXIT_ABORTED and result["exit_code"] == EXIT_ABORTED and result["status"] == "aborted"
+    assert code == EXIT_BENCH_FAULT and result["exit_code"] == EXIT_BENCH_FAULT and result["status"] == "aborted"
     p1, p2 = result["duts"]
     assert (p1["position"], p1["status"], p1["verdict"], p1["exit_code"]) == ("P1", "complete", "PASS", EXIT_PASS)
-    assert (p2["position"], p2["status"], p2["verdict"], p2["exit_code"]) == ("P2", "aborted", None, EXIT_ABORTED)
+    assert (p2["position"], p2["status"], p2["verdict"], p2["exit_code"]) == ("P2", "aborted", None,
+                                                                              EXIT_BENCH_FAULT)
     assert "IMU" in p2["message"]
     index = yaml.safe_load((run / "run.yaml").read_text())
     assert [(d["status"], d["verdict"]) for d in index["duts"]] == [("complete", "PASS"), ("aborted", None)]
