@@ -73,6 +73,8 @@ class LagWatch:
         self._thread = threading.Thread(target=self._watch, name="lag-watch", daemon=True)
 
     def __enter__(self):
+        self._read_cpu()  # the main thread's earlier work (imports, earlier runs) is not this run's
+        self._cpu_at_start = {tid: seconds for tid, (_, seconds) in self._cpu_by_tid.items()}
         self._thread.start()
         return self
 
@@ -88,18 +90,21 @@ class LagWatch:
                 if rec is not None and rec.latest_t is not None and ch.active and not rec.paused:
                     lag = rec.imu_time_of(now) - rec.latest_t
                     self.max_lag[ch.index] = max(self.max_lag.get(ch.index, 0.0), lag)
-            names = {t.native_id: t.name for t in threading.enumerate()}
-            for tid in os.listdir("/proc/self/task"):
-                try:
-                    fields = Path(f"/proc/self/task/{tid}/stat").read_text().rsplit(")", 1)[1].split()
-                except OSError:
-                    continue
-                self._cpu_by_tid[int(tid)] = (names.get(int(tid), "other"),
-                                              (int(fields[11]) + int(fields[12])) / TICKS)
+            self._read_cpu()
+
+    def _read_cpu(self) -> None:
+        names = {t.native_id: t.name for t in threading.enumerate()}
+        for tid in os.listdir("/proc/self/task"):
+            try:
+                fields = Path(f"/proc/self/task/{tid}/stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            self._cpu_by_tid[int(tid)] = (names.get(int(tid), "other"), (int(fields[11]) + int(fields[12])) / TICKS)
 
     def cpu_by_kind(self) -> dict[str, float]:
         out: dict[str, float] = {}
-        for name, seconds in self._cpu_by_tid.values():
+        for tid, (name, seconds) in self._cpu_by_tid.items():
+            seconds -= self._cpu_at_start.get(tid, 0.0)
             kind = ("emulated MTis" if name.startswith("xsens-emulator") else
                     "recorders (driver read, recording write)" if name.startswith("imu-recorder") else
                     "runner, table and the rest")
