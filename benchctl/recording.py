@@ -393,7 +393,13 @@ def _read_numbers_arrow(path: Path, ncol: int) -> np.ndarray | None:
         return None
     data = np.empty((table.num_rows, ncol))
     for j, column in enumerate(table.columns):
-        data[:, j] = column.to_numpy()
+        row = 0
+        for chunk in column.chunks:  # the float64 values buffer as it is: to_numpy() would import pandas (~1 s)
+            if chunk.null_count:
+                return None
+            n = len(chunk)
+            data[row:row + n, j] = np.frombuffer(chunk.buffers()[1], np.float64, n, 8 * chunk.offset)
+            row += n
     return data
 
 

@@ -521,14 +521,14 @@ def solve_fft(recording, gauge: str = "symmetric", lever_arm: bool | str = "auto
     off = 10 + (3 if lever else 0)
     g_test = None
     if g_sensitivity is not False:
-        from scipy.stats import chi2 as chi2_dist
+        from scipy.special import chdtri  # chi2.isf's own kernel, without importing scipy.stats
 
         model_g = _FeatureModel(feats, g, sigma_f, sigma_w, axes, lever, C_ns_fn, omega_n, g_sens=True)
         with_g = lambda v: np.insert(v, off + 12, np.zeros(9))  # noqa: E731  (G = 0 after b_w)
         xg, Jg, resg, conv_g = _polish(model_g, with_g(x), refine)
         chi_0 = float(np.sum(model_g.residuals(with_g(x)) ** 2))  # the model without G on the same features
         lr = chi_0 - float(resg @ resg)
-        crit = float(chi2_dist.isf(G_TEST_ALPHA, 9))
+        crit = float(chdtri(9, G_TEST_ALPHA))
         keep = g_sensitivity is True or lr > crit
         g_test = {"test": f"feature chi-square drop against chi2(9) at level {G_TEST_ALPHA:g}", "lr": lr,
                   "critical": crit, "added": bool(keep)}

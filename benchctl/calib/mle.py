@@ -223,7 +223,7 @@ def solve_mle(recording, init: Calibration | None = None, gauge: str = "symmetri
     g_test = None
     if g_sensitivity == "auto" and has_spin:
         # likelihood-ratio test of the g-sensitivity at the base optimum (module docstring)
-        from scipy.stats import chi2
+        from scipy.special import chdtri  # chi2.isf's own kernel, without importing scipy.stats
 
         m_g = model.with_options(g_sensitivity=True)
         st_g = m_g.adapt_state(fit.state)
@@ -234,7 +234,7 @@ def solve_mle(recording, init: Calibration | None = None, gauge: str = "symmetri
             D = np.sqrt(np.diag(A))
             D[D == 0] = 1.0
             score = float((g / D) @ np.linalg.solve(A / np.outer(D, D) + 1e-12 * np.eye(len(D)), g / D))
-            crit = float(chi2.isf(G_TEST_ALPHA, 9))
+            crit = float(chdtri(9, G_TEST_ALPHA))
             g_test = {"test": f"likelihood ratio against chi2(9) at level {G_TEST_ALPHA:g}", "score": score,
                       "critical": crit, "added": False}
             if score > 0.5 * crit:

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import minimize_scalar, nnls
-from scipy.stats import chi2
+from scipy.special import chdtrc  # chi2.sf's own kernel (scipy.stats would cost ~0.5 s of import)
 
 DRIFT_TEST_ALPHA = 0.01
 FLICKER = np.sqrt(2 * np.log(2) / np.pi)  # Allan deviation floor of flicker noise: 0.664 B
@@ -177,7 +177,7 @@ def random_walk_mle(blocks: list[_StopBlocks], sigma: np.ndarray):
 
 def drift_p_value(lr: float) -> float:
     """P(LR > lr) under no drift: 1/2 chi^2_0 + 1/2 chi^2_1 (module docstring)."""
-    return 1.0 if lr <= 0 else 0.5 * float(chi2.sf(lr, 1))
+    return 1.0 if lr <= 0 else 0.5 * float(chdtrc(1, lr))
 
 
 def white_sigma(pieces: list[np.ndarray]) -> np.ndarray:
