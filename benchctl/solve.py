@@ -107,6 +107,8 @@ def solve_recording(recording, method: str = "auto", gauge: str = "symmetric", i
         # biases do (README, deviations)
         noise_analysis = shared.get("noise at rest", lambda: analyse_noise(recording, kinds=("stop", "pose")))
         cal = solve_multipos(recording, gauge=gauge, g_sensitivity=g_sensitivity, drift=drift is True)
+        if noise_analysis is not None:  # raw data in any unit (imu_tk's counts): the noise section is SI
+            noise_analysis = noise_analysis.calibrated(cal.S_f, cal.S_w)
         cal.extra["pipeline"] = f"multipos ({misfit})" if misfit else "multipos"
     elif method == "fft":
         cal = solve_fft(recording, gauge=gauge, lever_arm=lever_arm, g_sensitivity=g_sensitivity)
@@ -155,6 +157,9 @@ def solve_recording(recording, method: str = "auto", gauge: str = "symmetric", i
         cal.extra["result_check"] = sanity.check_result(cal, noise_analysis)
     if noise_analysis is not None:
         cal.noise = noise_analysis.to_dict()
+        if cal.extra.get("gyroscope_calibrated") is False:  # no gyro scale: its noise has no SI figure to give
+            del cal.noise["gyroscope"]
+            cal.noise["source"] += "; gyroscope: not calibrated, so no noise figures in rad/s"
     cal.extra["clipping"] = clip_report
     if warnings:
         cal.extra["warnings"] = warnings

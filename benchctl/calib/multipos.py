@@ -69,6 +69,7 @@ RESOLUTION_SI = np.array([1e-6, 1e-6, 1e-6, 1e-8, 1e-8, 1e-8])
 # path by what a gyro noise of ~2e-5 rad/s per sample would (noise-free simulations); MEMS and tactical gyros at
 # 100 Hz show 1e-4 rad/s and more per sample: the motion groups are judged at the gyro noise floored here
 MOTION_RESOLUTION_RAD_S = 1e-5
+MIN_REDUNDANCY = 1.0  # degrees of freedom a motion group must leave over for its residuals to be judged
 
 
 class MultiposResult:
@@ -516,14 +517,18 @@ def _pose_noise(exp, poses_seg):
 
 def _group_chi2(model: Model, r, J) -> dict:
     """Per residual group (chi-square at the current noise scales, degrees of freedom: rows minus the trace of
-    the hat matrix over them)."""
+    the hat matrix over them, at least 1; that redundancy itself, which may be near 0)."""
     A = J.T @ J
     D = np.sqrt(np.diag(A))
     D[D == 0] = 1.0
     Js = J / D
     H_diag = np.einsum("ij,jk,ik->i", Js, np.linalg.pinv(Js.T @ Js, hermitian=True), Js)
-    return {name: (float(r[rows] @ r[rows]), max(len(rows) - float(H_diag[rows].sum()), 1.0))
-            for name, rows in model.groups().items() if len(rows)}
+    out = {}
+    for name, rows in model.groups().items():
+        if len(rows):
+            redundancy = len(rows) - float(H_diag[rows].sum())
+            out[name] = (float(r[rows] @ r[rows]), max(redundancy, 1.0), redundancy)
+    return out
 
 
 CHANNELS = ("accelerometer x", "accelerometer y", "accelerometer z", "gyroscope x", "gyroscope y", "gyroscope z")
@@ -552,14 +557,20 @@ def check_result(prep: Prepared, st: State, r, J, scales: dict) -> dict:
     # at the gyro noise of the model (the variance components undone), floored at MOTION_RESOLUTION_RAD_S
     sigma_w = np.asarray(model.sigma_w, float)
     to_floor = float(np.max(sigma_w / np.maximum(sigma_w, MOTION_RESOLUTION_RAD_S * raw_per_si[3:])))
+    # a group the fit matches exactly (redundancy under MIN_REDUNDANCY: a Ferraris plan's three rotations fix the
+    # gyro's nine terms) has no residual to judge: said in the figures, not tested
     motion = {name: to_floor * float(np.sqrt(chi * scales.get(name, 1.0) ** 2 / dof))
-              for name, (chi, dof) in groups.items() if name in ("rotation", "transport")}
-    means = {name: float(np.sqrt(chi * scales.get(name, 1.0) ** 2 / dof)) for name, (chi, dof) in groups.items()
+              for name, (chi, dof, red) in groups.items()
+              if name in ("rotation", "transport") and red >= MIN_REDUNDANCY}
+    untested = [name for name, (_, _, red) in groups.items()
+                if name in ("rotation", "transport") and red < MIN_REDUNDANCY]
+    means = {name: float(np.sqrt(chi * scales.get(name, 1.0) ** 2 / dof)) for name, (chi, dof, _) in groups.items()
              if name.startswith("pose")}
     out = {"test": f"per channel residual RMS per pose sample / white noise in the poses <= {RESIDUAL_RATIO_MAX:g}; "
                    f"per motion group whitened RMS per degree of freedom at the gyro noise <= {MOTION_RATIO_MAX:g}",
            "ratio": ratio.tolist(), "residual_std": resid.tolist(), "white_noise_std": white[:n_ch].tolist(),
            "motion_ratio": motion, "pose_mean_ratio": means,
+           "untested": [f"{name}: no redundancy (the fit matches it exactly)" for name in untested],
            "resolution": {"pose_si": RESOLUTION_SI.tolist(), "motion_rad_s": MOTION_RESOLUTION_RAD_S}}
     worst = int(np.argmax(ratio))
     if ratio[worst] > RESIDUAL_RATIO_MAX:
@@ -582,7 +593,7 @@ def _group_scales(model: Model, r, J, scales: dict) -> bool:
     """Update the noise multipliers of residual groups whose chi-square exceeds its GROUP_TEST point
     (:func:`_group_chi2`). Returns whether any changed by > 2 %."""
     changed = False
-    for name, (chi, dof) in _group_chi2(model, r, J).items():
+    for name, (chi, dof, _) in _group_chi2(model, r, J).items():
         old = scales.get(name, 1.0)
         if chi > chi2.ppf(GROUP_TEST, dof) or old > 1.0:
             new = old * np.sqrt(max(chi / dof, 1.0 / old**2))

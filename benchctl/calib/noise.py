@@ -27,7 +27,7 @@ noise with nothing modelled (DESIGN.md section 8 ``noise``; IEEE Std 952 / 1293 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.optimize import minimize_scalar, nnls
@@ -60,6 +60,26 @@ class NoiseAnalysis:
         """The triad's random-walk intensity (per sqrt(s)) when the drift test found one, else 0."""
         d = self.drift.get(triad, {})
         return float(d["intensity"]) if d.get("significant") else 0.0
+
+    def calibrated(self, S_f: np.ndarray, S_w: np.ndarray) -> "NoiseAnalysis":
+        """The same analysis in calibrated units (m/s^2, rad/s) of raw data in any unit (counts): each std-like
+        figure of channel i through the scale matrices, sqrt(sum_j S_ij^2 x_j^2) (the channels' noises
+        independent); the drift test's statistics are unit-free, its intensity scales with the triad's RMS gain."""
+        S2 = np.zeros((6, 6))
+        S2[:3, :3], S2[3:, 3:] = np.asarray(S_f, float) ** 2, np.asarray(S_w, float) ** 2
+
+        def through(x):
+            return np.sqrt(np.asarray(x, float) ** 2 @ S2.T)
+
+        drift = {}
+        for i, triad in enumerate(TRIADS):
+            d = dict(self.drift.get(triad, {}))
+            if "intensity" in d:
+                d["intensity"] = float(d["intensity"]) * float(np.sqrt(S2[3 * i:3 * i + 3].sum() / 3.0))
+            drift[triad] = d
+        return replace(self, sigma=through(self.sigma), white_density=through(self.white_density),
+                       bias_instability=through(self.bias_instability), random_walk=through(self.random_walk),
+                       allan_deviation=through(self.allan_deviation), drift=drift)
 
     def to_dict(self) -> dict:
         """The result file's ``noise`` section (DESIGN.md section 8), with the Allan table and the drift test."""
