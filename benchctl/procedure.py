@@ -11,7 +11,7 @@ Schema (``format: benchctl-procedure/1``)::
     name: paper-T40                      # required
     description: "..."                   # optional
     sample_rate: 100 Hz                  # required (frequency)
-    site: {gravity: 9.81, latitude_deg: 55.7, shaft_azimuth_deg: 0.0, earth_rate: false}   # optional
+    site: {gravity: 9.81, latitude_deg: 55.7, shaft_azimuth_deg: 0.0, earth_rate: false}   # optional; shaft: vertical
     defaults: {accel: 1 rad/s^2, settle: 2 s}     # optional; per-step values override them
     mountings:                           # required, at least one
       - name: x-along-shaft              # required, unique
@@ -333,7 +333,7 @@ def _show(value: Any) -> str:
 
 _TOP_KEYS = ("format", "name", "description", "sample_rate", "site", "defaults", "mountings", "solve", "limits",
              "planned")
-_SITE_KEYS = ("gravity", "latitude_deg", "shaft_azimuth_deg", "earth_rate")
+_SITE_KEYS = ("gravity", "latitude_deg", "shaft_azimuth_deg", "earth_rate", "shaft")
 _TRIAD_KEYS = ("scale_error", "misalignment", "bias", "bias_std")
 
 
@@ -443,8 +443,14 @@ def _parse_site(v: _Validator, raw: Any) -> dict:
             if value is None:
                 raise v.fail(("site",), f"earth_rate is true but {key!r} is missing; expected it (deg) to model "
                                         "the Earth rate")
-    return {"gravity": gravity, "latitude_deg": None if latitude is None else float(latitude),
-            "shaft_azimuth_deg": None if azimuth is None else float(azimuth), "earth_rate": earth_rate}
+    out = {"gravity": gravity, "latitude_deg": None if latitude is None else float(latitude),
+           "shaft_azimuth_deg": None if azimuth is None else float(azimuth), "earth_rate": earth_rate}
+    shaft = site.get("shaft")
+    if shaft is not None:  # DESIGN.md 8: the table axis horizontal (default) or vertical
+        if shaft not in ("horizontal", "vertical"):
+            raise v.fail(("site", "shaft"), f"expected 'horizontal' or 'vertical', got {_show(shaft)}")
+        out["shaft"] = shaft
+    return out
 
 
 def _is_number(value: Any) -> bool:

@@ -55,6 +55,9 @@ def simulate_plan(plan: str, seed: int = 1, grade: str = "mems", sigma_f: float 
                                         noise=noise, G=G, geometry_rng=geometry, **plan_options)
     elif plan == "ferraris":
         run = motion.ferraris_plan(errors, site, rng, sample_rate_hz=sample_rate_hz, noise=noise, G=G, **plan_options)
+    elif "procedure" in plan_options:  # a vertical-shaft procedure's own steps (its bound: multipos_crlb)
+        run = motion.vertical_table_steps(errors, site, rng, procedure_steps(plan_options.pop("procedure")),
+                                          sample_rate_hz=sample_rate_hz, noise=noise, G=G, **plan_options)
     else:
         run = motion.vertical_table_plan(errors, site, rng, sample_rate_hz=sample_rate_hz,
                                          table_feedback=table_feedback, noise=noise, G=G, **plan_options)
@@ -90,6 +93,14 @@ def simulate_plan(plan: str, seed: int = 1, grade: str = "mems", sigma_f: float 
                               source={"simulation": meta["simulation"], "created": meta["created"]})
     truth.extra = {"sigma_f": sigma_f, "sigma_w": sigma_w}
     return recording, truth
+
+
+def procedure_steps(procedure) -> list:
+    """A procedure's mountings as ``sim.multipos.vertical_table_steps`` takes them: (axis up, step dicts)."""
+    return [(m.axis, [{"kind": "spin" if hasattr(st, "rate_rad_s") else "stop", "duration_s": st.duration_s,
+                       "settle_s": st.settle_s, "rate_rad_s": getattr(st, "rate_rad_s", 0.0),
+                       "accel_rad_s2": getattr(st, "accel_rad_s2", None)} for st in m.steps])
+            for m in procedure.mountings]
 
 
 def monte_carlo_trial(plan: str, seed: int, g_sensitivity: bool = False, **simulate_options) -> dict:

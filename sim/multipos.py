@@ -223,14 +223,9 @@ def vertical_table_plan(errors: SensorErrors, site: Site, rng: np.random.Generat
         for direction in (1.0, -1.0):
             s0, s1 = tl.hold(stop_s, kind="stop", mounting=m)
             table_t.append([s0, s1]), table_angle.append([angle, angle])
-            up_body = tl.C.T @ z
             turn = direction * 2 * np.pi * turns
             secs = abs(turn) / rate_rad_s * 1.3
-            k0 = tl.k
-            m0, m1 = tl.move(turn * up_body, secs, profile="ramp")
-            n = tl.k - k0
-            frac, _ = _smooth_ramp(np.arange(1, n + 1) / (n + 1), (n + 1) / sample_rate_hz)
-            table_t.append(list(np.arange(k0, tl.k) / sample_rate_hz)), table_angle.append(list(angle + turn * frac))
+            m0, m1 = _table_turn(tl, turn, secs, table_t, table_angle, angle)
             angle += turn
             tl.segments.append(dict(kind="spin", mounting=m, start=m0 + 0.3 * secs, end=m1 - 0.3 * secs,
                                     rate=direction * rate_rad_s))
@@ -238,13 +233,69 @@ def vertical_table_plan(errors: SensorErrors, site: Site, rng: np.random.Generat
         table_t.append([s0, s1]), table_angle.append([angle, angle])
         tl.hold(1.0, kind=None)
     t, f, w, att = _sense(tl, errors, site, rng, noise, G)
-    table = None
-    if table_feedback:
-        tt = np.concatenate([np.asarray(x, float) for x in table_t])
-        ta = np.concatenate([np.asarray(x, float) for x in table_angle])
-        keep = np.concatenate([[True], np.diff(tt) > 0])
-        table = np.column_stack([tt[keep], ta[keep], np.gradient(ta[keep], tt[keep])])
+    table = _table_feedback(table_t, table_angle) if table_feedback else None
     return MotionRun(t, f, w, tl.segments, errors, site, att, table=table, G=G)
+
+
+def _table_turn(tl: _Timeline, turn: float, secs: float, table_t: list, table_angle: list, angle: float):
+    """Turn the table by ``turn`` (rad) about the vertical in ``secs`` (smooth ramp profile), its feedback angle
+    appended per sample; returns the move's (start, end) times."""
+    up_body = tl.C.T @ np.array([0.0, 0.0, 1.0])
+    k0 = tl.k
+    m0, m1 = tl.move(turn * up_body, secs, profile="ramp")
+    n = tl.k - k0
+    frac, _ = _smooth_ramp(np.arange(1, n + 1) / (n + 1), (n + 1) / tl.fs)
+    table_t.append(list(np.arange(k0, tl.k) / tl.fs)), table_angle.append(list(angle + turn * frac))
+    return m0, m1
+
+
+def _table_feedback(table_t: list, table_angle: list) -> np.ndarray:
+    tt = np.concatenate([np.asarray(x, float) for x in table_t])
+    ta = np.concatenate([np.asarray(x, float) for x in table_angle])
+    keep = np.concatenate([[True], np.diff(tt) > 0])
+    return np.column_stack([tt[keep], ta[keep], np.gradient(ta[keep], tt[keep])])
+
+
+def vertical_table_steps(errors: SensorErrors, site: Site, rng: np.random.Generator, mountings,
+                         sample_rate_hz: float = 100.0, noise: bool = True, G: np.ndarray | None = None,
+                         fixture_deg: float = 0.5) -> MotionRun:
+    """A table turning about the vertical through a procedure's steps: ``mountings`` is a list of (axis up:
+    '+x' ... '-z', a 3-vector or None for a random one; steps: dicts with kind 'stop' or 'spin', duration_s,
+    settle_s, and for a spin rate_rad_s, accel_rad_s2). A stop holds settle_s + duration_s (the segment its
+    duration); a spin is one smooth turn (ramp profile) of the angle the table turns through its ramp up, settle
+    and hold, lasting those and its ramp down, its segment the hold. The table feedback in ``table``."""
+    G = np.zeros((3, 3)) if G is None else np.asarray(G, float)
+    tl = _Timeline(sample_rate_hz, np.eye(3))
+    table_t, table_angle, angle = [], [], 0.0
+    z = np.array([0.0, 0.0, 1.0])
+    for m, (name, steps) in enumerate(mountings, start=1):
+        if name is None:
+            a = random_attitude(rng)[2]
+        elif isinstance(name, str):
+            a = (1.0 if name[0] == "+" else -1.0) * np.eye(3)["xyz".index(name[1])]
+        else:
+            a = np.asarray(name, float) / np.linalg.norm(name)
+        tilt = Rotation.from_rotvec(np.radians(fixture_deg) * rng.standard_normal(3)).as_matrix()
+        tl.C = _exp(np.array([0, 0, rng.uniform(0, 2 * np.pi)]))[0] @ Rotation.align_vectors(
+            z[None], (tilt @ a)[None])[0].as_matrix()
+        tl.hold(1.0, kind=None)
+        for step in steps:
+            settle, duration = float(step.get("settle_s", 0.0)), float(step["duration_s"])
+            if step["kind"] == "stop":
+                s0, _ = tl.hold(settle, kind=None)
+                _, s1 = tl.hold(duration, kind="stop", mounting=m)
+                table_t.append([s0, s1]), table_angle.append([angle, angle])
+                continue
+            rate = float(step["rate_rad_s"])
+            ramp = abs(rate) / float(step.get("accel_rad_s2") or 1.0)
+            secs = 2 * ramp + settle + duration
+            turn = rate * (ramp + settle + duration)
+            m0, m1 = _table_turn(tl, turn, secs, table_t, table_angle, angle)
+            angle += turn
+            tl.segments.append(dict(kind="spin", mounting=m, start=m0 + ramp + settle, end=m1 - ramp, rate=rate))
+        tl.hold(1.0, kind=None)
+    t, f, w, att = _sense(tl, errors, site, rng, noise, G)
+    return MotionRun(t, f, w, tl.segments, errors, site, att, table=_table_feedback(table_t, table_angle), G=G)
 
 
 def standard_gravity() -> float:

@@ -80,11 +80,14 @@ def require_observable(result: CrlbResult) -> None:
 
 def procedure_misfit(procedure) -> str | None:
     """Why ``benchctl solve --method auto`` would solve a procedure's recording with the multi-position solver
-    (a spin of fewer than two revolutions), None when it would use the turntable solvers."""
+    (a vertical shaft, a spin of fewer than two revolutions), None when it would use the turntable solvers."""
     from benchctl.calib.experiment import experiment_from_procedure
     from benchctl.calib.experiment import MIN_REVOLUTIONS
 
-    for seg in experiment_from_procedure(procedure).segments:
+    exp = experiment_from_procedure(procedure)
+    if exp.site.shaft != "horizontal":
+        return f"{exp.site.shaft} shaft"
+    for seg in exp.segments:
         if seg.kind == "spin" and abs(seg.rate or 0.0) * (seg.n - 1) / procedure.sample_rate_hz < \
                 2 * np.pi * MIN_REVOLUTIONS:
             return f"{seg.describe()}: fewer than {MIN_REVOLUTIONS:g} revolutions"
@@ -99,9 +102,17 @@ def bound_for_procedure(procedure, sigma_f: float = 1e-3, sigma_w: float = 1e-3,
     from benchctl.simulate import simulate_procedure
     from sim.physics import SensorErrors
 
-    recording, _ = simulate_procedure(procedure, seed=seed, noise=False, errors=SensorErrors())
+    why = procedure_misfit(procedure)
+    if why == "vertical shaft":  # a table turning about the vertical, its angle feedback recorded (table.csv)
+        from benchctl.simulate_plans import simulate_plan
+
+        recording, _ = simulate_plan("vertical-table", seed=seed, noise=False, errors=SensorErrors(),
+                                     sample_rate_hz=procedure.sample_rate_hz, procedure=procedure)
+        why += ", the table's angle feedback recorded"
+    else:
+        recording, _ = simulate_procedure(procedure, seed=seed, noise=False, errors=SensorErrors())
     truth = truth_calibration(np.eye(3), np.zeros(3), np.eye(3), np.zeros(3))
-    why = f"Bound of the multi-position model ({procedure_misfit(procedure)})."
+    why = f"Bound of the multi-position model ({why})."
     try:
         result = bound(recording, truth, sigma=(sigma_f, sigma_w), g_sensitivity=False)
     except NotObservable as exc:  # the plan cannot calibrate: said as a problem, not raised

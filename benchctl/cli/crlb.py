@@ -61,11 +61,18 @@ def run(args: argparse.Namespace) -> int:
         else:
             from benchctl.procedure import load_procedure
 
+            from benchctl.calib.multipos_crlb import bound_for_procedure, procedure_misfit
+
             procedure = load_procedure(source)
-            result = crlb_for_procedure(procedure, sigma_f=1e-3 if args.sigma_f is None else args.sigma_f,
-                                        sigma_w=1e-3 if args.sigma_w is None else args.sigma_w,
-                                        lever_arm=args.lever_arm, harmonics=args.harmonics)
-            what = f"procedure {procedure.name} ({source})"
+            sigma = (1e-3 if args.sigma_f is None else args.sigma_f, 1e-3 if args.sigma_w is None else args.sigma_w)
+            misfit = procedure_misfit(procedure)
+            if misfit:  # what auto solves its recording with (a vertical shaft, short spins): multipos's bound
+                result = bound_for_procedure(procedure, sigma_f=sigma[0], sigma_w=sigma[1])
+                what = f"procedure {procedure.name} ({source}; multi-position model: {misfit})"
+            else:
+                result = crlb_for_procedure(procedure, sigma_f=sigma[0], sigma_w=sigma[1], lever_arm=args.lever_arm,
+                                            harmonics=args.harmonics)
+                what = f"procedure {procedure.name} ({source})"
     except (OSError, ValueError) as exc:  # ProcedureError and RecordingError are ValueErrors
         print(f"benchctl crlb: {exc}", file=sys.stderr)
         return 2

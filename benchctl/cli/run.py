@@ -138,6 +138,11 @@ def run(args: argparse.Namespace) -> int:
                     config = dataclasses.replace(config, simulated={**config.simulated, **overrides})
             else:
                 config = simulated_station_config(**overrides)
+        if procedure.site.get("shaft", "horizontal") != "horizontal":
+            raise ValueError(f"{procedure.path}: site.shaft: {procedure.site['shaft']}: benchctl run drives a "
+                             "horizontal-shaft turntable (stations and the simulator have no vertical table yet); "
+                             "check and crlb bound the plan; record a vertical table with its own logger and "
+                             "benchctl import it")
         if args.dut and config.multi:
             raise ValueError(f"--dut names one IMU; station {config.id!r} has {len(config.positions())} "
                              "(each DUT is named by the serial its IMU reports)")
