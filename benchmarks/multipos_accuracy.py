@@ -36,10 +36,19 @@ KEYS = [("accelerometer", "J1"), ("accelerometer", "J2"), ("accelerometer", "J3"
 
 
 def one(args):
+    """One trial, or None when the result's own residual test refused it (a false alarm on simulated data);
+    with the test's worst ratios (pose channels, motion groups)."""
+    from benchctl.calib.sanity import ResultRejected
+
     plan, seed = args
     t0 = time.perf_counter()
-    trial = monte_carlo_trial(plan, seed, **PLANS[plan])
-    trial.pop("calibration"), trial.pop("truth")
+    try:
+        trial = monte_carlo_trial(plan, seed, **PLANS[plan])
+    except ResultRejected:
+        return None, time.perf_counter() - t0
+    check = trial.pop("calibration").extra["result_check"]
+    trial.pop("truth")
+    trial["check"] = (max(check["ratio"]), max(check["motion_ratio"].values(), default=float("nan")))
     return trial, time.perf_counter() - t0
 
 
@@ -89,7 +98,8 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         with ProcessPoolExecutor(args.jobs) as pool:
             out = list(pool.map(one, [(plan, args.seed0 + i) for i in range(args.trials)]))
-        trials = [t for t, _ in out]
+        trials = [t for t, _ in out if t is not None]
+        refused = len(out) - len(trials)
         s = monte_carlo_summary(trials)
         worse = monte_carlo_summary(trials, error_factor=2.0)
         bound = {k: s["J"][k[0]][k[1]] / s["ratio"][k[0]][k[1]] for k in KEYS}
@@ -101,7 +111,12 @@ def main(argv=None) -> int:
         times = sorted(dt for _, dt in out)
         print(f"# {plan}: {args.trials} trials, error/sigma RMS {s['z_rms']:.3f} over {s['n_z']} values (2x worse: "
               f"{worse['z_rms']:.2f}); median trial {times[len(times) // 2]:.2f} s; "
-              f"{time.perf_counter() - t0:.0f} s wall on {args.jobs} process(es)\n")
+              f"{time.perf_counter() - t0:.0f} s wall on {args.jobs} process(es)")
+        pose_r = sorted(t["check"][0] for t in trials)
+        motion_r = sorted(t["check"][1] for t in trials)
+        print(f"# {plan}: residual test refused {refused} of {len(out)} trials; worst channel ratio median "
+              f"{pose_r[len(pose_r) // 2]:.3f}, max {pose_r[-1]:.3f} (bound 1.5); worst motion group median "
+              f"{motion_r[len(motion_r) // 2]:.3f}, max {motion_r[-1]:.3f} (bound 5; nan: no group with redundancy)\n")
     if not args.no_peers:
         print("| data | score | the peer's own result | benchctl (import and solve, defaults) |")
         print("|---|---|---|---|")
