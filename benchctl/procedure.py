@@ -48,6 +48,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from benchctl.errors import InputError
 from benchctl.yamlpos import YamlDocument
 
 FORMAT = "benchctl-procedure/1"
@@ -56,9 +57,10 @@ from benchctl.solve import METHODS  # noqa: E402  auto, fft, ekf, mle: the solve
 GAUGES = ("symmetric", "upper-triangular")
 DEFAULT_ACCEL_RAD_S2 = 1.0
 DEFAULT_SETTLE_S = 2.0
+MAX_FILE_BYTES = 1 << 20  # a procedure is a few kB; anything near this is not one
 
 
-class ProcedureError(ValueError):
+class ProcedureError(InputError):
     """A procedure file that does not follow the schema; the message says file:line: key: what was expected."""
 
 
@@ -340,17 +342,9 @@ _TRIAD_KEYS = ("scale_error", "misalignment", "bias", "bias_std")
 def load_procedure(path: str | os.PathLike) -> Procedure:
     """Read and validate a procedure file; raises ProcedureError naming file, line and key."""
     path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise ProcedureError(f"{path}: cannot read the procedure file ({exc.strerror})") from None
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise ProcedureError(f"{path}: expected UTF-8 text ({exc.reason} at byte {exc.start})") from None
-    doc = YamlDocument(text, str(path), ProcedureError)
+    doc = YamlDocument.from_file(path, ProcedureError, what="procedure file", max_bytes=MAX_FILE_BYTES)
     proc = parse_procedure(doc)
-    return Procedure(**{**proc.__dict__, "sha256": hashlib.sha256(raw).hexdigest(), "path": path})
+    return Procedure(**{**proc.__dict__, "sha256": hashlib.sha256(doc.raw).hexdigest(), "path": path})
 
 
 def parse_procedure(doc: YamlDocument) -> Procedure:
@@ -425,14 +419,15 @@ def parse_procedure(doc: YamlDocument) -> Procedure:
 
 def _parse_site(v: _Validator, raw: Any) -> dict:
     site = v.mapping(raw or {}, ("site",), _SITE_KEYS)
-    gravity = v.quantity(site, ("site", "gravity"), "acceleration", default=9.81, check=lambda x: x > 0,
-                         check_text="a gravity > 0 m/s^2")
+    gravity = v.quantity(site, ("site", "gravity"), "acceleration", default=9.81, check=lambda x: 9.7 <= x <= 9.9,
+                         check_text="the local gravity in m/s^2 (9.7 to 9.9)")
     latitude = site.get("latitude_deg")
     if latitude is not None and (not _is_number(latitude) or not -90 <= latitude <= 90):
         raise v.fail(("site", "latitude_deg"), f"expected a latitude in degrees, -90 to 90, got {_show(latitude)}")
     azimuth = site.get("shaft_azimuth_deg")
-    if azimuth is not None and (not _is_number(azimuth) or not math.isfinite(azimuth)):
-        raise v.fail(("site", "shaft_azimuth_deg"), f"expected degrees clockwise from North, got {_show(azimuth)}")
+    if azimuth is not None and (not _is_number(azimuth) or not -360 <= azimuth <= 360):
+        raise v.fail(("site", "shaft_azimuth_deg"), f"expected degrees clockwise from North (-360 to 360), got "
+                                                    f"{_show(azimuth)}")
     earth_rate = site.get("earth_rate", False)
     if earth_rate is None:
         earth_rate = False

@@ -11,7 +11,7 @@ import pytest
 import yaml
 
 from benchctl.calib.model import Calibration, normalised_errors
-from benchctl.errors import EXIT_ABORTED, EXIT_PASS
+from benchctl.errors import EXIT_BENCH_FAULT, EXIT_PASS
 from benchctl.interrupts import Interrupts
 from benchctl.operators import AutoOperator
 from benchctl.recording import read_recording
@@ -52,7 +52,9 @@ def test_four_imus_one_disconnected_aborts_only_its_dut_then_resume_finishes_it(
     hook = Hook(2, lambda st: st.imus[2].emulator.disconnect())
     result, snapshot, _ = _run_multi(short_procedure, run, hook=hook)
     assert hook.fired and snapshot.idle and snapshot.rate_rad_s == 0.0
-    assert result.status == "aborted" and result.exit_code == EXIT_ABORTED
+    # the IMU's own fault is the bench's (exit 3), for its DUT and so for the run; the others' verdicts stand
+    assert result.status == "aborted" and result.exit_code == EXIT_BENCH_FAULT and result.resumable
+    assert [d.exit_code for d in result.duts] == [EXIT_PASS, EXIT_PASS, EXIT_BENCH_FAULT, EXIT_PASS]
     assert [d.position for d in result.duts] == ["P1", "P2", "P3", "P4"]
     assert [d.status for d in result.duts] == ["complete", "complete", "aborted", "complete"], \
         [(d.position, d.message) for d in result.duts]

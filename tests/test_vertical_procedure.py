@@ -51,7 +51,7 @@ def test_a_vertical_plan_that_cannot_calibrate_is_refused_in_words(tmp_path, cap
     result = check_plan(load_procedure(path))
     assert not result.ok and "the poses do not determine the accelerometer" in result.problems[1]
     assert main(["check", str(path)]) == 2
-    assert main(["crlb", str(path)]) == 1
+    assert main(["crlb", str(path)]) == 2  # the plan cannot calibrate: refused as bad input
     capsys.readouterr()
 
 
