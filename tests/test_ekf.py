@@ -9,7 +9,7 @@ import pytest
 from benchctl.calib import ekf
 from benchctl.calib.ekf import Prior, SolverDiverged, solve_ekf
 from benchctl.calib.fft import solve_fft
-from benchctl.calib.model import Calibration, parameter_errors, truth_calibration
+from benchctl.calib.model import Calibration, normalised_errors, parameter_errors, truth_calibration
 from benchctl.procedure import load_procedure
 from benchctl.recording import Recording, Segment, Site
 from benchctl.simulate import simulate_procedure
@@ -34,41 +34,59 @@ def plan_recording(mountings, errors, seed=0, noise=True):
                      segments=segs, sample_rate_hz=100.0, site=Site(gravity=physics.STANDARD_GRAVITY_M_S2)), run
 
 
-def test_block_jacobian_matches_finite_differences():
+@pytest.mark.parametrize("gsens", [False, True])
+@pytest.mark.parametrize("where", ["spin", "stop"])
+def test_block_jacobian_matches_finite_differences(gsens, where):
     """The block model's H is the derivative of the block innovation (signs and frames of algorithms.md 4.2),
-    checked on a spin block with the state at the truth."""
+    checked on a spin block and a stop block (zero-rate rows) with the state at the truth, with and without
+    the g-sensitivity G in the state."""
     errors = physics.SensorErrors.random(np.random.default_rng(4), "mems", sigma_f=0.0, sigma_w=0.0)
-    plan = [physics.MountingPlan("+y", (physics.StopPlan(3.0), physics.SpinPlan(2.0, 4.0), physics.StopPlan(2.0)))]
+    if gsens:
+        errors = replace(errors, G=np.random.default_rng(5).normal(0.0, 1e-4, (3, 3)))  # (rad/s)/(m/s^2)
+    plan = [physics.MountingPlan("+y", (physics.StopPlan(3.0), physics.SpinPlan(2.0, 4.0), physics.StopPlan(3.0)))]
     rec, run = plan_recording(plan, errors, noise=False)
     sl = rec.mounting_samples(1)
     ref = ekf._mounting_reference(rec, 1, sl, lever_arm=True)
-    truth = truth_calibration(errors.S_f, errors.b_f, errors.S_w, errors.b_w, gauge="upper-triangular")
+    truth = truth_calibration(errors.S_f, errors.b_f, errors.S_w, errors.b_w, gauge="upper-triangular", G=errors.G)
+    G = truth.G if gsens else None  # G turns with the gauge: U G U^T
     filt = ekf._Filter(truth.S_f, truth.b_f, truth.S_w, truth.b_w, np.zeros(3), "upper-triangular", True,
-                       9.81, 1e-3, 1e-3, Prior())
+                       9.81, 1e-3, 1e-3, Prior(), G=G)
     t, f, w = rec.t[sl], np.ascontiguousarray(rec.accel[sl]), np.ascontiguousarray(rec.gyro[sl])
     filt.align(f[0:100], ref.f_reg[0:100])
     ref.attach(filt.L, 99, filt.S_w)
-    k = int(np.searchsorted(t, 7.0))  # inside the spin
-    filt.L = ref.L_ref[k].copy()
+    k = int(np.searchsorted(t, 7.0 if where == "spin" else rec.segments[-1].start + 0.5))
+    stop = where == "stop"
+    ng = 21 if gsens else 12
 
-    def block(F):
-        H, Phi, L_end = np.zeros((3, F.n)), np.zeros((3, 12)), np.zeros((3, 3))
-        out = ekf._linearise_block(k, k + 10, t, f, w, ref.f_reg, ref.w_reg, ref.L_ref, ref.w_ref, ref.a_ref, F.S_f, F.b_f,
-                                   F.S_w, F.b_w, F.r, F.L, F.D, True, 9.81, 1e-3, F.omega_n, H, Phi, L_end)
-        return np.array(out[:3]), H
+    def block(F, k0=k, e=k + 10, stop=stop):
+        H, Phi, L_end, z = np.zeros((6, F.n)), np.zeros((3, ng)), np.zeros((3, 3)), np.zeros(6)
+        ekf._linearise_block(k0, e, t, f, w, ref.f_reg, ref.w_reg, ref.L_ref, ref.w_ref, ref.a_ref, F.S_f,
+                             F.b_f, F.S_w, F.b_w, F.G, F.r, F.L, F.D, True, F.i_lev, F.gsens, 9.81, 1e-3,
+                             F.omega_n, stop, H, Phi, L_end, z)
+        rows = 6 if stop else 3
+        return z[:rows], H[:rows], L_end
 
-    z0, H = block(filt)
-    assert np.max(np.abs(z0)) < 1e-9  # the truth explains the data
+    if gsens:  # the reference's angle ignores G f: the true attitude at k by the filter's own propagation
+        filt.L = ref.L_ref[99].copy()
+        filt.L = block(filt, 99, k, False)[2]
+    else:
+        filt.L = ref.L_ref[k].copy()
+
+    z0, H, _ = block(filt)
+    assert np.max(np.abs(z0)) < (1e-6 if gsens else 1e-9)  # the truth explains the data
     eps = 1e-7
     for i in range(filt.n):
         F = ekf._Filter(filt.S_f, filt.b_f, filt.S_w, filt.b_w, filt.r, "upper-triangular", True, 9.81, 1e-3,
-                        1e-3, Prior())
+                        1e-3, Prior(), G=G)
         d = np.zeros(filt.n)
         d[i] = eps  # error = truth - estimate, so the estimate moves by -d (the attitude: L~ = exp(beta) L)
         F.L = ekf._rotation(d[0:3]) @ filt.L
         F.set_theta(filt.theta() - d[3:])
         numeric = (block(F)[0] - z0) / eps
-        assert np.allclose(numeric, H[:, i], rtol=1e-3, atol=1e-4 * np.abs(H).max()), f"state {i}"
+        # with G the Jacobians' reference attitude (the table angle) misses G f's wobble, |G g| / rate ~ 3e-4 rad
+        # here, which the running attitude follows: the derivatives agree to that order
+        atol = (3e-4 if gsens else 1e-4) * np.abs(H).max()
+        assert np.allclose(numeric, H[:, i], rtol=1e-3, atol=atol), f"state {i}"
 
 
 @pytest.mark.parametrize("gauge", ["symmetric", "upper-triangular"])
@@ -301,3 +319,30 @@ def test_estimate_history_ends_at_the_result_and_narrows():
     z = (history.theta[-1, i_bw:i_bw + 3] - truth.b_w) / history.sigma[-1, i_bw:i_bw + 3]
     assert np.all(np.abs(z) < 5)
     assert solve_ekf(rec).vector() == pytest.approx(cal.vector(), abs=1e-15)  # opting in changes nothing
+
+
+def test_noise_free_g_sensitivity_recovery_from_nominal_start():
+    """G in the filter's state (w = S_w w' + b_w + G f): recovered with the other parameters; the file carries it."""
+    rec, truth = simulate_procedure(PAPER_T40, seed=11, noise=False, g_sensitivity=1e-4)
+    cal = solve_ekf(rec, g_sensitivity=True)
+    assert cal.extra["g_sensitivity_estimated"] and cal.covariance.shape == (33, 33)
+    assert max_error(cal, truth) < 1e-6
+    assert np.allclose(cal.G, truth.G, atol=1e-7)  # (rad/s)/(m/s^2), both in the symmetric gauge
+    assert cal.G_std is not None and np.all(cal.G_std > 0)
+    # without G in the model the same data cannot be fitted: the filter refuses (or is far off)
+    try:
+        assert max_error(solve_ekf(rec), truth) > 1e-5
+    except SolverDiverged:
+        pass
+
+
+def test_bias_random_walk_reports_the_run_mean_bias_with_its_sigma():
+    """With the bias random walk in the state the reported bias is the run's mean (the simulator's truth), its
+    sigma that of the mean: on a walking IMU the errors stay within a few sigma, unlike the constant-bias model."""
+    rec, truth = simulate_procedure(PAPER_T40, seed=12, bias_rw=(2e-5, 2e-5))
+    cal = solve_ekf(rec, drift=(2e-5, 2e-5))
+    z = normalised_errors(cal, truth)
+    assert np.sqrt(np.mean(z**2)) < 1.6 and np.max(np.abs(z)) < 4.5
+    assert cal.extra["drift"]["random_walk"]["gyroscope_rad_s_per_sqrt_s"] == 2e-5
+    z_white = normalised_errors(solve_ekf(rec), truth)
+    assert np.sqrt(np.mean(z_white**2)) > 2 * np.sqrt(np.mean(z**2))
