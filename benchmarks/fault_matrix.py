@@ -1,11 +1,15 @@
 """The fault-injection matrix on the simulated station: prints one row per case (benchmarks/README_reliability.md).
 
-    .venv/bin/python benchmarks/fault_matrix.py [--kills 20] [--power-cuts 8] [--seed 3] [--out DIR]
+    .venv/bin/python benchmarks/fault_matrix.py [--kills 20] [--single-kills N] [--power-cuts 8] [--seed 3]
+        [--speed X] [--out DIR]
 
-Cases: uninterrupted reference runs; SIGKILL of the controller process at N random points of a run (each a run
-of its own, killed once and resumed), and one run killed at N points in turn; power cuts at random journal
-events (only what was fsynced survives); a full disk on each file of the run directory; the results database
-out of reach (with the local outbox, and without one); a checksum-valid corrupted SampleTimeFine every 500 frames. Columns: the faulted run's exit code, samples published before the fault and missing after, the
+Cases: uninterrupted reference runs; SIGKILL of the controller process at --single-kills random points of a
+run (each a run of its own, killed once and resumed; default --kills), and one run killed at --kills points in
+turn; power cuts at random journal events (only what was fsynced survives); a full disk on each file of the run
+directory; the results database out of reach (with the local outbox, and without one); a checksum-valid
+corrupted SampleTimeFine every 500 frames. Each case on a bench of its own (emulated devices fresh). A resume
+that ends in the bench's own fault (exit 3, an emulator starved of the CPU) is resumed again, up to 3 times,
+and said in the notes. Columns: the faulted run's exit code, samples published before the fault and missing after, the
 table at rest after the fault, the resume's exit code, the recording complete, and the final result's RMS and
 largest error against sim-truth.yaml in its own sigma (about 1 and below ~3.5 for an uninterrupted run of 54
 parameters). The harness is the tests' (tests/fault_harness.py, tests/fault_cases.py).
@@ -26,7 +30,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 
 def _row(case, wall_s: float) -> str:
-    fault_exit = "killed" if case.fault_exit is None else str(case.fault_exit)
+    fault_exit = ("-" if case.fault.startswith("none") else "killed") if case.fault_exit is None else str(case.fault_exit)
     resume = "-" if case.resume_exit is None else str(case.resume_exit)
     notes = "; ".join(case.notes)
     return (f"| {case.fault} | {fault_exit} | {case.lost_samples} | {'yes' if case.at_rest else 'NO'} | {resume} | "
@@ -43,6 +47,9 @@ def main() -> None:
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--kills", type=int, default=20)
+    p.add_argument("--single-kills", type=int, default=None, help="runs killed once each (default: --kills)")
+    p.add_argument("--speed", type=float, default=None, help="virtual clock speed of the bench (default: the "
+                   "harness's)")
     p.add_argument("--power-cuts", type=int, default=8)
     p.add_argument("--references", type=int, default=3)
     p.add_argument("--seed", type=int, default=3)
@@ -66,20 +73,26 @@ def main() -> None:
         print(_row(case, time.monotonic() - t0), flush=True)
         return case
 
-    bench = Bench(seed=args.seed)
-    try:
-        for k in range(args.references):
-            record(reference_run, bench, proc_file, base / f"reference-{k}")
-        points = reference_points(base / "reference-0")
-        lines = journal_lines(base / "reference-0")
-        names = {v: f"{k[0]} (mounting {k[1]}, step {k[2]})" if k[1] else k[0] for k, v in points.items()}
-        for k, point in enumerate(np.sort(rng.integers(1, lines + 1, size=args.kills))):
-            record(sigkill_case, bench, proc_file, base / f"kill-{k}", points, int(point),
-                   f"line {point}/{lines}: {names.get(int(point), '?')}")
-        record(sigkill_chain, bench, proc_file, base / "kill-chain", points,
-               np.sort(rng.integers(1, lines - 2, size=args.kills)))
-    finally:
-        bench.close()
+    bench_options = {"speed": args.speed} if args.speed else {}
+    single = args.kills if args.single_kills is None else args.single_kills
+
+    def on_bench(fn, *a):
+        bench = Bench(seed=args.seed, **bench_options)  # a bench per case, as in the tests
+        try:
+            return fn(bench, *a)
+        finally:
+            bench.close()
+
+    for k in range(args.references):
+        record(on_bench, reference_run, proc_file, base / f"reference-{k}")
+    points = reference_points(base / "reference-0")
+    lines = journal_lines(base / "reference-0")
+    names = {v: f"{k[0]} (mounting {k[1]}, step {k[2]})" if k[1] else k[0] for k, v in points.items()}
+    for k, point in enumerate(np.sort(rng.integers(1, lines + 1, size=single))):
+        record(on_bench, sigkill_case, proc_file, base / f"kill-{k}", points, int(point),
+               f"line {point}/{lines}: {names.get(int(point), '?')}")
+    record(on_bench, sigkill_chain, proc_file, base / "kill-chain", points,
+           np.sort(rng.integers(1, lines - 2, size=args.kills)))
     events = ["step_end", "segment_start", "rate_reached", "mounting_end", "prompt", "run_end", "solved"]
     with pytest.MonkeyPatch.context() as mp:
         for k in range(args.power_cuts):

@@ -199,7 +199,9 @@ class SlcanAdapter:
                 now = time.monotonic()
                 if len(view) == len(data) and now > deadline:
                     return False  # nothing written yet: drop the line
-                if now > deadline + 1.0:
-                    return False  # half a line out and the host stopped reading for good
+                if self._stop.is_set():
+                    return False  # closing: half a line out no longer matters
+                # half a line is out: a real adapter's UART finishes the frame however slowly the host reads (a
+                # host starved of the CPU for a second must not get half a line and then the next one)
                 select.select([], [self._master], [], 0.01)
             return True

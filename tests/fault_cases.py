@@ -84,7 +84,7 @@ def sigkill_case(bench: Bench, procedure_file: Path, run_dir: Path, points: dict
     before = published(run_dir)
     snap = bench.at_rest(idle=True)  # one kill: wait for the watchdog to leave the drive unpowered too
     case.at_rest = snap.idle and snap.rate_rad_s == 0.0
-    case.resume_exit = _resume_until_done(bench, procedure_file, run_dir)
+    case.resume_exit = _resume_until_done(bench, procedure_file, run_dir, case)
     return _finish(case, run_dir, [before])
 
 
@@ -102,16 +102,29 @@ def sigkill_chain(bench: Bench, procedure_file: Path, run_dir: Path, points: dic
         befores.append(published(run_dir))
         snap = bench.at_rest()  # the shaft at rest (a drive left in closed loop at rate 0 is taken over next)
         case.at_rest &= snap.rate_rad_s == 0.0
-    case.resume_exit = _resume_until_done(bench, procedure_file, run_dir)
+    case.resume_exit = _resume_until_done(bench, procedure_file, run_dir, case)
     case.at_rest &= bench.at_rest(idle=True).idle
     return _finish(case, run_dir, befores)
 
 
-def _resume_until_done(bench: Bench, procedure_file: Path, run_dir: Path) -> int:
-    meta = yaml.safe_load((run_dir / "run.yaml").read_text()) if (run_dir / "run.yaml").exists() else None
-    if meta is not None and meta.get("result") is not None:
-        return 0 if meta["result"].get("verdict") in ("PASS", "MARGINAL") else 1  # killed after its verdict
-    return bench.start_controller(procedure_file, run_dir, resume=meta is not None).wait()
+def _resume_until_done(bench: Bench, procedure_file: Path, run_dir: Path, case: Case | None = None,
+                       attempts: int = 3) -> int:
+    """Resume until the run has its result. A resume that ends in the bench's own fault (exit 3: on a host
+    starved of the CPU an emulated device can miss its deadline) leaves the run resumable, and the technician
+    resumes again: up to ``attempts`` times, each extra one said in the case's notes."""
+    from benchctl.errors import EXIT_BENCH_FAULT
+
+    code = EXIT_BENCH_FAULT
+    for attempt in range(attempts):
+        meta = yaml.safe_load((run_dir / "run.yaml").read_text()) if (run_dir / "run.yaml").exists() else None
+        if meta is not None and meta.get("result") is not None:
+            return 0 if meta["result"].get("verdict") in ("PASS", "MARGINAL") else 1  # killed after its verdict
+        if attempt and case is not None:
+            case.notes.append(f"resume {attempt} ended in a bench fault (exit 3); resumed again")
+        code = bench.start_controller(procedure_file, run_dir, resume=meta is not None).wait()
+        if code != EXIT_BENCH_FAULT:
+            return code
+    return code
 
 
 # ------------------------------------------------------------------------------------------ in-process faults
