@@ -155,7 +155,7 @@ class Controller:
         self.proc.join(10)
         self.conn.close()
 
-    def wait(self, timeout_s: float = 120.0) -> int:
+    def wait(self, timeout_s: float = 900.0) -> int:  # a loaded host (load 25 on 2 cores) takes minutes
         self.proc.join(timeout_s)
         if self.proc.exitcode is None:
             self.kill()
