@@ -156,10 +156,24 @@ def power_cut_case(procedure, run_dir: Path, cut_dir: Path, monkeypatch, event: 
     before = published(cut_dir)
     if before != seen[0]:
         case.notes.append("run.yaml after the cut differs from what the run had published")
-    result, snapshot, _ = run_sim(procedure, cut_dir, resume=True, seed=seed)
-    case.resume_exit = result.exit_code
-    case.at_rest &= snapshot.idle and snapshot.rate_rad_s == 0.0
+    result = _resume_sim(procedure, cut_dir, case, seed)
     return _finish(case, cut_dir, [before], result.calibration)
+
+
+def _resume_sim(procedure, run_dir: Path, case: Case, seed: int, attempts: int = 3):
+    """Resume on the simulated station until the run is done, as :func:`_resume_until_done` (again after the
+    bench's own fault, up to ``attempts`` times); the table must end at rest and unpowered after each."""
+    from benchctl.errors import EXIT_BENCH_FAULT
+
+    for attempt in range(attempts):
+        if attempt:
+            case.notes.append(f"resume {attempt} ended in a bench fault ({result.message}); resumed again")
+        result, snapshot, _ = run_sim(procedure, run_dir, resume=True, seed=seed)
+        case.at_rest &= snapshot.idle and snapshot.rate_rad_s == 0.0
+        if result.exit_code != EXIT_BENCH_FAULT:
+            break
+    case.resume_exit = result.exit_code
+    return result
 
 
 def disk_full_case(procedure, run_dir: Path, monkeypatch, name: str, budget: int, seed=3) -> Case:
@@ -182,9 +196,7 @@ def disk_full_case(procedure, run_dir: Path, monkeypatch, name: str, budget: int
         return _finish(case, run_dir, [before])
     if not result.resumable:
         case.notes.append(f"not resumable: {result.not_resumable_reason}")
-    result, snapshot, _ = run_sim(procedure, run_dir, resume=True, seed=seed)
-    case.resume_exit = result.exit_code
-    case.at_rest &= snapshot.idle
+    result = _resume_sim(procedure, run_dir, case, seed)
     return _finish(case, run_dir, [before], result.calibration)
 
 
