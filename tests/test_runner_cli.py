@@ -23,7 +23,7 @@ def _procedure(tmp_path, text=SHORT, name="short-3.yaml"):
     return path
 
 
-def _benchctl(*args, timeout=120):
+def _benchctl(*args, timeout=900):  # a whole run on a loaded host (load 28 on 2 cores) took over 120 s
     return subprocess.run(BENCHCTL + [str(a) for a in args], capture_output=True, text=True, timeout=timeout,
                           cwd=ROOT)
 
