@@ -13,6 +13,22 @@ import numpy as np
 
 from benchctl.errors import RunAborted
 from benchctl.recording import RecordingWriter
+from drivers.base import ImuSample, SampleBatch
+
+class _Block:
+    """Samples waiting to be written: ``t`` (s, offset applied) and the drivers.base.SampleBatch."""
+
+    __slots__ = ("t", "batch")
+
+    def __init__(self, t: np.ndarray, batch: SampleBatch):
+        self.t, self.batch = t, batch
+
+    @classmethod
+    def of_rows(cls, rows: list) -> "_Block":
+        """From ``_take``'s (t, accel, gyro, temperature, counter, status) tuples."""
+        batch = SampleBatch.of(ImuSample(*r) for r in rows)
+        return cls(batch.t, batch)
+
 
 class ImuRecorder:
     """Reads the IMU in a thread and appends every sample to the run directory (flushed in small batches).
@@ -99,10 +115,13 @@ class ImuRecorder:
 
     def _run(self) -> None:
         last_flush = time.monotonic()
+        read_batch = getattr(self.imu, "read_batch", None)  # drivers.base.ImuDriver: many samples as arrays
         try:
             while not self._stop.is_set():
-                s = self.imu.read(self.read_timeout_s)
-                self._take(s)
+                if read_batch is not None:
+                    self._take_batch(read_batch(self.read_timeout_s))
+                else:
+                    self._take(self.imu.read(self.read_timeout_s))
                 self._driver_events()
                 if time.monotonic() - last_flush >= self.batch_wall_s:
                     self.flush()
@@ -159,21 +178,99 @@ class ImuRecorder:
             self.on_event("imu_gap", level="warning", t=t, previous_t=prev, lost_samples=gap_samples,
                           message=f"{gap_samples} IMU sample(s) missing before t = {t:.4f} s")
 
+    def _take_batch(self, batch) -> None:
+        """``_take`` for a drivers.base.SampleBatch, with array operations (a 2 kHz stream, a fast virtual
+        clock): the same checks, counts, events and rows as taking its samples one by one."""
+        if len(batch) <= 1:
+            for s in batch.samples():
+                self._take(s)
+            return
+        t = batch.t + self.time_offset_s
+        arrival = self.clock.now() if self.clock is not None else None
+        events = []  # (index in the batch, name, fields): journaled after the lock, in sample order
+        with self._cond:
+            self._take_arrays(t, batch, arrival, events)
+        self._journal(events)
+
+    def _take_arrays(self, t: np.ndarray, data: SampleBatch, arrival, events: list) -> None:
+        """The body of _take_batch, under the lock; events to journal go to ``events``."""
+        if arrival is not None:
+            offset = arrival - float(t.max())
+            if self._min_arrival_offset is None or offset < self._min_arrival_offset:
+                self._min_arrival_offset = offset
+        prev = self.latest_t
+        before = np.maximum.accumulate(np.concatenate(([-np.inf if prev is None else prev], t[:-1])))
+        keep = t > before
+        index = np.arange(len(t))
+        if not keep.all():
+            for i in np.flatnonzero(~keep):
+                events.append((i, "imu_time_not_increasing", dict(
+                    t=float(t[i]), previous_t=float(before[i]),
+                    message=f"IMU sample at t = {t[i]} s is not after {before[i]} s; dropped")))
+            t, data, index = t[keep], data.select(keep), index[keep]
+        if not len(t):
+            return
+        counter = data.counter
+        # the last counter before each sample (a sample without one keeps the one before), as _take follows it
+        known = np.concatenate(([-1 if self._last_counter is None else self._last_counter], counter))
+        last = np.where(known >= 0, np.arange(len(known)), 0)
+        np.maximum.accumulate(last, out=last)
+        if self.paused:  # follow the stream, write nothing (see the class docstring)
+            self.latest_t = float(t[-1])
+            self._last_counter = None if counter[-1] < 0 else int(counter[-1])
+            self.n_paused += len(t)
+            self._cond.notify_all()
+            return
+        self._last_counter = None if known[last[-1]] < 0 else int(known[last[-1]])
+        before_c = known[last[:-1]]
+        t_before = np.concatenate(([np.nan if prev is None else prev], t[:-1]))
+        by_counter = (counter >= 0) & (before_c >= 0)
+        step = (counter - before_c) & 0xFFFF
+        with np.errstate(invalid="ignore"):
+            late = ~by_counter & (t - t_before > 1.5 * self.period_s)
+        gap = np.where(by_counter & (step > 1), step - 1, 0)
+        if late.any():
+            gap[late] = np.rint((t[late] - t_before[late]) / self.period_s).astype(np.int64) - 1
+        for i in np.flatnonzero(gap > 0):
+            p = None if np.isnan(t_before[i]) else float(t_before[i])
+            self.n_gaps += 1
+            self.lost_samples += int(gap[i])
+            self.gaps.append((p, float(t[i])))
+            events.append((index[i], "imu_gap", dict(
+                t=float(t[i]), previous_t=p, lost_samples=int(gap[i]),
+                message=f"{int(gap[i])} IMU sample(s) missing before t = {float(t[i]):.4f} s")))
+        self._buffer.append(_Block(t, data))
+        self.latest_t = float(t[-1])
+        if self.first_t is None:
+            self.first_t = float(t[0])
+        self._recent.extend(t.tolist())
+        self._recent_rate.extend(np.sqrt((data.gyro ** 2).sum(axis=1)).tolist())
+        self.n_samples += len(t)
+        self._cond.notify_all()
+
+    def _journal(self, events: list) -> None:
+        for _, name, fields in sorted(events, key=lambda e: e[0]):
+            self.on_event(name, level="warning", **fields)
+
     def flush(self) -> None:
         """Write every buffered sample to imu.csv (flushed)."""
         with self._lock:
             rows, self._buffer = self._buffer, []
             if not rows:
                 return
-            t = np.array([r[0] for r in rows])
-            accel = np.array([r[1] for r in rows], dtype=float)
-            gyro = np.array([r[2] for r in rows], dtype=float)
-            extra = {
-                "temp": np.array([np.nan if r[3] is None else r[3] for r in rows], dtype=float),
-                "counter": np.array([-1 if r[4] is None else r[4] for r in rows], dtype=np.int64),
-                "status": np.array([-1 if r[5] is None else r[5] for r in rows], dtype=np.int64),
-            }
-            self.writer.append_imu(t, accel, gyro, **extra)
+            blocks, singles = [], []
+            for r in rows + [None]:  # runs of single samples (``_take``) become blocks, order kept
+                if not isinstance(r, tuple) and singles:
+                    blocks.append(_Block.of_rows(singles))
+                    singles = []
+                if isinstance(r, _Block):
+                    blocks.append(r)
+                elif r is not None:
+                    singles.append(r)
+            t = np.concatenate([b.t for b in blocks])
+            data = SampleBatch.concat([b.batch for b in blocks])
+            self.writer.append_imu(t, data.accel, data.gyro, temp=data.temperature, counter=data.counter,
+                                   status=data.status)
 
     def imu_time_of(self, host_t: float) -> float:
         """The IMU clock reading at host clock time ``host_t``: earlier than the truth by at most the least

@@ -1,14 +1,20 @@
 """Xbus parser throughput, the 10^6-byte fuzz run, and the CPU share of a live 2 kHz acquisition.
 
-    /work/venv/bin/python benchmarks/xbus_throughput.py [--frames 200000] [--fuzz-bytes 1000000] [--live-s 10]
+    .venv/bin/python benchmarks/xbus_throughput.py [--frames 200000] [--fuzz-bytes 1000000] [--live-s 10]
+    .venv/bin/python benchmarks/xbus_throughput.py --only live --live-s 600      # the 10-minute 2 kHz run
 
-1. Parser frames/s on one core (process CPU time): the MTData2 frames the serial driver asks for (PacketCounter,
-   SampleTimeFine, Acceleration, RateOfTurn, Temperature, StatusWord; f32; 61 bytes), fed in 4 KiB chunks.
-   Rows: framing only (XbusParser as the driver uses it: BID filter + MTData2 tiling check, and unfiltered),
-   framing + MTData2 decoding (Mtdata2Decoder), and the driver's whole path to ImuSample.
+1. Frames/s on one core (process CPU time, best of --repeats): the MTData2 frames the serial driver asks for
+   (PacketCounter, SampleTimeFine, Acceleration, RateOfTurn, Temperature, StatusWord; f32; 61 bytes), fed in
+   chunks of 4 KiB and of 64 KiB. The general path (XbusParser: framing; + Mtdata2Decoder or decode_mtdata2;
+   + the per-sample driver path to ImuSample), and the stream path (drivers.xbus_stream: XbusStreamParser
+   framing + checksum + decoding over arrays; + the time base check to a SampleBatch, which is the driver's
+   whole path from bytes to samples; + ImuSample objects, what read() hands out one by one).
 2. Fuzz: tests/test_xbus_fuzz.run_fuzz on >= 10^6 random and corrupted bytes, both parser settings.
-3. Live: the emulated MTi on a pty at 2000 Hz on the real clock (2 Mbaud), XsensSerialImu reading in this
-   thread; CPU share = this thread's CPU time / wall time (and the whole process, emulator thread included).
+3. Live: the emulated MTi in a process of its own (sim/serve_xsens.py, real clock, shipped at 115200 baud) on a
+   pty; XsensSerialImu in this process finds it at 115200, switches it to 2 000 000 baud for 2000 Hz, then
+   reads for --live-s seconds with read_batch() (the recorder's path) and, for comparison, with read().
+   Checked: every PacketCounter in sequence (0 lost), every time exactly 5 ticks after the one before; CPU
+   share = this process's CPU time (all its threads) / wall time.
 """
 
 from __future__ import annotations
@@ -48,52 +54,71 @@ def _timed(fn) -> tuple[float, object]:
     return time.process_time() - t0, result
 
 
-def parser_table(n: int) -> list[tuple[str, float]]:
-    stream = driver_frames(n)
-    chunks = [stream[i : i + 4096] for i in range(0, len(stream), 4096)]
-    rows = []
+def _best(fn, repeats: int) -> tuple[float, object]:
+    best, result = float("inf"), None
+    for _ in range(repeats):
+        dt, result = _timed(fn)
+        best = min(best, dt)
+    return best, result
 
-    def framing(parser):
-        return sum(len(parser.feed(c)) for c in chunks)
 
-    for name, parser in (("framing (driver: BID filter + tiling check)", xbus.XbusParser({0xFF}, True)),
-                         ("framing (no filters)", xbus.XbusParser())):
-        dt, count = _timed(lambda: framing(parser))
-        assert count == n
-        rows.append((name, n / dt))
-
-    def framing_and_decoding():
-        parser, decode = xbus.XbusParser({0xFF}, True), xbus.Mtdata2Decoder()
-        return sum(1 for c in chunks for m in parser.feed(c) if decode(m.data))
-
-    dt, count = _timed(framing_and_decoding)
-    rows.append(("framing + MTData2 decoding (cached layout)", n / dt))
-
-    def framing_and_general_decoding():
-        parser = xbus.XbusParser({0xFF}, True)
-        return sum(1 for c in chunks for m in parser.feed(c) if xbus.decode_mtdata2(m.data))
-
-    dt, count = _timed(framing_and_general_decoding)
-    rows.append(("framing + MTData2 decoding (general path)", n / dt))
-
+def parser_table(n: int, repeats: int = 3) -> list[tuple[str, int, float]]:
+    """(path, chunk bytes, frames/s)."""
+    from drivers.timebase import TimeBase
+    from drivers.xbus_stream import Mtdata2Samples, XbusStreamParser
     from drivers.xsens_serial import XsensSerialImu
 
-    imu = XsensSerialImu("unused")
-    imu._parser, imu._decode = xbus.XbusParser({0xFF}, True), xbus.Mtdata2Decoder()
+    stream = driver_frames(n)
+    rows = []
+    for size in (4096, 65536):
+        chunks = [stream[i : i + size] for i in range(0, len(stream), size)]
 
-    def driver_path():
-        queue, deliver, count = imu._queue, imu._deliver, 0
-        for c in chunks:
-            for m in imu._parser.feed(c):
-                imu._on_message(m)
-            while queue:
-                deliver(queue.popleft())
-                count += 1
-        return count
+        def framing(parser):
+            return sum(len(parser.feed(c)) for c in chunks)
 
-    dt, count = _timed(driver_path)
-    assert count == n and imu.stats.lost_samples == 0
-    rows.append(("driver path to ImuSample (gaps, unwrap, stats)", n / dt))
+        def framing_and_decoding():
+            parser, decode = xbus.XbusParser({0xFF}, True), xbus.Mtdata2Decoder()
+            return sum(1 for c in chunks for m in parser.feed(c) if decode(m.data))
+
+        def driver_path():  # the round-1 driver: per-frame decode and time check to ImuSample
+            imu = XsensSerialImu("unused")
+            timebase = TimeBase(10_000)
+            timebase.set_rate(2000)
+            parser, decode, count = xbus.XbusParser({0xFF}, True), xbus.Mtdata2Decoder(), 0
+            for c in chunks:
+                for m in parser.feed(c):
+                    d = decode(m.data)
+                    temp = d.get(Xdi.TEMPERATURE)
+                    item = (d[Xdi.ACCELERATION], d[Xdi.RATE_OF_TURN], temp[0] if temp else None, d.get(Xdi.STATUS_WORD))
+                    for (a, g, tt, st), ticks, cnt in timebase.push(d[Xdi.SAMPLE_TIME_FINE], d[Xdi.PACKET_COUNTER], item):
+                        imu.stats.samples += 1
+                        count += 1
+            return count
+
+        def stream_framing():
+            parser = XbusStreamParser({0xFF}, True)
+            return sum(getattr(item, "n", 1) for c in chunks for item in parser.feed_batches(c))
+
+        def stream_samples(objects: bool):
+            timebase = TimeBase(10_000)
+            timebase.set_rate(2000)
+            samples = Mtdata2Samples(XbusStreamParser({0xFF}, True), timebase, "bench")
+            count = 0
+            for c in chunks:
+                for batch in samples.feed(c):
+                    count += len(batch.samples()) if objects else len(batch)
+            return count + sum(len(b) for b in samples.flush())
+
+        for name, fn in (("general: framing (BID filter + tiling check)", lambda: framing(xbus.XbusParser({0xFF}, True))),
+                         ("general: framing (no filters)", lambda: framing(xbus.XbusParser())),
+                         ("general: framing + MTData2 decoding (cached layout)", framing_and_decoding),
+                         ("general: per-sample path to ImuSample", driver_path),
+                         ("stream: framing + checksum + decoding (arrays)", stream_framing),
+                         ("stream: bytes to samples (SampleBatch, time base)", lambda: stream_samples(False)),
+                         ("stream: bytes to ImuSample objects (read())", lambda: stream_samples(True))):
+            dt, count = _best(fn, repeats)
+            assert count == n, (name, count)
+            rows.append((name, size, n / dt))
     return rows
 
 
@@ -108,71 +133,88 @@ def fuzz_table(n_bytes: int) -> list[tuple]:
     return rows
 
 
-def live(seconds: float, rate_hz: int = 2000) -> dict:
+def live(seconds: float, rate_hz: int = 2000, use_batches: bool = True) -> dict:
+    """The emulated MTi in its own process; this process's CPU per wall second while the driver streams."""
+    import subprocess
+
     from drivers.xsens_serial import XsensSerialImu
-    from sim.xsens_device import XsensSerialEmulator
 
-    class Clock:
-        def now(self):
-            return time.monotonic()
-
-        def sleep(self, s):
-            time.sleep(s)
-
-    rng = np.random.default_rng(1)
-
-    def source(t):
-        n = len(t)
-        return (rng.normal([0, 0, 9.81], 1e-3, (n, 3)), rng.normal(0, 1e-3, (n, 3)), np.full(n, 25.0))
-
-    emu = XsensSerialEmulator(source, Clock(), baudrate=2_000_000)
-    emu.start()
+    emulator = subprocess.Popen([sys.executable, "-m", "sim.serve_xsens", "--baudrate", "115200"], cwd=ROOT,
+                                stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
-        with XsensSerialImu(emu.path, baudrate=2_000_000, clock=Clock()) as imu:
+        port = emulator.stdout.readline().strip()
+        with XsensSerialImu(port, timeout_s=2.0, min_wall_timeout_s=2.0) as imu:
+            found = imu.baudrate
             imu.configure(rate_hz)
+            switched = imu.baudrate
             imu.start()
-            imu.read()
-            wall0, thread0, proc0 = time.monotonic(), time.thread_time(), time.process_time()
+            first = imu.read_batch()
+            ticks, counters = [np.rint(first.t * 1e4).astype(np.int64)], [first.counter]
+            wall0, proc0 = time.monotonic(), time.process_time()
             n = 0
             while time.monotonic() - wall0 < seconds:
-                imu.read()
-                n += 1
-            wall, thread_cpu, proc_cpu = (time.monotonic() - wall0, time.thread_time() - thread0,
-                                          time.process_time() - proc0)
+                if use_batches:
+                    batch = imu.read_batch()
+                    ticks.append(np.rint(batch.t * 1e4).astype(np.int64))
+                    counters.append(batch.counter)
+                    n += len(batch)
+                else:
+                    s = imu.read()
+                    ticks.append(np.array([round(s.t * 1e4)]))
+                    counters.append(np.array([s.counter]))
+                    n += 1
+            wall, proc_cpu = time.monotonic() - wall0, time.process_time() - proc0
             stats = imu.stats
+            events = imu.take_events()
     finally:
-        emu.close()
-    return {"samples": n, "wall_s": wall, "rate": n / wall, "driver_cpu": thread_cpu / wall,
-            "process_cpu": proc_cpu / wall, "lost": stats.lost_samples, "checksum_errors": stats.checksum_errors}
+        emulator.stdin.close()
+        emulator.wait(timeout=10)
+    ticks, counters = np.concatenate(ticks), np.concatenate(counters)
+    return {"samples": n, "wall_s": wall, "rate": n / wall, "cpu": proc_cpu / wall, "lost": stats.lost_samples,
+            "counter_steps_ok": bool(np.all(np.diff(counters) % 65536 == 1)),
+            "times_exact": bool(np.all(np.diff(ticks) == 10_000 // rate_hz)), "found_baud": found,
+            "baud": switched, "checksum_errors": stats.checksum_errors, "time_repaired": stats.time_repaired,
+            "baud_events": [e["event"] for e in events if e["event"].startswith("imu_baudrate")]}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=200_000)
+    ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--fuzz-bytes", type=int, default=1_000_000)
     ap.add_argument("--live-s", type=float, default=10.0)
+    ap.add_argument("--only", choices=["parser", "fuzz", "live"], action="append",
+                    help="run only these parts (repeatable; default all)")
     args = ap.parse_args()
+    parts = set(args.only or ["parser", "fuzz", "live"])
 
-    print(f"1. Parser throughput, one core, {args.frames} MTData2 frames of 61 bytes (target >= 200 000 frames/s)")
-    print(f"   {'path':<50} {'frames/s':>12}")
-    for name, rate in parser_table(args.frames):
-        print(f"   {name:<50} {rate:>12,.0f}")
+    if "parser" in parts:
+        print(f"1. Frames/s, one core (best of {args.repeats}), {args.frames} MTData2 frames of 61 bytes "
+              f"(target: the whole stream path >= 1 000 000)")
+        print(f"   {'path':<56} {'chunk':>6} {'frames/s':>12}")
+        for name, size, rate in parser_table(args.frames, args.repeats):
+            print(f"   {name:<56} {size // 1024:>4} KiB {rate:>12,.0f}")
 
-    print(f"\n2. Fuzz, {args.fuzz_bytes:,} bytes of valid, random, bit-flipped and truncated frames in random chunks")
-    print(f"   {'parser':<34} {'bytes':>9} {'inserted':>8} {'recovered':>9} {'shadowed':>8} {'corrupt':>7}"
-          f" {'cs err':>7} {'failures':>8} {'time s':>7}")
-    for name, r, dt in fuzz_table(args.fuzz_bytes):
-        print(f"   {name:<34} {r.bytes_in:>9,} {r.frames_inserted:>8} {r.frames_recovered:>9} {r.shadowed:>8}"
-              f" {r.corrupted_inserted:>7} {r.checksum_errors:>7} {len(r.failures):>8} {dt:>7.2f}")
-        for f in r.failures[:5]:
-            print(f"      FAILURE: {f}")
+    if "fuzz" in parts:
+        print(f"\n2. Fuzz, {args.fuzz_bytes:,} bytes of valid, random, bit-flipped and truncated frames in random chunks")
+        print(f"   {'parser':<34} {'bytes':>9} {'inserted':>8} {'recovered':>9} {'shadowed':>8} {'corrupt':>7}"
+              f" {'cs err':>7} {'failures':>8} {'time s':>7}")
+        for name, r, dt in fuzz_table(args.fuzz_bytes):
+            print(f"   {name:<34} {r.bytes_in:>9,} {r.frames_inserted:>8} {r.frames_recovered:>9} {r.shadowed:>8}"
+                  f" {r.corrupted_inserted:>7} {r.checksum_errors:>7} {len(r.failures):>8} {dt:>7.2f}")
+            for f in r.failures[:5]:
+                print(f"      FAILURE: {f}")
 
-    print(f"\n3. Live acquisition: emulated MTi at 2000 Hz on a pty, real clock, {args.live_s:g} s")
-    r = live(args.live_s)
-    print(f"   samples {r['samples']} in {r['wall_s']:.2f} s ({r['rate']:.1f} Hz), lost {r['lost']}, checksum errors "
-          f"{r['checksum_errors']}")
-    print(f"   CPU share: driver thread {100 * r['driver_cpu']:.1f} % of one core; whole process (with the "
-          f"emulator thread) {100 * r['process_cpu']:.1f} %")
+    if "live" in parts:
+        print(f"\n3. Live: emulated MTi (own process, shipped at 115200 baud) on a pty, real clock, 2000 Hz, "
+              f"{args.live_s:g} s")
+        print(f"   {'read path':<12} {'baud found -> used':>20} {'samples':>9} {'rate Hz':>9} {'lost':>5} "
+              f"{'counters':>9} {'times':>6} {'cs err':>6} {'CPU % of a core':>16}")
+        for use_batches in (True, False):
+            r = live(args.live_s, use_batches=use_batches)
+            print(f"   {'read_batch' if use_batches else 'read':<12} {r['found_baud']:>9} -> {r['baud']:>7} "
+                  f"{r['samples']:>9} {r['rate']:>9.1f} {r['lost']:>5} {'in seq' if r['counter_steps_ok'] else 'GAPS':>9}"
+                  f" {'exact' if r['times_exact'] else 'OFF':>6} {r['checksum_errors']:>6} {100 * r['cpu']:>16.2f}")
 
 
 if __name__ == "__main__":

@@ -13,7 +13,9 @@ import logging
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Iterator
+from typing import Iterable, Iterator
+
+import numpy as np
 
 log = logging.getLogger(__name__)
 
@@ -101,6 +103,60 @@ class ImuSample:
     status: int | None = None
 
 
+SAMPLE_FIELDS = ("t", "accel", "gyro", "temperature", "counter", "status")
+# one record per sample, where samples must travel as one array (held by the time base check)
+SAMPLE_DTYPE = np.dtype([("t", "f8"), ("accel", "f8", (3,)), ("gyro", "f8", (3,)), ("temperature", "f8"),
+                         ("counter", "i8"), ("status", "i8")])
+
+
+class SampleBatch:
+    """Many samples as arrays, fields as :class:`ImuSample`'s: ``t`` (n,) s, ``accel`` (n, 3) m/s^2, ``gyro``
+    (n, 3) rad/s, ``temperature`` (n,) deg C (NaN: none), ``counter`` and ``status`` (n,) int64 (-1: none)."""
+
+    __slots__ = SAMPLE_FIELDS
+
+    def __init__(self, t, accel, gyro, temperature, counter, status):
+        self.t, self.accel, self.gyro = t, accel, gyro
+        self.temperature, self.counter, self.status = temperature, counter, status
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    def samples(self) -> list[ImuSample]:
+        """The same samples as :class:`ImuSample` objects."""
+        return [ImuSample(t, tuple(a), tuple(g), None if temp != temp else temp, None if c < 0 else c,
+                          None if st < 0 else st)
+                for t, a, g, temp, c, st in zip(self.t.tolist(), self.accel.tolist(), self.gyro.tolist(),
+                                                self.temperature.tolist(), self.counter.tolist(),
+                                                self.status.tolist())]
+
+    def select(self, index) -> "SampleBatch":
+        """The samples at ``index`` (a mask, indices or a slice)."""
+        return SampleBatch(*(getattr(self, f)[index] for f in SAMPLE_FIELDS))
+
+    @classmethod
+    def of(cls, samples: Iterable[ImuSample]) -> "SampleBatch":
+        samples = list(samples)
+        return cls(np.array([s.t for s in samples], float), np.array([s.accel for s in samples], float).reshape(-1, 3),
+                   np.array([s.gyro for s in samples], float).reshape(-1, 3),
+                   np.array([np.nan if s.temperature is None else s.temperature for s in samples], float),
+                   np.array([-1 if s.counter is None else s.counter for s in samples], np.int64),
+                   np.array([-1 if s.status is None else s.status for s in samples], np.int64))
+
+    @classmethod
+    def of_records(cls, records: np.ndarray) -> "SampleBatch":
+        """From a ``SAMPLE_DTYPE`` array."""
+        return cls(*(records[f] for f in SAMPLE_FIELDS))
+
+    @classmethod
+    def concat(cls, batches: list["SampleBatch"]) -> "SampleBatch":
+        if len(batches) == 1:
+            return batches[0]
+        if not batches:
+            return cls.of([])
+        return cls(*(np.concatenate([getattr(b, f) for b in batches]) for f in SAMPLE_FIELDS))
+
+
 @dataclass(frozen=True)
 class DeviceInfo:
     """Identity of a connected IMU: serial (the DUT serial in results), model and firmware strings."""
@@ -176,6 +232,12 @@ class ImuDriver(ABC):
     @abstractmethod
     def read(self, timeout_s: float = 1.0) -> ImuSample:
         """The next sample; raises DriverTimeout after ``timeout_s`` s without one, Disconnected, ..."""
+
+    def read_batch(self, timeout_s: float = 1.0) -> SampleBatch:
+        """The samples that have arrived, at least one (waiting up to ``timeout_s`` for it), as arrays; the
+        same samples, in the same order, as ``read()`` gives one by one (the two may be mixed). Drivers that
+        decode many samples at once override it; this default reads one."""
+        return SampleBatch.of([self.read(timeout_s)])
 
     def samples(self, timeout_s: float = 1.0) -> Iterator[ImuSample]:
         """Samples for as long as the caller iterates."""

@@ -103,6 +103,7 @@ class TimeBase:
         self.where = where
         self.on_event = on_event or (lambda name, **fields: None)
         self.period_ticks: float | None = None
+        self._steps = np.arange(1, 1025, dtype=np.int64)
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -374,12 +375,24 @@ class TimeBase:
             return rows[:0], np.zeros(0, np.int64), np.zeros(0, np.int64)
         return tuple(np.concatenate(col) for col in zip(*parts))
 
+    def process_fast(self, raw: np.ndarray, counter: np.ndarray | None) -> np.ndarray | None:
+        """The usual case of :meth:`process` alone: every sample follows on from the one before (and nothing is
+        held). Returns their ticks (the state moves on), or None with nothing changed: then call process()."""
+        if self.error is not None or self._anchor is None or self._held or not len(raw):
+            return None
+        ok, ticks, ks = self._consistent_prefix(raw, counter)
+        if ok != len(raw):
+            return None
+        self._take_prefix(raw, counter, 0, ok, ticks, ks)
+        return ticks
+
     def _take_prefix(self, raw, counter, i: int, ok: int, ticks: np.ndarray, ks: np.ndarray) -> None:
         self._seen += ok
-        gaps = ks > 1
-        if gaps.any():
+        lost = 0 if ks is None else int(ks.sum()) - ok  # None: no gap
+        if lost:
+            gaps = ks > 1
             self.counts.gaps += int(gaps.sum())
-            self.counts.lost += int((ks[gaps] - 1).sum())
+            self.counts.lost += lost
         last = i + ok - 1
         c_last = None if counter is None or counter[last] < 0 else int(counter[last])
         r_last, t_last = raw[last].item(), ticks[-1].item()
@@ -389,25 +402,60 @@ class TimeBase:
 
     def _consistent_prefix(self, raw: np.ndarray, counter: np.ndarray | None):
         """(number of leading samples that follow on one from the other, their ticks, their steps)."""
+        quick = self._all_on_the_grid(raw, counter)
+        if quick is not None:
+            return len(raw), quick, None
         raw_a, counter_a, ticks_a = self._anchor
         period = self.period_ticks
-        prev = np.empty(len(raw), raw.dtype)
-        prev[0] = raw_a
-        prev[1:] = raw[:-1]
-        dt = raw - prev
-        if self.time_modulus:
-            dt %= self.time_modulus
+        dt = raw - np.concatenate(([raw_a], raw[:-1]))
+        _wrap(dt, self.time_modulus)
         modulus = self.counter_modulus
-        if modulus and counter is not None and counter_a is not None and (counter >= 0).all():
-            pc = np.empty(len(counter), np.int64)
-            pc[0] = counter_a
-            pc[1:] = counter[:-1]
-            k = (counter - pc) % modulus
+        if modulus and counter is not None and counter_a is not None and counter.min() >= 0:
+            k = counter - np.concatenate(([counter_a], counter[:-1]))
+            _wrap(k, modulus)
         else:
             k = np.rint(dt / period).astype(np.int64)
-        good = (k >= 1) & (dt > 0) & (np.abs(dt - k * period) <= self.tolerance_ticks + self.rel_tolerance * k * period)
+        err = np.abs(dt - k * period)
+        tolerance = self.tolerance_ticks + self.rel_tolerance * k * period if self.rel_tolerance else self.tolerance_ticks
+        good = (k >= 1) & (err <= tolerance)
+        if self.tolerance_ticks >= period:
+            good &= dt > 0
         ok = len(raw) if good.all() else int(np.argmin(good))
         if ok and k[ok - 1] > 1:
             ok -= 1  # a gap is taken once the sample after it follows on (the scalar path decides this one)
         ticks = ticks_a + np.cumsum(dt[:ok])
         return ok, ticks, k[:ok]
+
+    def _all_on_the_grid(self, raw: np.ndarray, counter: np.ndarray | None) -> np.ndarray | None:
+        """The commonest case in few operations: no gap (counters anchor + 1, + 2, ...) and every time within
+        half the tolerance of anchor + k P, which implies that every step is within the tolerance (so the
+        result is the step-by-step rule's). Their ticks, or None (then the step-by-step rule decides)."""
+        raw_a, counter_a, ticks_a = self._anchor
+        modulus = self.counter_modulus
+        if counter is None or counter_a is None or not modulus or self.rel_tolerance or \
+                self.tolerance_ticks >= self.period_ticks:
+            return None
+        n = len(raw)
+        if n > len(self._steps):
+            self._steps = np.arange(1, 2 * n + 1, dtype=np.int64)
+        steps = self._steps[:n]
+        expected = counter_a + steps
+        _wrap(expected, modulus)
+        if not np.array_equal(counter, expected):
+            return None
+        dt = raw - raw_a
+        _wrap(dt, self.time_modulus)
+        err = dt - steps * self.period_ticks
+        half = self.tolerance_ticks / 2
+        if err.min() < -half or err.max() > half:
+            return None
+        return ticks_a + dt
+
+def _wrap(values: np.ndarray, modulus: int | None) -> None:
+    """values mod modulus, in place (a power of two by a mask: SampleTimeFine and the counters)."""
+    if not modulus:
+        return
+    if modulus & (modulus - 1) == 0:
+        values &= modulus - 1
+    else:
+        values %= modulus

@@ -27,12 +27,14 @@ from __future__ import annotations
 import collections
 import time
 
+import numpy as np
 import serial
 
 from drivers import xbus
-from drivers.base import (Deadline, WallClock, DeviceError, DeviceInfo, Disconnected, DriverError, DriverTimeout, ImuDriver, ImuSample,
-                          ProtocolError, StreamStats)
+from drivers.base import (Deadline, DeviceError, DeviceInfo, Disconnected, DriverError, DriverTimeout, ImuDriver,
+                          ImuSample, ProtocolError, SampleBatch, StreamStats, WallClock)
 from drivers.timebase import TimeBase
+from drivers.xbus_stream import Mtdata2Samples, XbusStreamParser
 from drivers.xbus import Mid, Xdi
 
 PRECISIONS = {"f32": xbus.Precision.F32, "fp1220": xbus.Precision.FP1220, "fp1632": xbus.Precision.FP1632,
@@ -43,6 +45,10 @@ UART_BITS_PER_BYTE = 10  # 8N1
 # default first, then from the fastest down
 STANDARD_BAUDRATES = sorted(xbus.BAUD_RATE_TO_CODE)
 PROBE_ORDER = [115200] + [b for b in reversed(STANDARD_BAUDRATES) if b != 115200]
+# read_batch sleeps until about this much of the stream (s of samples, and at most this many bytes: what a
+# tty buffers without loss or stalling a pty's writer) can have arrived, then reads it all at once
+READ_BATCH_S = 0.1
+READ_BATCH_BYTES = 8192
 RESET_WAKEUP_WAIT_S = 0.6  # after a Reset the MTi sends WakeUp and waits 0.5 s for the WakeUpAck
 # A reply may queue behind streamed data still in the buffers; while frames keep coming the wait for it is
 # restarted, up to this many times the timeout in all.
@@ -92,7 +98,6 @@ class XsensSerialImu(ImuDriver):
         self.idle_flush_wall_s = float(idle_flush_wall_s)
         self._last_rx_wall = 0.0
         self.stats = StreamStats()
-        self.format_errors = 0  # checksum-valid MTData2 whose packets did not decode
         self.rate_hz: float | None = None
         self._ser = None
         self._info: DeviceInfo | None = None
@@ -121,8 +126,7 @@ class XsensSerialImu(ImuDriver):
             return
         self.baudrate = self.given_baudrate or 115200
         self._ser = self._open_port(self.baudrate)
-        self._parser = xbus.XbusParser(bids={xbus.BID_MASTER}, check_mtdata2=True)
-        self._decode = xbus.Mtdata2Decoder()
+        self._parser = XbusStreamParser(bids={xbus.BID_MASTER}, check_mtdata2=True)
         self._info = None
         self._bytes_in = 0
         self._echoes = 0  # our own frames read back (a loopback)
@@ -327,7 +331,6 @@ class XsensSerialImu(ImuDriver):
         for _ in range(max(1, self.config_attempts)):
             self._write(xbus.go_to_config())
             if self._await(Mid.GOTO_CONFIG_ACK, "GoToConfig", self._deadline()) is not None:
-                self._queue.clear()
                 self._after_reply = []
                 return
         raise DriverTimeout(f"{self.port}: no GoToConfig acknowledgement after {self.config_attempts} attempts of "
@@ -398,79 +401,108 @@ class XsensSerialImu(ImuDriver):
 
     def start(self) -> None:
         self._reset_stream()
-        self._timebase.set_rate(self.rate_hz or self._stored_rate())
+        rate = self.rate_hz or self._stored_rate()
+        self._timebase.set_rate(rate)
+        self._batch_bytes = max(self.frame_bytes(), min(READ_BATCH_BYTES, int(rate * self.frame_bytes() * READ_BATCH_S)))
+        self._wall_bytes_per_s = rate * self.frame_bytes() * float(getattr(self.clock, "speed", 1.0))
         self._request(xbus.go_to_measurement(), Mid.GOTO_MEASUREMENT_ACK, "GoToMeasurement")
         after, self._after_reply = self._after_reply, []
-        for msg in after:  # the first samples may come in the same read as the acknowledgement
-            self._on_message(msg)
+        self._batches += self._stream.items(after)  # the first samples may come with the acknowledgement
 
     def stop(self) -> None:
         if self._ser is not None:
             self._go_to_config()
-        self._release(self._timebase.flush())
+        if self._stream is not None:
+            self._batches += self._stream.flush()
 
     def read(self, timeout_s: float | None = None) -> ImuSample:
-        queue = self._queue
-        if queue:
-            return self._deliver(queue.popleft())
-        deadline = self._deadline(timeout_s)
-        while True:
-            msgs = self._read_messages()
-            if msgs:
-                for msg in msgs:
-                    self._on_message(msg)
-                self.stats.checksum_errors = self._parser.checksum_errors - self._base_checksum_errors
-                self.stats.discarded_bytes = self._parser.discarded_bytes - self._base_discarded
-                if queue:
-                    return self._deliver(queue.popleft())
-                if self._timebase.error is not None:
-                    raise self._timebase.error
-            elif deadline.expired():
-                rate = f"{self.rate_hz:g} Hz" if self.rate_hz else "the configured rate"
-                raise DriverTimeout(f"{self.port}: no IMU sample within {timeout_s or self.timeout_s} s (expected "
-                                    f"MTData2 at {rate}; {self._wire_summary()}): {self._silence_hint()}")
-
-    # ------------------------------------------------------------------ stream
-    def _deliver(self, sample: ImuSample) -> ImuSample:
-        """Count a sample as the caller gets it (gaps are counted as frames arrive)."""
-        self.stats.take_time_base(self._timebase.counts)
+        ready = self._ready
+        if not ready:
+            if not self._batches:
+                self._wait_for_samples(timeout_s, want_bytes=0)
+            ready.extend(SampleBatch.concat(self._batches).samples())
+            self._batches.clear()
+        sample = ready.popleft()
         self.stats.samples += 1
         if sample.status is not None and sample.status & xbus.STATUS_CLIPPING_MASK:
             self.stats.clipped_samples += 1
         return sample
 
+    def read_batch(self, timeout_s: float | None = None) -> SampleBatch:
+        """Every sample decoded so far, at least one: waits for the first up to ``timeout_s``, reading about
+        READ_BATCH_S of the stream at a time (fewer, larger reads: the CPU a 2 kHz stream costs)."""
+        if not self._ready and not self._batches:
+            self._wait_for_samples(timeout_s, want_bytes=self._batch_bytes)
+        parts = [SampleBatch.of(self._ready)] if self._ready else []
+        self._ready.clear()
+        parts += self._batches
+        self._batches.clear()
+        batch = SampleBatch.concat(parts)
+        status = batch.status
+        self.stats.samples += len(batch)
+        self.stats.clipped_samples += int(np.count_nonzero((status > 0) & (status & xbus.STATUS_CLIPPING_MASK != 0)))
+        return batch
+
+    # ------------------------------------------------------------------ stream
+    @property
+    def format_errors(self) -> int:
+        """Checksum-valid MTData2 frames whose packets did not decode."""
+        return self._stream.format_errors if self._stream is not None else 0
+
+    def _wait_for_samples(self, timeout_s: float | None, want_bytes: int) -> None:
+        """Read the port until the stream has decided at least one sample. With ``want_bytes``, first sleep
+        until about that many bytes can have arrived (at most READ_BATCH_S): one wake-up per batch, not one per
+        burst the device sends."""
+        ser = self._require_open()
+        deadline = self._deadline(timeout_s)
+        while not self._batches:
+            error = self._stream.error or self._timebase.error
+            if error is not None:
+                raise error
+            if want_bytes:
+                try:
+                    missing = want_bytes - ser.in_waiting
+                except (serial.SerialException, OSError) as exc:
+                    raise Disconnected(f"{self.port}: read failed ({exc}); the IMU or its adapter went away") from None
+                if missing > 0:
+                    time.sleep(min(READ_BATCH_S, missing / self._wall_bytes_per_s))
+            if not self._read_stream(drain=bool(want_bytes)) and deadline.expired():
+                rate = f"{self.rate_hz:g} Hz" if self.rate_hz else "the configured rate"
+                raise DriverTimeout(f"{self.port}: no IMU sample within {timeout_s or self.timeout_s} s (expected "
+                                    f"MTData2 at {rate}; {self._wire_summary()}): {self._silence_hint()}")
+
+    def _read_stream(self, drain: bool = False) -> bool:
+        """One read of the port (what is there, else up to the port's 20 ms for a first byte) into the stream;
+        with ``drain``, then everything the port holds (a tty hands out at most 4 KiB per read). False when
+        nothing came."""
+        ser = self._ser
+        try:
+            chunk = ser.read(ser.in_waiting or 1)
+            while drain and chunk and len(chunk) < 4 * READ_BATCH_BYTES:
+                waiting = ser.in_waiting
+                if not waiting:
+                    break
+                chunk += ser.read(waiting)
+        except (serial.SerialException, OSError) as exc:
+            raise Disconnected(f"{self.port}: read failed ({exc}); the IMU or its adapter went away") from None
+        if not chunk:
+            return False
+        self._last_rx_wall = time.monotonic()
+        self._bytes_in += len(chunk)
+        self._batches += self._stream.feed(chunk)
+        self.stats.checksum_errors = self._parser.checksum_errors - self._base_checksum_errors
+        self.stats.discarded_bytes = self._parser.discarded_bytes - self._base_discarded
+        self.stats.take_time_base(self._timebase.counts)
+        return True
+
     def _reset_stream(self) -> None:
-        self._queue: collections.deque[ImuSample] = collections.deque()
+        self._batches: list[SampleBatch] = []  # decided, not yet read
+        self._ready: collections.deque[ImuSample] = collections.deque()  # read() takes these one by one
         self._timebase.restart()
-        self.stats = StreamStats()
         parser = getattr(self, "_parser", None)
+        self._stream = Mtdata2Samples(parser, self._timebase, self.port) if parser is not None else None
+        self.stats = StreamStats()
         self._base_checksum_errors = parser.checksum_errors if parser else 0
         self._base_discarded = parser.discarded_bytes if parser else 0
         if not hasattr(self, "_bytes_in"):
             self._bytes_in = 0
-
-    def _on_message(self, msg: xbus.Message) -> None:
-        if msg.mid == Mid.MT_DATA2:
-            try:
-                d = self._decode(msg.data)
-            except xbus.XbusFormatError:
-                self.format_errors += 1
-                return
-            try:
-                stf = d[Xdi.SAMPLE_TIME_FINE]
-                accel = d[Xdi.ACCELERATION]
-                gyro = d[Xdi.RATE_OF_TURN]
-            except KeyError as exc:
-                raise ProtocolError(f"{self.port}: MTData2 without {Xdi(exc.args[0]).name} (has "
-                                    f"{[hex(k) for k in d]}); was the output configuration changed?") from None
-            temp = d.get(Xdi.TEMPERATURE)
-            item = (accel, gyro, temp[0] if temp else None, d.get(Xdi.STATUS_WORD))
-            self._release(self._timebase.push(stf, d.get(Xdi.PACKET_COUNTER), item))
-        elif msg.mid == Mid.ERROR:
-            code = msg.data[0] if msg.data else -1
-            raise DeviceError(f"{self.port}: the IMU reported Error {xbus.error_code_name(code)} while streaming")
-
-    def _release(self, decided) -> None:
-        """Samples the time base has decided, into the queue."""
-        for (accel, gyro, temp, status), ticks, counter in decided:
-            self._queue.append(ImuSample(ticks / xbus.SAMPLE_TIME_FINE_HZ, accel, gyro, temp, counter, status))

@@ -173,3 +173,22 @@ def test_vectorised_path_equals_the_scalar_path(seed):
     assert rows == [i for i, _, _ in expected] and ticks == [t for _, t, _ in expected]
     assert cnt == [c for _, _, c in expected] and vector.counts == scalar.counts
     assert scalar.counts.inconsistent == 12
+
+
+def test_jitter_within_the_tolerance_is_judged_step_by_step_on_both_paths():
+    """A device whose times jitter about the grid: the quick whole-batch check must not accept what the
+    step-by-step rule refuses (+2 then -2 ticks is a step of 4, more than the tolerance of 2)."""
+    raw, counter = stream(400, period=100)
+    tb_rate = 100
+    jitter = np.random.default_rng(9).integers(-1, 2, 400)  # steps within 2 ticks: consistent
+    jitter[[50, 150, 250, 350]], jitter[[51, 151, 251, 351]] = 2, -2  # a step of 4: not, though on the grid +-2
+    raw = raw + jitter
+    scalar = TimeBase(STF_HZ)
+    scalar.set_rate(tb_rate)
+    expected = push_all(scalar, raw, counter)
+    vector = TimeBase(STF_HZ)
+    vector.set_rate(tb_rate)
+    parts = [vector.process(raw[a:a + 50], counter[a:a + 50], np.arange(a, min(a + 50, 400))) for a in range(0, 400, 50)]
+    assert np.concatenate([p[0] for p in parts]).tolist() == [i for i, _, _ in expected]
+    assert np.concatenate([p[1] for p in parts]).tolist() == [t for _, t, _ in expected]
+    assert vector.counts == scalar.counts and scalar.counts.inconsistent > 0
