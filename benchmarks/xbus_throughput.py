@@ -1,7 +1,7 @@
 """Xbus parser throughput, the 10^6-byte fuzz run, and the CPU share of a live 2 kHz acquisition.
 
     .venv/bin/python benchmarks/xbus_throughput.py [--frames 200000] [--fuzz-bytes 1000000] [--live-s 10]
-    .venv/bin/python benchmarks/xbus_throughput.py --only live --live-s 600      # the 10-minute 2 kHz run
+    .venv/bin/python benchmarks/xbus_throughput.py --only live --live-s 600 --live-read batch   # 10 min at 2 kHz
 
 1. Frames/s on one core (process CPU time, best of --repeats): the MTData2 frames the serial driver asks for
    (PacketCounter, SampleTimeFine, Acceleration, RateOfTurn, Temperature, StatusWord; f32; 61 bytes), fed in
@@ -183,6 +183,8 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--fuzz-bytes", type=int, default=1_000_000)
     ap.add_argument("--live-s", type=float, default=10.0)
+    ap.add_argument("--live-read", choices=["batch", "single", "both"], default="both",
+                    help="live part: read_batch() (the recorder's path), read() one sample at a time, or both")
     ap.add_argument("--only", choices=["parser", "fuzz", "live"], action="append",
                     help="run only these parts (repeatable; default all)")
     args = ap.parse_args()
@@ -210,7 +212,7 @@ def main() -> None:
               f"{args.live_s:g} s")
         print(f"   {'read path':<12} {'baud found -> used':>20} {'samples':>9} {'rate Hz':>9} {'lost':>5} "
               f"{'counters':>9} {'times':>6} {'cs err':>6} {'CPU % of a core':>16}")
-        for use_batches in (True, False):
+        for use_batches in {"batch": (True,), "single": (False,), "both": (True, False)}[args.live_read]:
             r = live(args.live_s, use_batches=use_batches)
             print(f"   {'read_batch' if use_batches else 'read':<12} {r['found_baud']:>9} -> {r['baud']:>7} "
                   f"{r['samples']:>9} {r['rate']:>9.1f} {r['lost']:>5} {'in seq' if r['counter_steps_ok'] else 'GAPS':>9}"

@@ -36,3 +36,18 @@ def detector_options(args: argparse.Namespace):
 
     return DetectOptions(rest_s=args.rest, window_s=args.window, threshold=args.threshold,
                          min_pose_s=args.min_pose, sweep=args.sweep)
+
+
+def driver_option(text: str) -> tuple[str, object]:
+    """argparse type of ``--opt KEY=VALUE`` (a driver's constructor argument): the value read as YAML, so
+    ``rates=[50,100]``, ``time_wrap=4294967296`` and ``prefix=$IMU,`` all mean what they say."""
+    import yaml
+
+    key, sep, value = text.partition("=")
+    if not sep or not key.isidentifier():
+        raise argparse.ArgumentTypeError(f"--opt expects KEY=VALUE with KEY a driver option name, got {text!r}")
+    try:
+        parsed = yaml.safe_load(value) if value.strip() else ""
+    except yaml.YAMLError:
+        parsed = value
+    return key, value if isinstance(parsed, (dict, type(None))) and value else parsed

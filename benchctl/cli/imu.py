@@ -3,6 +3,8 @@
     benchctl imu info   --driver xsens-serial --port PORT [--baudrate B]
     benchctl imu record --driver xsens-serial --port PORT [--baudrate B] [--fixed-baudrate] --rate HZ --samples N --out FILE.csv
     benchctl imu record --driver xsens-can --interface I --channel C [--bitrate B] --rate HZ --samples N --out F
+    benchctl imu record --driver NAME --port PORT [--opt KEY=VALUE ...] --rate HZ --samples N --out F
+    benchctl imu record --station FILE --rate HZ --samples N --out F
 
 ``record`` writes the recording's ``imu.csv`` columns (t s, ax ay az m/s^2, gx gy gz rad/s) plus ``temp`` (deg C),
 ``counter`` and ``status``, flushed as it goes, and prints what it saw on the wire. Over Xbus the port's baud
@@ -24,7 +26,7 @@ import uuid
 
 from drivers import load_imu_driver
 from drivers.base import DriverError
-from benchctl.cli.common import bus_option
+from benchctl.cli.common import bus_option, driver_option
 
 CSV_COLUMNS = ("t", "ax", "ay", "az", "gx", "gy", "gz", "temp", "counter", "status")
 EXIT_OK, EXIT_DEVICE, EXIT_USAGE, EXIT_SIGINT = 0, 1, 2, 130
@@ -55,7 +57,11 @@ def _positive_float(text: str) -> float:
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("action", choices=["info", "record"])
-    p.add_argument("--driver", default="xsens-serial", choices=["xsens-serial", "xsens-can"])
+    p.add_argument("--driver", default=None,
+                   help="IMU driver name: xsens-serial (default), xsens-can, line-serial or an installed plugin's")
+    p.add_argument("--station", help="take the driver and its options from this station file's imu section")
+    p.add_argument("--opt", type=driver_option, action="append", default=[], metavar="KEY=VALUE",
+                   help="a driver option (its constructor argument; the value in YAML), repeatable")
     serial = p.add_argument_group("xsens-serial")
     serial.add_argument("--port", help="serial port or pyserial URL (socket://host:port); 'sim' runs an emulated MTi")
     serial.add_argument("--baudrate", type=_positive_int, default=None,
@@ -88,21 +94,31 @@ def _open_driver(args):
     from benchctl.clock import RealClock, VirtualClock
 
     clock = RealClock() if args.sim_speed == 1.0 else VirtualClock(speed=args.sim_speed)
+    options = dict(args.opt)
+    if args.station:
+        from benchctl.station import load_station
+
+        station = load_station(args.station)
+        if station.imu is None:
+            raise SystemExit(f"benchctl imu: {args.station}: a simulated station has no IMU driver to talk to")
+        args.driver = args.driver or station.imu.name
+        options = {**station.imu.options, **options}
+    args.driver = args.driver or "xsens-serial"
     cls = load_imu_driver(args.driver)
     with contextlib.ExitStack() as stack:
         if args.driver == "xsens-serial":
-            if not args.port:
+            port = args.port or options.pop("port", None)
+            if not port:
                 raise SystemExit("benchctl imu: --port is required for --driver xsens-serial (or --port sim)")
-            port = args.port
             if port == "sim":
                 emu = _sim_serial(args, clock)
                 stack.callback(emu.close)
                 port = emu.start()
-            imu = cls(port=port, baudrate=args.baudrate, clock=clock, timeout_s=args.timeout,
-                      precision=args.precision, min_wall_timeout_s=args.timeout,
-                      switch_baudrate=not args.fixed_baudrate)
-            where = f"{args.port}" + (f" ({port})" if args.port == "sim" else "")
-        else:
+            options = {"baudrate": args.baudrate, "precision": args.precision, "min_wall_timeout_s": args.timeout,
+                       "switch_baudrate": not args.fixed_baudrate, **options}
+            imu = cls(port=port, clock=clock, timeout_s=args.timeout, **options)
+            where = f"{args.port or port}" + (f" ({port})" if args.port == "sim" else "")
+        elif args.driver == "xsens-can":
             if not args.channel:
                 raise SystemExit("benchctl imu: --channel is required for --driver xsens-can (or --channel sim)")
             interface, channel = args.interface, args.channel
@@ -111,11 +127,36 @@ def _open_driver(args):
                 stack.enter_context(_sim_can(args, clock, channel))
             imu = cls(interface=interface, channel=channel, bitrate=args.bitrate, clock=clock,
                       timeout_s=args.timeout, serial=args.serial or ("SIM-0001" if args.channel == "sim" else ""),
-                      bus_kwargs=dict(args.bus_opt), min_wall_timeout_s=args.timeout)
+                      bus_kwargs=dict(args.bus_opt), min_wall_timeout_s=args.timeout, **options)
             where = f"CAN {interface}:{channel}"
+        else:
+            imu, where = _other_driver(args, cls, options, clock, stack)
         stack.callback(imu.close)
         imu.open()
         yield imu, where
+
+
+def _other_driver(args, cls, options: dict, clock, stack):
+    """Any other driver: ``--port`` (``sim``: the class's emulator), ``--baudrate``, the clock and timeouts where
+    its constructor takes them, and its own options."""
+    import inspect
+
+    params = inspect.signature(cls.__init__).parameters
+    port = args.port or options.pop("port", None)
+    if port == "sim":
+        if not hasattr(cls, "emulator"):
+            raise SystemExit(f"benchctl imu: driver {args.driver} has no emulator for --port sim")
+        emu = cls.emulator(_sim_world(args).imu_raw, clock, **{k: v for k, v in options.items() if k in params})
+        stack.callback(emu.close)
+        port = emu.start()
+    given = {"port": port, "baudrate": args.baudrate, "clock": clock, "timeout_s": args.timeout,
+             "min_wall_timeout_s": args.timeout, "serial": args.serial or None}
+    kwargs = {k: v for k, v in given.items() if v is not None and k in params}
+    try:
+        imu = cls(**{**kwargs, **options})
+    except TypeError as exc:
+        raise ValueError(f"driver {args.driver}: {exc}") from None
+    return imu, f"{args.driver} on {args.port or port}" + (f" ({port})" if args.port == "sim" else "")
 
 
 def _sim_world(args):
