@@ -74,7 +74,8 @@ def test_station_site_overrides_the_procedure_site(tmp_path):
     (lambda t: t.replace("latitude_deg: 55.7", "latitude: 55.7"), 3,
      "site.latitude: unknown key 'latitude'; expected one of gravity, latitude_deg, shaft_azimuth_deg, earth_rate"),
     (lambda t: t.replace("table: {", "tables: {"), 5,
-     "tables: unknown key 'tables'; expected one of format, id, description, site, imu, imus, on_imu_fault, table, simulated"),
+     "tables: unknown key 'tables'; expected one of format, id, description, site, imu, imus, on_imu_fault, table, simulated, "
+     "store, outbox, self_check"),
     (lambda t: t.replace("imu: {driver: xsens-serial, port: /dev/ttyUSB0, baudrate: 921600}\n", ""), 1,
      "missing required key 'imu' (or 'imus', or 'simulated' for the simulated station)"),
     (lambda t: t + "simulated: {speed: 50}\n", 4,
@@ -92,7 +93,8 @@ def test_malformed_station_file(tmp_path, edit, line, message):
     ("{grade: consumer}", "simulated.grade: expected one of mems, tactical, got 'consumer'"),
     ("{seed: -1}", "simulated.seed: expected an integer >= 0, got -1"),
     ("{sped: 50}", "simulated.sped: unknown key 'sped'; expected one of speed, seed, grade, tilt_deg, fixture_deg, "
-                   "sigma_f, sigma_w, wobble_rad, device_id, imus"),
+                   "sigma_f, sigma_w, wobble_rad, device_id, imus, table"),
+    ("{table: acutrol}", "simulated.table: expected one of odrive-can, cia402, got 'acutrol'"),
 ])
 def test_malformed_simulated_station(tmp_path, sim, message):
     path, msg = _error(tmp_path, f"format: benchctl-station/1\nid: sim\nsimulated: {sim}\n")

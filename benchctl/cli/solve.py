@@ -16,7 +16,9 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("run", help="run directory (benchctl-recording/1, or a several-DUT run: each RUN/<serial>/ is "
                                "solved)")
     p.add_argument("--method", choices=METHODS, default="auto",
-                   help="solver (default: auto = FFT, then maximum likelihood from it)")
+                   help="solver (default: auto = FFT, then maximum likelihood from it, on a turntable recording; "
+                   "multipos, the multi-position solver, on any other: poses and rotations, a vertical shaft, "
+                   "short spins)")
     p.add_argument("--gauge", choices=GAUGES, default="symmetric", help="frame convention of the result")
     p.add_argument("--init", choices=("auto", "nominal", "fft"), default="auto",
                    help="starting point of the iterative solvers (ekf default: nominal; mle: fft)")
@@ -24,7 +26,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                    help="estimate the accelerometer offset from the shaft (auto: when the plan separates it)")
     p.add_argument("--out", help="calibration file to write (default RUN/calibration.yaml, or "
                    "RUN/calibration-METHOD.yaml when the run already has one)")
-    p.add_argument("--store", metavar="DB", help="also add the result to this results database (SQLite)")
+    p.add_argument("--store", metavar="DB", help="also add the result to this results database (SQLite file or "
+                   "postgresql:// URL)")
     p.add_argument("--noise", type=_noise_pair, metavar="SIGMA_F,SIGMA_W",
                    help="ekf: white noise per sample, m/s^2 and rad/s (default: estimated from the stops)")
 
@@ -94,17 +97,45 @@ def _solve_one(args: argparse.Namespace, run_dir: Path) -> int:
     truth = Calibration.read(truth_path) if truth_path.exists() else None
     report = write_report(report_path, cal, recording=recording, trace=trace_record(recording), truth=truth)
     print(f"IMU {cal.imu.get('serial', '?')}, run {run_dir}")
+    if cal.extra.get("pipeline"):
+        print(f"solved with {cal.extra['pipeline']}")
     print(cal.summary())
+    if cal.method == "multipos":
+        _print_multipos(cal, recording)
     if truth is not None:  # a simulated run: how far the result is from the truth, in its own sigma
         from benchctl.calib.model import truth_comparison
 
         print(truth_comparison(cal, truth))
     print(f"wrote {out} and {report}")
     if args.store:
-        from benchctl.store import ResultStore
+        from benchctl.errors import BenchctlError
+        from benchctl.store import ResultStore, describe
 
-        with ResultStore(args.store) as store:
-            print(f"stored as result {store.add(cal, run_dir=str(run_dir))} in {args.store}")
+        try:
+            with ResultStore(args.store) as store:
+                print(f"stored as result {store.add(cal, run_dir=str(run_dir))} in {describe(args.store)}")
+        except BenchctlError as exc:
+            print(f"benchctl solve: {exc}", file=sys.stderr)
+            return exc.exit_code
     return 0
 
 
+def _print_multipos(cal, recording) -> None:
+    """What the multi-position solver decided (frame, gyros, g-sensitivity, motions left out) and the consistency
+    scores on the recording's own poses and motions."""
+    from benchctl.calib.consistency import consistency_scores, format_scores
+
+    if not cal.extra.get("gyroscope_calibrated", True):
+        print("ACCELEROMETER ONLY: the motions of this recording do not determine the gyros; the gyroscope "
+              "section of the file is the identity and is not a calibration")
+    G = cal.extra.get("g_sensitivity")
+    if G is not None and getattr(cal, "G", None) is None:  # the summary shows it once model.py has G
+        import numpy as np
+
+        k = np.degrees(1) * 3600 * 9.80665  # (rad/s)/(m/s^2) -> (deg/h)/g
+        G, G_std = np.asarray(G) * k, np.asarray(cal.extra["g_sensitivity_std"]) * k
+        print("g-sensitivity (deg/h per g): " + "; ".join(
+            ", ".join(f"{G[i, j]:+.3g} +- {G_std[i, j]:.2g}" for j in range(3)) for i in range(3)))
+    for note in cal.extra.get("notes", []):
+        print(f"note: {note}")
+    print(format_scores(consistency_scores(recording, cal)))
