@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "imu": ("benchctl.cli.imu", "talk to an IMU by hand: info, record"),
     "table": ("benchctl.cli.table", "drive the turntable by hand: status, spin, stop"),
     "results": ("benchctl.cli.results", "the results database: list, show, history, export, chart, selfcheck, sync"),
+    "serve": ("benchctl.cli.serve", "the operator's station in the browser, with its JSON API"),
     "import": ("benchctl.cli.import_data", "import another tool's IMU data (imucal, imu_tk, CSV, ROS bag) as a run"),
     "export": ("benchctl.cli.export", "a calibration in another tool's format: imucal, kalibr, C header, JSON"),
     "apply": ("benchctl.cli.apply", "calibrated samples: a calibration applied to a CSV of raw samples"),
@@ -31,12 +32,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The parser with every command listed and only ``only``'s options configured (its module imported):
+    ``benchctl --help`` lists the commands from :data:`COMMANDS` and imports none of them."""
     parser = argparse.ArgumentParser(prog="benchctl", description="IMU calibration on a single-axis turntable.")
     parser.add_argument("--version", action="version", version=f"benchctl {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module_name, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
-        if only is None or only == name:
+        if only == name:
             module = importlib.import_module(module_name)
             module.configure_parser(p)
             p.set_defaults(_module=module)
