@@ -200,6 +200,7 @@ class ImuRecorder:
 
     def _take_arrays(self, t: np.ndarray, data: SampleBatch, arrival, events: list) -> None:
         """The body of _take_batch, under the lock; events to journal go to ``events``."""
+        self.last_sample = (float(t[-1]), tuple(data.accel[-1].tolist()), tuple(data.gyro[-1].tolist()))
         if arrival is not None:
             offset = arrival - float(t.max())
             if self._min_arrival_offset is None or offset < self._min_arrival_offset:
@@ -214,6 +215,16 @@ class ImuRecorder:
                     t=float(t[i]), previous_t=float(before[i]),
                     message=f"IMU sample at t = {t[i]} s is not after {before[i]} s; dropped")))
             t, data, index = t[keep], data.select(keep), index[keep]
+        # paused, or measured before resume()'s from_t: follow the stream, write nothing (see the class docstring);
+        # t increases, so these are a prefix of the batch
+        held = len(t) if self.paused else int(np.searchsorted(t, self._resume_from)) if \
+            self._resume_from is not None else 0
+        if held:
+            self.latest_t = prev = float(t[held - 1])
+            self._last_counter = None if data.counter[held - 1] < 0 else int(data.counter[held - 1])
+            self.n_paused += held
+            self._cond.notify_all()
+            t, data, index = t[held:], data.select(slice(held, None)), index[held:]
         if not len(t):
             return
         counter = data.counter
@@ -221,12 +232,6 @@ class ImuRecorder:
         known = np.concatenate(([-1 if self._last_counter is None else self._last_counter], counter))
         last = np.where(known >= 0, np.arange(len(known)), 0)
         np.maximum.accumulate(last, out=last)
-        if self.paused:  # follow the stream, write nothing (see the class docstring)
-            self.latest_t = float(t[-1])
-            self._last_counter = None if counter[-1] < 0 else int(counter[-1])
-            self.n_paused += len(t)
-            self._cond.notify_all()
-            return
         self._last_counter = None if known[last[-1]] < 0 else int(known[last[-1]])
         before_c = known[last[:-1]]
         t_before = np.concatenate(([np.nan if prev is None else prev], t[:-1]))

@@ -38,7 +38,7 @@ def samples(seed):
     return out
 
 
-def run(chunks, pause_at=None):
+def run(chunks, pause_at=None, resume_from=None):
     writer, events = Writer(), []
     rec = ImuRecorder(None, writer, 100.0, lambda name, **f: events.append((name, f)), time_offset_s=3.0)
     rec.dropped = None
@@ -46,7 +46,7 @@ def run(chunks, pause_at=None):
         if pause_at is not None and j == pause_at[0]:
             rec.pause()
         if pause_at is not None and j == pause_at[1]:
-            rec.dropped = rec.resume()
+            rec.dropped = rec.resume(resume_from)
         if isinstance(chunk, list):
             for s in chunk:
                 rec._take(s)
@@ -56,17 +56,23 @@ def run(chunks, pause_at=None):
     return rec, writer, events
 
 
-@pytest.mark.parametrize("seed", range(3))
-def test_batches_give_what_single_samples_give(seed):
+@pytest.mark.parametrize("seed, late", [(0, False), (1, False), (2, False), (0, True), (1, True)])
+def test_batches_give_what_single_samples_give(seed, late):
+    """late: resume(from_t) names an IMU time inside a later chunk (a lagging host's samples of the pause)."""
     s = samples(seed)
     rng = np.random.default_rng(seed)
     cuts = np.sort(rng.choice(np.arange(1, len(s)), 40, replace=False))
     pieces = [s[a:b] for a, b in zip([0, *cuts], [*cuts, len(s)])]
     pause = (10, 14)
-    one, w1, e1 = run(pieces, pause)
-    many, w2, e2 = run([SampleBatch.of(p) for p in pieces], pause)
+    from_t = s[(cuts[15] + cuts[16]) // 2].t + 3.0 if late else None  # recorder time: time_offset_s = 3 s
+    one, w1, e1 = run(pieces, pause, from_t)
+    many, w2, e2 = run([SampleBatch.of(p) for p in pieces], pause, from_t)
     assert (one.n_samples, one.n_gaps, one.lost_samples, one.dropped, one.latest_t, one.first_t) == \
         (many.n_samples, many.n_gaps, many.lost_samples, many.dropped, many.latest_t, many.first_t)
+    assert one.last_sample == many.last_sample
+    if late:
+        t1 = w1.rows()[0]
+        assert not ((t1 >= pieces[pause[1]][0].t + 3.0) & (t1 < from_t)).any()
     assert one.gaps == many.gaps and e1 == e2 and one.n_gaps > 5 and one.dropped > 0
     assert list(one._recent) == list(many._recent) and np.allclose(one._recent_rate, many._recent_rate)
     (t1, c1, x1), (t2, c2, x2) = w1.rows(), w2.rows()
