@@ -146,3 +146,36 @@ def test_can_stated_unit_that_does_not_fit_is_refused_naming_the_readings(can_be
     imu.configure(100)
     with pytest.raises(Exception, match=r"streams at 1 Hz, 100 Hz expected \(1 Hz if SampleTime counts 100us\)"):
         imu.start()
+
+
+def test_can_sample_time_unit_stated_in_a_station_file(tmp_path):
+    """A station file states the unit (``sample_time_unit: us``): the driver built from it reads a microsecond
+    MTi at its exact times and says the unit was stated, not detected."""
+    from benchctl.clock import RealClock
+    from benchctl.station import load_station
+
+    channel = f"xsens-can-station-{next(_channels)}-{id(tmp_path)}"
+    path = tmp_path / "station.yaml"
+    path.write_text("format: benchctl-station/1\nid: bench-can\n"
+                    f"imu: {{driver: xsens-can, interface: virtual, channel: {channel}, serial: SIM, "
+                    "sample_time_unit: us, timeout_s: 5.0}\n"
+                    f"table: {{driver: odrive-can, interface: virtual, channel: {channel}-table}}\n")
+    config = load_station(path)
+    assert config.imu.options["sample_time_unit"] == "us"
+    station = build_station(config, {})
+    dev_bus = can.Bus(interface="virtual", channel=channel)
+    emu = XsensCanEmulator(smooth_source, RealClock(), dev_bus, rate_hz=200, sample_time_unit="us")
+    try:
+        imu = station.imu
+        imu.open()
+        emu.start()
+        imu.configure(200)
+        imu.start()
+        t = np.array([imu.read().t for _ in range(100)])
+        assert np.all(np.round(np.diff(t) * 1e6) == 5000) and imu.stats.lost_samples == 0
+        event = next(e for e in imu.take_events() if e["event"] == "imu_time_unit")
+        assert event["unit"] == "us" and "(stated:" in event["message"]
+    finally:
+        emu.close()
+        station.close()
+        dev_bus.shutdown()
