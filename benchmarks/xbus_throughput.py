@@ -66,11 +66,11 @@ def parser_table(n: int, repeats: int = 3) -> list[tuple[str, int, float]]:
     """(path, chunk bytes, frames/s)."""
     from drivers.timebase import TimeBase
     from drivers.xbus_stream import Mtdata2Samples, XbusStreamParser
-    from drivers.xsens_serial import XsensSerialImu
+    from drivers.xsens_serial import READ_BATCH_BYTES, XsensSerialImu
 
     stream = driver_frames(n)
     rows = []
-    for size in (4096, 65536):
+    for size in (4096, READ_BATCH_BYTES, 65536):  # READ_BATCH_BYTES: what the driver feeds at a time at 2 kHz
         chunks = [stream[i : i + size] for i in range(0, len(stream), size)]
 
         def framing(parser):

@@ -441,13 +441,12 @@ class TimeBase:
         steps = self._steps[:n]
         expected = counter_a + steps
         _wrap(expected, modulus)
-        if not np.array_equal(counter, expected):
+        if not (counter == expected).all():
             return None
         dt = raw - raw_a
         _wrap(dt, self.time_modulus)
         err = dt - steps * self.period_ticks
-        half = self.tolerance_ticks / 2
-        if err.min() < -half or err.max() > half:
+        if np.abs(err, out=err).max() > self.tolerance_ticks / 2:
             return None
         return ticks_a + dt
 

@@ -132,9 +132,11 @@ class FixedLayout:
         # frame's preamble (0xFA, checked with the header); the last frame's sum stops at its own checksum
         sums = np.add.reduceat(buf[1 : n * self.frame_bytes], self._sum_idx[:n], dtype=np.uint8)
         sums[-1] ^= 0xFA
-        if np.array_equal(header, self._hdr_expect[: n * h]) and np.array_equal(sums, self._sum_expect[:n]):
+        header_ok = header == self._hdr_expect[: n * h]
+        sums_ok = sums == self._sum_expect[:n]
+        if header_ok.all() and sums_ok.all():  # (not np.array_equal: its checks cost more than the compare here)
             return n
-        bad = (header != self._hdr_expect[: n * h]).reshape(n, h).any(axis=1) | (sums != 0xFA)
+        bad = ~header_ok.reshape(n, h).all(axis=1) | ~sums_ok
         return int(np.argmax(bad))
 
     def decode(self, buf: np.ndarray, n: int) -> FrameBlock:
@@ -174,9 +176,9 @@ class XbusStreamParser(xbus.XbusParser):
         frame of the layout) the general parser gets a few frames' worth of bytes and the loop tries again."""
         out: list = []
         layout = self.layout
-        if layout is not None and self._buf and self._buf[:4] == layout.head:
-            # a frame of the layout split by the chunking: the general scan would start at its first byte, so
-            # does the fast one, over the pending bytes and the new ones together
+        if layout is not None and self._buf and layout.head.startswith(self._buf[:4]):
+            # a frame of the layout split by the chunking (within its first four bytes too): the general scan
+            # would start at its first byte, so does the fast one, over the pending bytes and the new ones together
             data = bytes(self._buf) + bytes(data)
             self._buf.clear()
         mv = memoryview(data).cast("B")
