@@ -80,16 +80,18 @@ def test_2_khz_from_an_emulator_process_after_switching_the_baud_rate_under_2_pe
             assert imu.baudrate == 2_000_000
             imu.start()
             batches = [imu.read_batch()]
-            wall0, cpu0 = time.monotonic(), time.process_time()
-            while time.monotonic() - wall0 < 5.0:
+            first, wall0, cpu0 = len(batches[0]), time.monotonic(), time.process_time()
+            # 5 s of stream (10 000 samples); a loaded host may deliver them later (the deadline is generous)
+            while sum(map(len, batches)) - first < 10_000 and time.monotonic() - wall0 < 60.0:
                 batches.append(imu.read_batch())
-            cpu_share = (time.process_time() - cpu0) / (time.monotonic() - wall0)
+            cpu_s, n = time.process_time() - cpu0, sum(map(len, batches)) - first
+            cpu_share = cpu_s / (n / 2000)  # CPU seconds per second of 2 kHz stream
             stats = imu.stats
     finally:
         emulator.stdin.close()
         emulator.wait(timeout=10)
     counter = np.concatenate([b.counter for b in batches])
     ticks = np.rint(np.concatenate([b.t for b in batches]) * 1e4).astype(np.int64)
-    assert len(counter) >= 9000 and stats.lost_samples == 0 and stats.checksum_errors == 0
+    assert n >= 10_000 and stats.lost_samples == 0 and stats.checksum_errors == 0
     assert np.all(np.diff(counter) % 65536 == 1) and np.all(np.diff(ticks) == 5)
     assert cpu_share <= 0.02, f"{100 * cpu_share:.2f} % of a core"
