@@ -22,8 +22,9 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from benchctl.recording import (TABLE_COLUMNS, RecordingError, _format_rows, _last_value, _lock_run_dir, _plain,
-                                _truncate_partial_line, utc_now_iso)
+from benchctl.recording import (TABLE_COLUMNS, RecordingError, _format_rows, _fsync_dir, _last_value, _lock_run_dir,
+                                _plain, utc_now_iso)
+from benchctl.recording_repair import repair_append_only
 
 RUN_FORMAT = "benchctl-run/1"
 
@@ -45,13 +46,18 @@ class RunIndexWriter:
             raise FileExistsError(f"{self.run_dir}: already holds a run (run.yaml); choose a new directory or "
                                   "resume it")
         table_path = self.run_dir / "table.csv"
-        _truncate_partial_line(table_path)
+        # after a crash or a power cut: each file cut after its last valid line (the index publishes no data,
+        # so nothing here is trusted as durable without being read)
+        self.repairs = [r for r in (repair_append_only(self.run_dir / name) for name in ("table.csv",
+                                                                                          "journal.jsonl")) if r]
         self.last_table_t = _last_value(table_path)
         self._table = open(table_path, "a", encoding="utf-8")
         if table_path.stat().st_size == 0:
             self._table.write(",".join(TABLE_COLUMNS) + "\n")
             self._table.flush()
         self._journal = open(self.run_dir / "journal.jsonl", "a", encoding="utf-8")
+        if not _reopen:
+            _fsync_dir(self.run_dir.parent)  # the run directory itself survives a power cut
         self._write_yaml()
 
     @classmethod
@@ -86,11 +92,15 @@ class RunIndexWriter:
     def _write_yaml(self) -> None:
         text = yaml.safe_dump(self.meta, sort_keys=False, allow_unicode=True, width=120)
         tmp = self.run_dir / "run.yaml.tmp"
+        for fh in (self._table, self._journal):
+            fh.flush()
+            os.fsync(fh.fileno())
         with open(tmp, "w", encoding="utf-8") as fh:
             fh.write(text)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, self.run_dir / "run.yaml")
+        _fsync_dir(self.run_dir)
 
     def close(self) -> None:
         if self.closed:
@@ -102,11 +112,10 @@ class RunIndexWriter:
 
 def read_run_index(run_dir: str | os.PathLike) -> dict:
     """The top run.yaml of a several-DUT run (raises RecordingError when it is not one)."""
+    from benchctl.yamlpos import YamlDocument
+
     path = Path(run_dir) / "run.yaml"
-    try:
-        meta = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise RecordingError(f"{path}: cannot read ({exc.strerror}); expected a run directory") from None
+    meta = YamlDocument.from_file(path, RecordingError, what="run.yaml").data
     if not isinstance(meta, dict) or meta.get("format") != RUN_FORMAT:
         raise RecordingError(f"{path}: expected format {RUN_FORMAT!r} (a run of several DUTs)")
     duts = meta.get("duts")
@@ -118,11 +127,11 @@ def read_run_index(run_dir: str | os.PathLike) -> dict:
 def is_multi_run(run_dir: str | os.PathLike) -> bool:
     """True when ``run_dir``'s run.yaml is the index of a several-DUT run."""
     try:
-        with open(Path(run_dir) / "run.yaml", encoding="utf-8") as fh:
+        with open(Path(run_dir) / "run.yaml", "rb") as fh:  # bytes: a file that is not UTF-8 is the reader's to say
             head = fh.read(4096)
     except OSError:
         return False
-    return f"format: {RUN_FORMAT}" in head
+    return f"format: {RUN_FORMAT}".encode() in head
 
 
 def dut_dirs(run_dir: str | os.PathLike) -> list[tuple[str, Path]]:

@@ -4,11 +4,12 @@ For each mounting the operator is prompted (and, on the simulated station, the s
 IMU); for each step the table is commanded, the runner waits until the rate feedback reaches the command and
 the step's settling time has passed, then takes the segment boundaries from the IMU's own sample clock. The run
 directory (DESIGN.md section 4) is written while it happens: samples appended and flushed by a recorder thread,
-segments added to run.yaml as each completes, one journal line per event.
+segments added to run.yaml as each completes (once its samples are fsynced), one journal line per event.
 
 Whatever ends the run (the end, a fault, Ctrl-C, SIGTERM) the table ends stopped and disabled
 (``drivers.base.table_safe_state``), the journal gets its last line and run.yaml says ``status: aborted`` or
-``complete``. An aborted run resumes from its last complete mounting (:func:`resume_info`).
+``complete``. An aborted run resumes from its last complete mounting, every mounting it calls complete checked
+against the samples on disk first (:mod:`benchctl.resume`).
 
 Several IMUs on one fixture (a station with ``imus:``, or ``simulated: {imus: N}``) are recorded at once through
 the same table motion: one :class:`DutChannel` each, with its own recorder thread, counters, clock relation,
@@ -18,8 +19,10 @@ the station says ``on_imu_fault: abort-run``); the others go on. Each DUT is a c
 DUT lacks are run again, only the DUTs that lack them record segments). A single IMU keeps the single layout
 (``RUN/`` is its recording).
 
-Exit codes for line scripts: 0 pass (or marginal), 1 fail, 2 aborted or error; with several DUTs the worst of
-them (any aborted: 2, else any FAIL: 1).
+Exit codes for line scripts (:mod:`benchctl.errors`): 0 pass (or marginal), 1 fail, 2 aborted or bad input, 3 the
+bench's own fault (a driver, the disk, the results database); with several DUTs the worst of them (3, then 2,
+then 1). An aborted run says whether it can be resumed (:func:`benchctl.resume.resumability`), and is only said
+to be when it can.
 """
 
 from __future__ import annotations
@@ -34,14 +37,17 @@ from typing import Any
 import numpy as np
 
 from benchctl import __version__
-from benchctl.errors import EXIT_ABORTED, EXIT_BENCH_FAULT, EXIT_FAIL, EXIT_PASS, BenchFault, RunAborted
+from benchctl.errors import (EXIT_ABORTED, EXIT_BENCH_FAULT, EXIT_FAIL, EXIT_PASS, BenchFault, RunAborted,
+                             exit_code_of)
 from benchctl.imu_recorder import ImuRecorder
 from benchctl.interrupts import Interrupts, PromptInterrupted, Terminated
 from benchctl.operators import Operator
 from benchctl.procedure import Mounting, Procedure, SpinStep, Verdict, overall_verdict
 from benchctl.reporters import NullReporter, Reporter
-from benchctl.recording import RecordingWriter, Segment, read_recording, utc_now_iso
-from benchctl.run_layout import RUN_FORMAT, RunIndexWriter, read_run_index
+from benchctl.plan_check import refusal, station_plan_problems
+from benchctl.recording import RecordingWriter, Segment, fsync_path, read_recording, utc_now_iso
+from benchctl.resume import resume_info, resumability, verify_mountings  # noqa: F401  resume_info: re-exported
+from benchctl.run_layout import RunIndexWriter
 from drivers.base import DriverError, TableFault, table_safe_state
 
 log = logging.getLogger(__name__)
@@ -70,6 +76,8 @@ class RunResult:
     position: str = ""
     serial: str | None = None
     duts: list["RunResult"] = field(default_factory=list)
+    resumable: bool = False  # an aborted run that ``benchctl run --resume`` can continue as it is on disk
+    not_resumable_reason: str = ""
 
 
 # ============================================================================================== runner
@@ -103,6 +111,8 @@ class DutChannel:
     message: str = ""
     lag_warned: bool = False
     verdict: str | None = None
+    resume_notes: dict = field(default_factory=dict)  # what a resume repaired and records again (journaled)
+    exit_code: int | None = None  # why an aborted DUT ended (3: the bench's fault)
 
     @property
     def active(self) -> bool:
@@ -139,6 +149,7 @@ class Runner:
         self.dut = dut
         self.resume = resume
         self.solve_at_end = solve
+        self._ekf_warmup = None  # the background compile of the EKF's kernel (calib/ekf_warmup.py)
         self.clock = station.clock
         config = station.config
         self.multi = bool(getattr(config, "multi", False))
@@ -212,8 +223,7 @@ class Runner:
                 self.writer = RecordingWriter(self.run_dir, self._initial_meta(), EXTRA_COLUMNS)
             else:
                 self.writer = RecordingWriter.reopen(self.run_dir)
-                self.writer.update_meta(status="running")
-                self._drop_incomplete_mountings(self.channels[0], self.writer)
+                self._prepare_resume(self.channels[0], self.writer)
             self.channels[0].writer = self.writer
             return
         if self.resume is None:
@@ -239,11 +249,30 @@ class Runner:
                 ch.status = "done"
         self.writer.update_meta(status="running")
 
-    def _drop_incomplete_mountings(self, ch: DutChannel, writer: RecordingWriter) -> None:
-        """An incomplete mounting is repeated from its start: its partial segments go (its samples stay)."""
+    def _prepare_resume(self, ch: DutChannel, writer: RecordingWriter) -> None:
+        """One DUT's reopened recording, ready to go on: an incomplete mounting is repeated from its start (its
+        partial segments go, its samples stay), and so is a complete one whose data on disk does not hold
+        (:func:`benchctl.resume.verify_mountings`). What the reopen repaired and what is recorded again go to
+        the journal once it is open (``ch.resume_notes``)."""
+        writer.update_meta(status="running")
         for index in range(len(self.procedure.mountings)):
             if index not in ch.completed:
                 writer.remove_segments(index + 1)
+        ch.completed, rerecord = verify_mountings(writer, self.procedure, ch.completed)
+        for problem in rerecord:
+            writer.remove_segments(problem["mounting"])
+        writer.update_meta(progress=self._progress_meta(ch))
+        ch.resume_notes = {"repairs": list(writer.repairs), "rerecord": rerecord}
+
+    def _journal_resume_notes(self, ch: DutChannel) -> None:
+        notes, ch.resume_notes = ch.resume_notes, {}
+        for repair in notes.get("repairs", []):
+            self.event("repair", level="warning", ch=ch, **repair,
+                       message=f"{repair['file']}: {repair['removed_bytes']} byte(s) removed after its last valid "
+                               f"line ({repair['reason']})")
+        for problem in notes.get("rerecord", []):
+            self.event("mounting_rerecord", level="warning", ch=ch, **problem,
+                       message=f"mounting {problem['mounting']} is recorded again: {problem['reason']}")
 
     def _progress_meta(self, ch: DutChannel | None = None) -> dict:
         completed = (ch or self.channels[0]).completed
@@ -252,59 +281,86 @@ class Runner:
 
     # ------------------------------------------------------------------ main
     def run(self) -> RunResult:
+        problems = station_plan_problems(self.procedure, self.station.config)
+        if problems:  # the station cannot (or must not) run this plan: nothing moves, nothing is written
+            return RunResult(EXIT_ABORTED, "error", run_dir=self.run_dir, message=refusal(problems))
         try:
             self._open_writer()
         except (OSError, ValueError, RunAborted) as exc:
-            return RunResult(EXIT_ABORTED, "error", run_dir=self.run_dir, message=str(exc))
-        status, message = "aborted", ""
+            code, message = exit_code_of(exc)
+            return RunResult(code, "error", run_dir=self.run_dir, message=message)
+        status, message, code = "aborted", "", EXIT_ABORTED
         try:
-            completed = self.channels[0].completed if not self.multi else {
+            completed = [i + 1 for i in sorted(self.channels[0].completed)] if not self.multi else {
                 ch.position: [i + 1 for i in sorted(ch.completed)] for ch in self.channels}
             self.event("run_resume" if self.resume else "run_start", procedure=self.procedure.name,
                        station=self.station.config.id, run=str(self.run_dir),
-                       completed_mountings=completed)
+                       completed_mountings=completed, **self.channels[0].resume_notes)
+            if not self.multi:
+                self._journal_resume_notes(self.channels[0])
+            for repair in getattr(self.writer, "repairs", []) if self.multi else []:
+                self.event("repair", level="warning", **repair,
+                           message=f"{repair['file']}: {repair['removed_bytes']} byte(s) removed after its last "
+                                   f"valid line ({repair['reason']})")
             self._warn_self_check()
-            self._execute()
+            if self.solve_at_end and "ekf" in self.procedure.methods:  # numba's compile while the bench records
+                from benchctl.calib import ekf_warmup
+
+                self._ekf_warmup = ekf_warmup.start_background()
+            if self.multi or len(self.channels[0].completed) < len(self.procedure.mountings):
+                self._execute()
+            else:  # every mounting is on disk (a run cut while it was solved): only the solve is left
+                ch = self.channels[0]
+                ch.serial = (self.writer.meta.get("imu") or {}).get("serial")
+                ch.status = "complete"
+                self._write_truth(ch)
             status = "complete"
         except KeyboardInterrupt:
             message = "aborted by a second Ctrl-C"
-            self._fault("abort", message)
         except Terminated:
             message = "aborted by SIGTERM"
-            self._fault("abort", message)
-        except RunAborted as exc:
-            message = str(exc)
-            self._fault("abort", message)
-        except (DriverError, OSError) as exc:
-            message = f"{type(exc).__name__}: {exc}"
-            self._fault("fault", message)
-        except Exception as exc:  # noqa: BLE001 - a bug must still leave the run marked and resumable
-            message = f"internal error: {type(exc).__name__}: {exc}"
-            self._fault("error", message)
-            log.exception("runner failed")
+        except BaseException as exc:  # noqa: BLE001 - whatever it was, the run must end marked and safe
+            code, message = exit_code_of(exc)
+            if isinstance(exc, OSError):  # a port or the disk failing in the middle of a run: the bench's
+                code = EXIT_BENCH_FAULT
+            if code == EXIT_BENCH_FAULT and message.startswith("internal error"):
+                log.exception("runner failed")
         finally:
-            self.interrupts.armed = False
-            self._finish_channels(status, message)
+            self.interrupts.armed = False  # the bookkeeping below must not be cut short by another signal
+            self._bookkeeping(self._finish_channels, status, message)
             if self.multi and status == "complete" and any(ch.status == "aborted" for ch in self.channels):
                 status, message = "aborted", "; ".join(f"{ch.name}: {ch.message}" for ch in self.channels
                                                        if ch.status == "aborted")
+            if status != "complete":
+                self._fault(code, message)
             samples = sum(ch.recorder.n_samples for ch in self.channels if ch.recorder)
             if self.multi:
-                self.writer.update_meta(status=status, duts=self._duts_meta(),
-                                        **({"abort_reason": message} if message else {}))
+                self._bookkeeping(self.writer.update_meta, status=status, duts=self._duts_meta(),
+                                  **({"abort_reason": message} if message else {}))
             else:
-                self.writer.update_meta(status=status, progress=self._progress_meta(),
-                                        **({"abort_reason": message} if message else {}))
-            self.event("run_end", status=status, samples=samples, **({"reason": message} if message else {}))
+                self._bookkeeping(self.writer.update_meta, status=status, progress=self._progress_meta(),
+                                  **({"abort_reason": message} if message else {}))
+            self._bookkeeping(self.event, "run_end", status=status, samples=samples,
+                              **({"reason": message} if message else {}))
         if not self.multi:
             ch = self.channels[0]
             if status != "complete":
                 self.writer.close()
-                return RunResult(EXIT_ABORTED, status, run_dir=self.run_dir, message=message)
+                resumable, why = resumability(self.run_dir)
+                return RunResult(code, status, run_dir=self.run_dir, message=message, resumable=resumable,
+                                 not_resumable_reason=why)
             result = self._solve(ch) if self.solve_at_end else RunResult(EXIT_PASS, status, run_dir=self.run_dir)
             self.writer.close()
             return result
-        return self._multi_result(status, message)
+        return self._multi_result(status, message, code)
+
+    def _bookkeeping(self, fn, /, *args, **kwargs) -> None:
+        """The last lines of an ending run: a full disk must not turn them into a traceback (what is on the disk
+        was fsynced at the last run.yaml rewrite; resume repairs the rest)."""
+        try:
+            fn(*args, **kwargs)
+        except OSError as exc:
+            log.warning("run bookkeeping not written: %s", exc)
 
     def _warn_self_check(self) -> None:
         """A station with a self-check schedule warns at run start when it is overdue or out of control."""
@@ -334,10 +390,10 @@ class Runner:
                 ch.status, ch.message = "aborted", message or "not identified"
             if self.multi and ch.writer is not None and not ch.writer.closed and ch.status in ("complete",
                                                                                               "aborted"):
-                ch.writer.update_meta(status=ch.status, progress=self._progress_meta(ch),
-                                      **({"abort_reason": ch.message} if ch.status == "aborted" else {}))
+                self._bookkeeping(ch.writer.update_meta, status=ch.status, progress=self._progress_meta(ch),
+                                  **({"abort_reason": ch.message} if ch.status == "aborted" else {}))
 
-    def _multi_result(self, status: str, message: str) -> RunResult:
+    def _multi_result(self, status: str, message: str, code: int = EXIT_ABORTED) -> RunResult:
         """Solve and judge each DUT that completed in this session; the run's result is the worst of them."""
         results = []
         for ch in self.channels:
@@ -350,7 +406,7 @@ class Runner:
                 res = RunResult(EXIT_FAIL if ch.verdict == "FAIL" else EXIT_PASS if ch.verdict else EXIT_ABORTED,
                                 "complete", ch.verdict, run_dir=ch.run_dir, message="completed in an earlier session")
             else:
-                res = RunResult(EXIT_ABORTED, "aborted", run_dir=ch.run_dir, message=ch.message)
+                res = RunResult(ch.exit_code or EXIT_ABORTED, "aborted", run_dir=ch.run_dir, message=ch.message)
             res.position, res.serial = ch.position, ch.serial
             results.append(res)
             if ch.writer is not None:
@@ -359,18 +415,20 @@ class Runner:
         self.event("run_verdict", duts=[{"position": r.position, "serial": r.serial, "status": r.status,
                                          "verdict": r.verdict, "exit_code": r.exit_code} for r in results])
         self.writer.close()
-        codes = [r.exit_code for r in results]
-        code = EXIT_BENCH_FAULT if EXIT_BENCH_FAULT in codes else (
-            EXIT_ABORTED if status != "complete" or EXIT_ABORTED in codes else max(codes))
+        codes = [r.exit_code for r in results] + ([code] if status != "complete" else [])
+        code = max(codes)  # 3 a bench fault, then 2 aborted, then 1 a DUT failed, 0 all passed
         verdicts = [r.verdict for r in results]
         verdict = None if None in verdicts else "FAIL" if "FAIL" in verdicts else (
             "MARGINAL" if "MARGINAL" in verdicts else "PASS")
-        return RunResult(code, status, verdict, run_dir=self.run_dir, message=message, duts=results)
+        resumable, why = resumability(self.run_dir) if status != "complete" else (False, "")
+        return RunResult(code, status, verdict, run_dir=self.run_dir, message=message, duts=results,
+                         resumable=resumable, not_resumable_reason=why)
 
-    def _fault(self, kind: str, message: str) -> None:
-        self.interrupts.armed = False  # the bookkeeping below must not be cut short by another signal
-        self.event(kind, level="error", message=message,
-                   resumable=True, hint=f"benchctl run --resume {self.run_dir}")
+    def _fault(self, code: int, message: str) -> None:
+        kind = "fault" if code == EXIT_BENCH_FAULT else "abort"
+        resumable, why = resumability(self.run_dir)
+        self._bookkeeping(self.event, kind, level="error", message=message, resumable=resumable,
+                          **({"hint": f"benchctl run --resume {self.run_dir}"} if resumable else {"why": why}))
 
     def _write_truth(self, ch: DutChannel) -> None:
         """RUN/sim-truth.yaml (calibration format, symmetric gauge) on the simulated station."""
@@ -379,14 +437,17 @@ class Runner:
             truth.source["run"] = str(ch.run_dir)
             truth.imu = {"serial": ch.serial}
             truth.write(ch.run_dir / "sim-truth.yaml")
+            fsync_path(ch.run_dir / "sim-truth.yaml")
 
     # ------------------------------------------------------------------ IMU faults
-    def _imu_failed(self, ch: DutChannel, message: str) -> None:
+    def _imu_failed(self, ch: DutChannel, message: str, code: int = EXIT_ABORTED) -> None:
         """One IMU cannot go on: the run aborts with one IMU (or ``on_imu_fault: abort-run``); otherwise only its
-        DUT ends aborted, and the run aborts when no DUT is left."""
+        DUT ends aborted, and the run aborts when no DUT is left. ``code``: 3 when it is the bench's fault (the
+        IMU's driver, the disk), 2 otherwise."""
+        error = BenchFault if code == EXIT_BENCH_FAULT else RunAborted
         if not self.multi or self.abort_run_on_imu_fault:
-            raise RunAborted(message if not self.multi else f"{ch.name}: {message}")
-        ch.status, ch.message = "aborted", message
+            raise error(message if not self.multi else f"{ch.name}: {message}")
+        ch.status, ch.message, ch.exit_code = "aborted", message, code
         if ch.recorder is not None:
             ch.recorder.stop()
         try:
@@ -401,7 +462,7 @@ class Runner:
         with self.interrupts.critical():
             self.writer.update_meta(duts=self._duts_meta())
         if not self._active():
-            raise RunAborted(f"every DUT aborted (last: {ch.name}: {message})")
+            raise error(f"every DUT aborted (last: {ch.name}: {message})")
 
     # ------------------------------------------------------------------ start
     def _identify(self, ch: DutChannel) -> None:
@@ -417,8 +478,8 @@ class Runner:
                 ch.run_dir = self.run_dir / name
             if self.resume is not None and (ch.run_dir / "imu.csv").exists():
                 ch.writer = RecordingWriter.reopen(ch.run_dir)
-                ch.writer.update_meta(status="running")
-                self._drop_incomplete_mountings(ch, ch.writer)
+                self._prepare_resume(ch, ch.writer)
+                self._journal_resume_notes(ch)
             else:
                 meta = self._initial_meta()
                 meta["run"] = {"position": ch.position, "index": "../run.yaml"}
@@ -453,7 +514,8 @@ class Runner:
                 if ch.writer is not None:
                     ch.writer.close()
                     ch.writer = None
-                self._imu_failed(ch, str(exc) if isinstance(exc, RunAborted) else f"{type(exc).__name__}: {exc}")
+                self._imu_failed(ch, exit_code_of(exc)[1], EXIT_ABORTED if isinstance(exc, RunAborted)
+                                 else EXIT_BENCH_FAULT)
         table.connect()
         with table_safe_state(table, log_fn=lambda text: self.event("safe_stop", level="warning", message=text)):
             table.enable()
@@ -470,8 +532,8 @@ class Runner:
                     first = ch.recorder.wait_after(None, 10.0, lambda: self._check_recorders(ch))
                 except _DutDropped:
                     continue
-                except RunAborted as exc:
-                    self._imu_failed(ch, str(exc))
+                except (RunAborted, BenchFault) as exc:
+                    self._imu_failed(ch, str(exc), exc.exit_code)
                     continue
                 self.event("imu_streaming", ch=ch, first_t=first, rate_hz=proc.sample_rate_hz)
             for index, mounting in enumerate(proc.mountings):
@@ -602,7 +664,11 @@ class Runner:
         for ch in self._active():
             if ch.recorder is not None and ch.recorder.error is not None:
                 exc = ch.recorder.error
-                self._imu_failed(ch, f"IMU: {type(exc).__name__}: {exc}")
+                if isinstance(exc, OSError):  # writing imu.csv: the disk is the whole bench's, every DUT's
+                    raise BenchFault(f"recording the IMU{' ' + ch.name if self.multi else ''}: "
+                                     f"{exit_code_of(exc)[1]}") from exc
+                self._imu_failed(ch, f"IMU: {type(exc).__name__}: {exc}",
+                                 EXIT_BENCH_FAULT if isinstance(exc, DriverError) else EXIT_ABORTED)
         if waiting_for is not None and not waiting_for.active:
             raise _DutDropped
 
@@ -682,7 +748,7 @@ class Runner:
             if abs(measured - rate) <= self._tolerance(rate):
                 break
             if self.clock.now() > deadline:
-                raise RunAborted(f"{label}: the table did not reach {rate} rad/s within {timeout_s:.1f} s "
+                raise BenchFault(f"{label}: the table did not reach {rate} rad/s within {timeout_s:.1f} s "
                                  f"(rate {measured:.4f} rad/s)")
             self.clock.sleep(self.poll_s)
         self._bench_done_s += ramp_s
@@ -736,8 +802,8 @@ class Runner:
                                                                                                waiting_for=_ch))
                 except _DutDropped:
                     continue
-                except RunAborted as exc:
-                    self._imu_failed(ch, str(exc))
+                except (RunAborted, BenchFault) as exc:
+                    self._imu_failed(ch, str(exc), exc.exit_code)
                     continue
                 self.event("segment_start", ch=ch, start=starts[ch], attempt=attempt + 1, target_rad_s=target)
             n_gaps = {ch: len(ch.recorder.gaps) for ch in starts}
@@ -794,8 +860,8 @@ class Runner:
                     for ch in pending:
                         self.event("segment_retry", level="warning", ch=ch, start=starts.get(ch),
                                    attempt=attempt + 1, **problems[ch])
-        if common and pending:
-            raise RunAborted(f"{label}: no clean segment in {self.MAX_SEGMENT_RETRIES + 1} attempts "
+        if common and pending:  # the table's own fault
+            raise BenchFault(f"{label}: no clean segment in {self.MAX_SEGMENT_RETRIES + 1} attempts "
                              f"({common['message']})")
         for ch in pending:
             self._imu_failed(ch, f"{label}: no clean segment in {self.MAX_SEGMENT_RETRIES + 1} attempts "
@@ -845,6 +911,11 @@ class Runner:
         from benchctl.solve import SharedWork, solve_recording
 
         proc = self.procedure
+        if self._ekf_warmup is not None:
+            from benchctl.calib import ekf_warmup
+
+            ekf_warmup.wait(self._ekf_warmup)  # the EKF solve below then loads the compiled kernel
+            self._ekf_warmup = None
         shared = SharedWork()  # auto's FFT start is the fft comparison's, the noise analysis every method's
         ekf_history = None
         if "ekf" in proc.methods:  # the report plots the EKF's estimates over time
@@ -857,12 +928,17 @@ class Runner:
                                   shared=shared)
             path = ch.run_dir / "calibration.yaml"
             cal.write(path)
+            fsync_path(path)  # the result is on the disk before run.yaml gives its verdict
             self.event("solved", ch=ch, method=proc.methods[0], file=str(path), residuals=dict(cal.residuals))
         except Exception as exc:  # noqa: BLE001 - any solver failure is reported, the recording stays
-            message = f"solving failed: {type(exc).__name__}: {exc}"
-            self.event("solve_error", ch=ch, level="error", message=message, hint=f"benchctl solve {ch.run_dir}")
-            ch.writer.update_meta(result={"verdict": None, "error": message})
-            return RunResult(EXIT_ABORTED, "complete", run_dir=ch.run_dir, message=message)
+            # a full disk is the bench's fault; a recording the solver cannot calibrate is not a verdict either
+            code = EXIT_BENCH_FAULT if isinstance(exc, OSError) else EXIT_ABORTED
+            detail = exit_code_of(exc)[1] if isinstance(exc, OSError) else f"{type(exc).__name__}: {exc}"
+            message = f"solving failed: {detail}"
+            self._bookkeeping(self.event, "solve_error", ch=ch, level="error", message=message,
+                              hint=f"benchctl solve {ch.run_dir}")
+            self._bookkeeping(ch.writer.update_meta, result={"verdict": None, "error": message})
+            return RunResult(code, "complete", run_dir=ch.run_dir, message=message)
         # The other methods are for comparison: one that fails (an EKF that diverges) is reported, not fatal.
         comparisons = []
         for method in proc.methods[1:]:
@@ -878,9 +954,14 @@ class Runner:
                            message=f"{method} (comparison only) failed: {type(exc).__name__}: {exc}")
         verdicts = proc.limits.evaluate(cal)
         verdict = overall_verdict(verdicts)
-        ch.writer.update_meta(result={"verdict": verdict, "method": proc.methods[0],
-                                      "checks": [{"name": v.name, "value": v.value, "limit": v.limit,
-                                                  "verdict": v.verdict} for v in verdicts]})
+        try:
+            ch.writer.update_meta(result={"verdict": verdict, "method": proc.methods[0],
+                                          "checks": [{"name": v.name, "value": v.value, "limit": v.limit,
+                                                      "verdict": v.verdict} for v in verdicts]})
+        except OSError as exc:  # the verdict is known but not kept: not a result a line may count
+            message = f"the verdict ({verdict}) could not be written to run.yaml: {exit_code_of(exc)[1]}"
+            self._bookkeeping(self.event, "fault", ch=ch, level="error", message=message)
+            return RunResult(EXIT_BENCH_FAULT, "complete", verdict, verdicts, ch.run_dir, cal, message=message)
         try:
             from benchctl.report import write_run_report
 
@@ -892,7 +973,7 @@ class Runner:
         code, message = EXIT_FAIL if verdict == "FAIL" else EXIT_PASS, ""
         if self.store_path is not None:
             code, message = self._store(ch, cal, verdict, code)
-        self.event("verdict", ch=ch, verdict=verdict, checks=[list(v) for v in verdicts])
+        self._bookkeeping(self.event, "verdict", ch=ch, verdict=verdict, checks=[list(v) for v in verdicts])
         return RunResult(code, "complete", verdict, verdicts, ch.run_dir, cal, message)
 
     def _store(self, ch: DutChannel, cal, verdict: str, code: int) -> tuple[int, str]:
@@ -904,17 +985,19 @@ class Runner:
         try:
             out = deliver(record, self.store_path, self.outbox_dir)
         except BenchFault as exc:
-            self.event("store_error", ch=ch, level="error", message=str(exc), uid=record["uid"])
+            self._bookkeeping(self.event, "store_error", ch=ch, level="error", message=str(exc), uid=record["uid"])
             return EXIT_BENCH_FAULT, str(exc)
         except Exception as exc:  # noqa: BLE001 - e.g. a bad URL: the run directory holds the result regardless
-            message = f"result not stored in {describe(self.store_path)}: {type(exc).__name__}: {exc}"
-            self.event("store_error", ch=ch, level="error", message=message, uid=record["uid"])
+            message = (f"result not stored in {describe(self.store_path)}: {exit_code_of(exc)[1]} (the result is in "
+                       f"{ch.run_dir / 'calibration.yaml'})")
+            self._bookkeeping(self.event, "store_error", ch=ch, level="error", message=message, uid=record["uid"])
             return EXIT_BENCH_FAULT, message
         if out["stored"] is not None:
-            self.event("stored", ch=ch, database=describe(self.store_path), id=out["stored"], uid=record["uid"])
+            self._bookkeeping(self.event, "stored", ch=ch, database=describe(self.store_path), id=out["stored"],
+                              uid=record["uid"])
         else:
-            self.event("store_deferred", ch=ch, level="warning", message=out["warning"], outbox=out["outbox"],
-                       uid=record["uid"])
+            self._bookkeeping(self.event, "store_deferred", ch=ch, level="warning", message=out["warning"],
+                              outbox=out["outbox"], uid=record["uid"])
         return code, ""
 
 
@@ -935,59 +1018,25 @@ def unsteady_segment(target: float, rate_at_start: float | None, rate_at_end: fl
     return None
 
 
+def run_dir_name(procedure_name: str) -> str:
+    """A directory name from a procedure's name: letters, digits, '.', '_' and '-' only, no leading dot, at most
+    64 characters (a name such as ``../../x`` or ``a/b`` must not place the run outside ``runs/``)."""
+    import re
+
+    name = re.sub(r"[^A-Za-z0-9._-]+", "-", procedure_name).strip("-.") or "run"
+    return name[:64]
+
+
 def new_run_dir(root: str | Path, procedure_name: str, taken=()) -> Path:
-    """A fresh run directory under ``root``: ``<UTC time>-<procedure>``, with ``-2``, ``-3`` ... when taken (on
-    disk or in ``taken``, names of runs not written yet)."""
+    """A fresh run directory under ``root``: ``<UTC time>-<procedure>`` (the name sanitised by
+    :func:`run_dir_name`), with ``-2``, ``-3`` ... when taken (on disk or in ``taken``, names of runs not written
+    yet)."""
     import datetime as _dt
 
     stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
-    base = Path(root) / f"{stamp}-{procedure_name}"
+    base = Path(root) / f"{stamp}-{run_dir_name(procedure_name)}"
     path, k = base, 1
     while path.exists() or path.name in taken:
         k += 1
         path = Path(f"{base}-{k}")
     return path
-
-
-# ============================================================================================== resume
-def resume_info(run_dir: str | Path) -> dict:
-    """What ``--resume`` needs from an aborted run: run.yaml as written, the completed mountings (0-based)."""
-    import yaml
-
-    run_dir = Path(run_dir)
-    path = run_dir / "run.yaml"
-    try:
-        meta = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise RunAborted(f"{path}: cannot read ({exc.strerror}); expected a run directory") from None
-    if not isinstance(meta, dict) or "procedure" not in meta:
-        raise RunAborted(f"{path}: not a run made by benchctl run (no 'procedure' entry)")
-    if meta.get("status") == "complete":
-        raise RunAborted(f"{run_dir}: the run is complete; nothing to resume (solve it with benchctl solve)")
-    if meta.get("format") == RUN_FORMAT:
-        return _multi_resume_info(run_dir)
-    completed = [int(m) - 1 for m in (meta.get("progress") or {}).get("completed_mountings", [])]
-    return {"meta": meta, "completed": completed}
-
-
-def _multi_resume_info(run_dir: Path) -> dict:
-    """Per fixture position: the mountings its own recording completed (0-based), from ``RUN/<serial>/run.yaml``
-    (the DUT's recording is what counts, not the index)."""
-    import yaml
-
-    from benchctl.recording import RecordingError
-
-    try:
-        meta = read_run_index(run_dir)
-    except RecordingError as exc:
-        raise RunAborted(str(exc)) from None
-    duts = {}
-    for entry in meta["duts"]:
-        completed: list[int] = []
-        if entry.get("dir") and (run_dir / entry["dir"] / "run.yaml").exists():
-            dut_meta = yaml.safe_load((run_dir / entry["dir"] / "run.yaml").read_text(encoding="utf-8")) or {}
-            completed = [int(m) - 1 for m in (dut_meta.get("progress") or {}).get("completed_mountings", [])]
-        duts[str(entry["position"])] = {"completed": completed, "status": entry.get("status"),
-                                        "serial": entry.get("serial"), "dir": entry.get("dir")}
-    return {"meta": meta, "completed": [], "duts": duts}
-

@@ -6,14 +6,20 @@ A station file (``format: benchctl-station/1``)::
     id: bench-2                                   # required: goes into every run and result
     site: {gravity: 9.8154, latitude_deg: 55.75, shaft_azimuth_deg: 12.0}   # optional; overrides the procedure's
     imu:   {driver: xsens-serial, port: /dev/serial/by-id/usb-Xsens-if00, baudrate: 921600}
-    table: {driver: odrive-can, interface: socketcan, channel: can0, node: 0, gear_ratio: 1.0}
+    table: {driver: odrive-can, interface: socketcan, channel: can0, node: 0, gear_ratio: 1.0,
+            max_rate: 10 rad/s, max_accel: 5 rad/s^2, max_segment: 30 min, max_run: 4 h}
 
 Driver options are the keyword arguments of the driver class (``drivers.load_imu_driver(name)``); unknown
-options are refused with the list of known ones. The simulated station instead says::
+options are refused with the list of known ones. The table's limits (``max_rate``, ``max_accel``,
+``min_accel``, ``max_segment``: the longest step, ``max_run``: the longest run; units as in procedures) are
+not driver options: ``benchctl check`` and ``run`` refuse a plan beyond them, and a driver that takes
+``limits`` gets them too. Each one left out is the driver class's ``default_limits`` (``TableLimits()``
+without one). The simulated station instead says::
 
     format: benchctl-station/1
     id: sim
     simulated: {speed: 50, seed: 1, grade: mems}      # table: odrive-can (default) | cia402
+    table: {max_rate: 5 rad/s}        # optional: limits only (default: 80 % of the emulated gyro's range)
 
 and runs the emulated MTi (Xbus on a pty) and the emulated ODrive (CAN Simple on a python-can virtual bus; or
 the emulated CiA 402 drive, PDOs over CANopen, with ``table: cia402``)
@@ -43,9 +49,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from benchctl.errors import InputError
+from drivers.base import TableLimits
 from benchctl.yamlpos import YamlDocument
 
 FORMAT = "benchctl-station/1"
+MAX_FILE_BYTES = 1 << 20  # a station file is a few hundred bytes
 SITE_KEYS = ("gravity", "latitude_deg", "shaft_azimuth_deg", "earth_rate")
 SIM_KEYS = ("speed", "seed", "grade", "tilt_deg", "fixture_deg", "sigma_f", "sigma_w", "wobble_rad",
             "device_id", "imus", "table")
@@ -55,14 +64,27 @@ SIM_DEFAULTS: dict[str, Any] = {"speed": 50.0, "seed": 1, "grade": "mems", "tilt
 SIM_TABLES = ("odrive-can", "cia402")  # the emulated drive behind the real driver of that name
 MAX_SIM_IMUS = 8
 IMU_FAULT_POLICIES = ("abort-dut", "abort-run")
+# simulated: number -> (low, high, what is expected). The speed's bounds: a virtual second gets at least 1 ms of
+# wall time (the emulators' threads must still get their turn) and at most 10 s (a run must end); the noise's:
+# the solvers weigh by it (zero noise would be infinite weight)
+SIM_RANGES = {"speed": (0.1, 1000.0, "a speed-up factor from 0.1 to 1000"),
+              "tilt_deg": (-90.0, 90.0, "a shaft elevation in degrees, -90 to 90"),
+              "fixture_deg": (0.0, 45.0, "a fixture error 1-sigma in degrees, 0 to 45"),
+              "sigma_f": (1e-9, 1.0, "an accelerometer noise per sample in m/s^2, 1e-9 to 1"),
+              "sigma_w": (1e-9, 0.1, "a gyro noise per sample in rad/s, 1e-9 to 0.1"),
+              "wobble_rad": (0.0, 0.5, "a table angle non-uniformity in rad, 0 to 0.5")}
 # Options a station file may not set: the station itself provides them.
-_RESERVED_OPTIONS = {"clock", "bus", "self"}
+_RESERVED_OPTIONS = {"clock", "bus", "self", "limits"}
+# table: keys that are limits, not driver options -> (TableLimits field, quantity kind of procedure.UNITS)
+LIMIT_KEYS = {"max_rate": ("max_rate_rad_s", "rate"), "max_accel": ("max_accel_rad_s2", "accel"),
+              "min_accel": ("min_accel_rad_s2", "accel"), "max_segment": ("max_segment_s", "duration"),
+              "max_run": ("max_run_s", "duration")}
 # Firmware endpoint id of axis0.controller.config.vel_ramp_rate used by the simulated ODrive: with it the
 # drive ramps by itself at the commanded acceleration (drivers/odrive_can.py module docstring).
 SIM_VEL_RAMP_RATE_ENDPOINT = 402
 
 
-class StationError(ValueError):
+class StationError(InputError):
     """A station file that does not follow the schema; the message says file:line: key: what was expected."""
 
 
@@ -86,6 +108,7 @@ class StationConfig:
     simulated: dict | None
     path: Path | None = None
     sha256: str = ""
+    table_limits: TableLimits = field(default_factory=TableLimits)
     imus: tuple["ImuSlot", ...] = ()  # several IMUs on the fixture (``imus:``); empty for a single ``imu:``
     on_imu_fault: str = "abort-dut"
     store: str | None = None  # results database: SQLite path (relative to the file) or postgresql:// URL
@@ -123,6 +146,7 @@ class StationConfig:
         else:
             out.update(imu=self.imu.name, table=self.table.name,
                        imu_options=dict(self.imu.options), table_options=dict(self.table.options))
+        out["table_limits"] = dict(vars(self.table_limits))
         return out
 
 
@@ -138,22 +162,92 @@ def simulated_station_config(**overrides) -> StationConfig:
     """The default station: everything emulated (see the module docstring); ``overrides``: SIM_KEYS."""
     unknown = set(overrides) - set(SIM_KEYS)
     if unknown:
-        raise ValueError(f"unknown simulated station setting(s) {sorted(unknown)}; expected {list(SIM_KEYS)}")
-    return StationConfig(id="sim", imu=None, table=None, site={}, simulated={**SIM_DEFAULTS, **overrides})
+        raise StationError(f"unknown simulated station setting(s) {sorted(unknown)}; expected {list(SIM_KEYS)}")
+    for key, value in overrides.items():
+        problem = _sim_value_problem(key, value)
+        if problem:
+            raise StationError(f"simulated.{key}: {problem}")
+    return StationConfig(id="sim", imu=None, table=None, site={}, simulated={**SIM_DEFAULTS, **overrides},
+                         table_limits=simulated_table_limits())
+
+
+def simulated_table_limits(gyro_range_rad_s: float | None = None, base: TableLimits | None = None) -> TableLimits:
+    """The simulated station's table limits: ``base`` (the station file's; default TableLimits()) with the rate
+    kept where the emulated gyro of full scale ``gyro_range_rad_s`` (rad/s; default the emulator's own default
+    range) still reads unclipped (:func:`drivers.table_base.limits_within_gyro_range`)."""
+    from drivers.table_base import limits_within_gyro_range
+
+    if gyro_range_rad_s is None:
+        from sim.xsens_device import SensorModel
+
+        gyro_range_rad_s = float(inspect.signature(SensorModel).parameters["gyro_range_rad_s"].default)
+    return limits_within_gyro_range(gyro_range_rad_s, base=base)
+
+
+def _table_limits(doc: YamlDocument, raw: dict, defaults: TableLimits) -> TableLimits:
+    """The limit keys of a station's ``table:`` mapping over ``defaults``."""
+    from benchctl.procedure import parse_quantity
+
+    given = {}
+    for key, (name, kind) in LIMIT_KEYS.items():
+        if key not in raw:
+            continue
+        try:
+            value = parse_quantity(raw[key], kind)
+        except ValueError as exc:
+            raise doc.error(("table", key), str(exc)) from None
+        if not value > 0:
+            raise doc.error(("table", key), f"expected a limit > 0, got {raw[key]!r}")
+        given[name] = value
+    values = {**vars(defaults), **given}
+    if values["min_accel_rad_s2"] > values["max_accel_rad_s2"]:
+        raise doc.error(("table", "min_accel" if "min_accel" in raw else "max_accel"),
+                        f"min_accel {values['min_accel_rad_s2']:g} rad/s^2 is above max_accel "
+                        f"{values['max_accel_rad_s2']:g} rad/s^2; expected min_accel <= max_accel")
+    return TableLimits(**values)
 
 
 def _is_number(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
+def _annotation_is(param: inspect.Parameter, name: str) -> bool:
+    """True when a driver's parameter is annotated with exactly ``name`` (as text under postponed annotations)."""
+    annotation = param.annotation
+    return annotation == name or getattr(annotation, "__name__", None) == name
+
+
+def _sim_value_problem(key: str, value: Any) -> str | None:
+    """What is wrong with one ``simulated:`` setting (None: nothing)."""
+    if key == "grade":
+        from sim.physics import SensorErrors
+
+        if value not in SensorErrors.GRADES:
+            return f"expected one of {', '.join(SensorErrors.GRADES)}, got {value!r}"
+    elif key == "table":
+        if value not in SIM_TABLES:
+            return f"expected one of {', '.join(SIM_TABLES)}, got {value!r}"
+    elif key in ("device_id", "imus") and value is None:
+        return None
+    elif key == "imus":
+        if not isinstance(value, int) or isinstance(value, bool) or not 1 <= value <= MAX_SIM_IMUS:
+            return f"expected the number of emulated IMUs, 1 to {MAX_SIM_IMUS}, got {value!r}"
+    elif key in ("seed", "device_id"):
+        if not isinstance(value, int) or isinstance(value, bool) or not 0 <= value < 2**32:
+            return f"expected an integer >= 0 (below 2^32), got {value!r}"
+    else:
+        low, high, what = SIM_RANGES[key]
+        if not _is_number(value) or not math.isfinite(value) or not low <= value <= high or (
+                key == "speed" and value <= 0):
+            return f"expected {what}, got {value!r}"
+    return None
+
+
 def load_station(path: str | os.PathLike) -> StationConfig:
     """Read and validate a station file; raises StationError naming file, line and key."""
     path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise StationError(f"{path}: cannot read the station file ({exc.strerror})") from None
-    doc = YamlDocument(raw.decode("utf-8", errors="replace"), str(path), StationError)
+    doc = YamlDocument.from_file(path, StationError, what="station file", max_bytes=MAX_FILE_BYTES)
+    raw = doc.raw
     data = doc.data
     allowed = ("format", "id", "description", "site", "imu", "imus", "on_imu_fault", "table", "simulated", "store",
                "outbox", "self_check")
@@ -178,38 +272,23 @@ def load_station(path: str | os.PathLike) -> StationConfig:
     common = {"on_imu_fault": on_imu_fault, **_line_keys(doc, data, path)}
 
     if "simulated" in data:
-        for key in ("imu", "imus", "table"):
-            if key in data:
-                raise doc.error((key,), "a simulated station has no real drivers; expected either 'simulated' "
-                                        "or 'imu' and 'table'")
+        table = data.get("table")
+        if "imu" in data or "imus" in data or (table is not None and not (isinstance(table, dict) and set(table) <= set(LIMIT_KEYS))):
+            key = "imu" if "imu" in data else "imus" if "imus" in data else "table"
+            raise doc.error((key,), "a simulated station has no real drivers; expected either 'simulated' (with "
+                                    f"at most table limits: {', '.join(LIMIT_KEYS)}) or 'imu' and 'table'")
+        limits = simulated_table_limits(base=_table_limits(doc, table or {}, TableLimits()))
         sim = data["simulated"] if data["simulated"] is not None else {}
         if not isinstance(sim, dict):
             raise doc.error(("simulated",), f"expected a mapping of {', '.join(SIM_KEYS)}, got {sim!r}")
         for key, value in sim.items():
             if key not in SIM_KEYS:
                 raise doc.error(("simulated", key), f"unknown key {key!r}; expected one of {', '.join(SIM_KEYS)}")
-            if key == "grade":
-                from sim.physics import SensorErrors
-
-                if value not in SensorErrors.GRADES:
-                    raise doc.error(("simulated", key), f"expected one of {', '.join(SensorErrors.GRADES)}, "
-                                                        f"got {value!r}")
-            elif key in ("seed", "device_id"):
-                if not isinstance(value, int) or isinstance(value, bool) or value < 0:
-                    raise doc.error(("simulated", key), f"expected an integer >= 0, got {value!r}")
-            elif key == "table":
-                if value not in SIM_TABLES:
-                    raise doc.error(("simulated", key), f"expected one of {', '.join(SIM_TABLES)}, got {value!r}")
-            elif key == "imus":
-                if not isinstance(value, int) or isinstance(value, bool) or not 1 <= value <= MAX_SIM_IMUS:
-                    raise doc.error(("simulated", key), f"expected the number of emulated IMUs, 1 to "
-                                                        f"{MAX_SIM_IMUS}, got {value!r}")
-            elif not _is_number(value) or not math.isfinite(value) or (key == "speed" and value <= 0) or (
-                    key != "tilt_deg" and value < 0):
-                what = "a speed-up factor > 0" if key == "speed" else "a number" if key == "tilt_deg" else "a number >= 0"
-                raise doc.error(("simulated", key), f"expected {what}, got {value!r}")
+            problem = _sim_value_problem(key, value)
+            if problem:
+                raise doc.error(("simulated", key), problem)
         return StationConfig(id=str(station_id), imu=None, table=None, site=site,
-                             simulated={**SIM_DEFAULTS, **sim}, path=path, sha256=sha, **common)
+                             simulated={**SIM_DEFAULTS, **sim}, path=path, sha256=sha, table_limits=limits, **common)
 
     from drivers import IMU_DRIVERS, TABLE_DRIVERS, load_imu_driver, load_table_driver
 
@@ -239,9 +318,14 @@ def load_station(path: str | os.PathLike) -> StationConfig:
     if "table" not in data:
         raise doc.error((), "missing required key 'table' (or 'simulated' for the simulated station)")
     imu = _driver_spec(doc, "imu", data["imu"], IMU_DRIVERS, load_imu_driver) if "imu" in data else None
-    table = _driver_spec(doc, "table", data["table"], TABLE_DRIVERS, load_table_driver)
+    raw_table = data["table"]
+    if isinstance(raw_table, dict):  # the limits are the station's, not the driver's options
+        raw_table = {k: v for k, v in raw_table.items() if k not in LIMIT_KEYS}
+    table = _driver_spec(doc, "table", raw_table, TABLE_DRIVERS, load_table_driver)
+    defaults = getattr(load_table_driver(table.name), "default_limits", None) or TableLimits()
+    limits = _table_limits(doc, data["table"], defaults)
     return StationConfig(id=str(station_id), imu=imu, table=table, site=site, simulated=None,
-                         path=path, sha256=sha, imus=tuple(slots), **common)
+                         path=path, sha256=sha, imus=tuple(slots), table_limits=limits, **common)
 
 
 def _line_keys(doc: YamlDocument, data: dict, path: Path) -> dict:
@@ -326,6 +410,8 @@ def _driver_spec(doc: YamlDocument, key, raw: Any, registry: dict, loader, what:
             raise doc.error(path + (option,), f"unknown option {option!r} for driver {name}; expected one of "
                                            f"{', '.join(known)}")
         default = params[option].default
+        if _annotation_is(params[option], "str") and not isinstance(value, str):
+            raise doc.error(path + (option,), f"expected a text (the driver's {option}), got {value!r}")
         if default is not inspect.Parameter.empty and default is not None:
             if isinstance(default, bool):
                 ok = isinstance(value, bool)
@@ -443,7 +529,8 @@ def build_station(config: StationConfig, procedure_site: dict, *, realtime: bool
                 driver = load_imu_driver(slot.spec.name)(**slot.spec.options)
                 closers.append(driver.close)
                 slots.append(StationImu(slot.position, driver))
-            table = load_table_driver(config.table.name)(**config.table.options)
+            table_cls = load_table_driver(config.table.name)
+            table = table_cls(**config.table.options, **_limits_option(table_cls, config.table_limits))
             closers.append(table.close)
         except BaseException:
             for closer in reversed(closers):
@@ -458,12 +545,11 @@ def build_station(config: StationConfig, procedure_site: dict, *, realtime: bool
     return _build_simulated(config, clock, site, sample_rate_hz)
 
 
-def simulated_table_limits(gyro_range_rad_s: float):
-    """The simulated station's table limits: the defaults (drivers.base.TableLimits) with the rate kept where
-    the emulated gyro of full scale ``gyro_range_rad_s`` (rad/s) still reads unclipped."""
-    from drivers.table_base import limits_within_gyro_range
-
-    return limits_within_gyro_range(gyro_range_rad_s)
+def _limits_option(driver_cls, limits: TableLimits) -> dict:
+    """``{"limits": limits}`` for a table driver whose constructor takes them (the drivers' own last line of
+    defence against a command beyond the station's limits), else nothing."""
+    params = inspect.signature(driver_cls.__init__).parameters
+    return {"limits": limits} if "limits" in params else {}
 
 
 def _build_simulated(config: StationConfig, clock, site: dict, sample_rate_hz: float) -> Station:
@@ -530,7 +616,8 @@ def _build_simulated(config: StationConfig, clock, site: dict, sample_rate_hz: f
             closers.append(imu.close)
             slots.append(StationImu(position, imu, emulator, w))
         # the simulated table may spin as fast as the emulated gyros read unclipped (drivers.table_base)
-        limits = simulated_table_limits(min(slot.emulator.sensor.gyro_range_rad_s for slot in slots))
+        limits = simulated_table_limits(min(slot.emulator.sensor.gyro_range_rad_s for slot in slots),
+                                        base=config.table_limits)
         if cia402:
             from drivers.cia402 import Cia402Table
 
