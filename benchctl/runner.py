@@ -795,6 +795,9 @@ class Runner:
             # first to arrive: under a fast virtual clock samples arrive seconds of virtual time late.
             t_host = self.clock.now()
             starts: dict[DutChannel, float] = {}
+            # gaps from here on, those after the start count: the recorder may take the start and a gap
+            # after it in one batch, before wait_after returns
+            n_gaps = {ch: len(ch.recorder.gaps) for ch in pending}
             for ch in pending:
                 try:
                     t_now = ch.recorder.imu_time_of(t_host)
@@ -806,7 +809,6 @@ class Runner:
                     self._imu_failed(ch, str(exc), exc.exit_code)
                     continue
                 self.event("segment_start", ch=ch, start=starts[ch], attempt=attempt + 1, target_rad_s=target)
-            n_gaps = {ch: len(ch.recorder.gaps) for ch in starts}
             edge = min(0.5, duration / 4)  # s of IMU clock at each end of the segment for the steadiness check
             rate_at_start: dict[DutChannel, float | None] = {}
             finished: dict[DutChannel, dict | None] = {}
@@ -820,7 +822,7 @@ class Runner:
                         finished[ch] = {"message": "aborted"}
                         continue
                     rec, end = ch.recorder, start + duration
-                    new_gaps = [g for g in rec.gaps[n_gaps[ch]:] if g[1] <= end]
+                    new_gaps = [g for g in rec.gaps[n_gaps[ch]:] if start < g[1] <= end]
                     if new_gaps:
                         finished[ch] = dict(gap=list(new_gaps[0]), message=f"{label}: IMU samples missing inside "
                                                                            "the segment; recording it again")

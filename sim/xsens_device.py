@@ -455,8 +455,13 @@ class XsensSerialEmulator:
     @property
     def next_sample_index(self) -> int:
         """Index (from 0 at GoToMeasurement) of the next sample the device will take; fault requests such as
-        ``drop_samples(range(k + 300, k + 310))`` count in it."""
-        return self._k_next
+        ``drop_samples(range(k + 300, k + 310))`` count in it. By the clock: a loaded host's emulator thread
+        may not have sent the samples already due, but the device took them."""
+        with self._lock:
+            if self.state != "measurement":
+                return self._k_next
+            now_ticks = int(np.floor(self.clock.now() * TICKS_PER_S + 1e-6))
+            return max(self._k_next, _grid_count(now_ticks - self._tick0, self._rate_hz))
 
     # ------------------------------------------------------------------ measurement
     def _rate(self) -> int:

@@ -304,7 +304,7 @@ def test_imu_gap_in_a_spin_is_journaled_and_the_segment_recorded_again(tmp_path,
     run = tmp_path / "run"
 
     def drop(st):  # ten consecutive samples, 3 s after the one the emulator generates next: inside the segment
-        k = st.imu_emulator._k_next  # sample index within the measurement period (no public accessor yet)
+        k = st.imu_emulator.next_sample_index  # by the clock (the emulator's thread may lag on a loaded host)
         st.imu_emulator.drop_samples(range(k + 300, k + 310))
 
     result, snapshot, hook = _run(short_procedure, run, hook=Hook(2, drop))
