@@ -199,8 +199,8 @@ class SlcanAdapter:
                 now = time.monotonic()
                 if len(view) == len(data) and now > deadline:
                     return False  # nothing written yet: drop the line
-                if self._stop.is_set():
-                    return False  # closing: half a line out no longer matters
+                if self._stop.is_set() or now > deadline + 10.0:
+                    return False  # closing, or the host stopped reading for good (killed): half a line is left
                 # half a line is out: a real adapter's UART finishes the frame however slowly the host reads (a
                 # host starved of the CPU for a second must not get half a line and then the next one)
                 select.select([], [self._master], [], 0.01)
