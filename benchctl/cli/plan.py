@@ -145,6 +145,9 @@ def _run(args: argparse.Namespace) -> int:
     limits = None
     if args.station:
         _, limits = _limits_of(args.station)
+        if limits is None:  # station files of this build carry no table limits: say so, do not pretend
+            print(f"benchctl plan: {args.station}: the station file gives no table limits; the spec's bench "
+                  "bounds the plan", file=sys.stderr)
     out = Path(args.out)
     result = plan(spec, limits, compare=not args.no_compare)
     cpu = time.process_time() - cpu0
