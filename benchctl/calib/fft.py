@@ -500,6 +500,8 @@ def solve_fft(recording, gauge: str = "symmetric", lever_arm: bool | str = "auto
         lever = bool(lever_arm)
     gsb = 0.0
     for _ in range(4):
+        if not abs(gsb) < g:  # diverged (seen on spin-only plans with one spin direction per mounting)
+            raise NotObservable(f"the shaft tilt iteration diverged (g sin(tilt) = {gsb:.3g} m/s^2)")
         g_perp = np.sqrt(g**2 - gsb**2)
         S_f = _sqrtm_sym(fit_ellipsoid(spins, g_perp))
         axes = shaft_axes(S_f, spins)
