@@ -23,7 +23,7 @@ def _procedure(tmp_path, text=SHORT, name="short-3.yaml"):
     return path
 
 
-def _benchctl(*args, timeout=120):
+def _benchctl(*args, timeout=900):  # a whole run on a loaded host (load 28 on 2 cores) took over 120 s
     return subprocess.run(BENCHCTL + [str(a) for a in args], capture_output=True, text=True, timeout=timeout,
                           cwd=ROOT)
 
@@ -60,7 +60,7 @@ def test_sigterm_from_outside_then_resume_from_the_command_line(tmp_path):
     assert resumed.returncode == 0, resumed.stderr
     last = json.loads(resumed.stdout.splitlines()[-1])
     assert last == {"event": "result", "exit_code": 0, "status": "complete", "verdict": "PASS", "run": str(run),
-                    "message": ""}
+                    "message": "", "resumable": False}
     meta = yaml.safe_load((run / "run.yaml").read_text())
     assert meta["status"] == "complete" and meta["result"]["verdict"] == "PASS"
     assert [s["mounting"] for s in meta["segments"]] == [1, 1, 1, 2, 2, 2, 3, 3, 3]
