@@ -44,7 +44,7 @@ def _fmt_s(seconds: float) -> str:
 
 
 def _limits_of(station_path: str):
-    """The station's table limits (None when this build's station files carry none)."""
+    """The station's table limits (drivers.base.TableLimits: the file's table: limits over the driver's defaults)."""
     from benchctl.errors import InputError
     from benchctl.station import load_station
 
@@ -52,7 +52,7 @@ def _limits_of(station_path: str):
         cfg = load_station(station_path)
     except ValueError as exc:  # StationError: file, line and key in the message
         raise InputError(str(exc)) from None
-    return cfg, getattr(cfg, "table_limits", None)
+    return cfg, cfg.table_limits
 
 
 def result_dict(result, mc=None, out: Path | None = None, cpu_s: float | None = None) -> dict:
@@ -148,9 +148,6 @@ def _run(args: argparse.Namespace) -> int:
     limits = None
     if args.station:
         _, limits = _limits_of(args.station)
-        if limits is None:  # station files of this build carry no table limits: say so, do not pretend
-            print(f"benchctl plan: {args.station}: the station file gives no table limits; the spec's bench "
-                  "bounds the plan", file=sys.stderr)
     out = Path(args.out)
     result = plan(spec, limits, compare=not args.no_compare)
     cpu = time.process_time() - cpu0
