@@ -149,6 +149,10 @@ def run(args: argparse.Namespace) -> int:
 
     err = sys.stderr
     procedure, config, run_dir, resume, meta = _load(args)
+    if procedure.site.get("shaft", "horizontal") != "horizontal":
+        raise InputError(f"{procedure.path}: site.shaft: {procedure.site['shaft']}: benchctl run drives a "
+                         "horizontal-shaft turntable (stations and the simulator have no vertical table yet); check "
+                         "and crlb bound the plan; record a vertical table with its own logger and benchctl import it")
     problems = station_plan_problems(procedure, config)
     if problems:  # before anything starts: the table never moves for a plan beyond the station's limits
         raise InputError(refusal(problems))
