@@ -202,6 +202,7 @@ class ImuRecorder:
 
     def _take_arrays(self, t: np.ndarray, data: SampleBatch, arrival, events: list) -> None:
         """The body of _take_batch, under the lock; events to journal go to ``events``."""
+        self.n_arrived += len(t)
         self.last_sample = (float(t[-1]), tuple(data.accel[-1].tolist()), tuple(data.gyro[-1].tolist()))
         if arrival is not None:
             offset = arrival - float(t.max())
