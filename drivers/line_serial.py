@@ -37,6 +37,7 @@ import serial
 
 from drivers.base import (Deadline, DeviceInfo, Disconnected, DriverError, DriverTimeout, ImuDriver, ImuSample,
                           SampleBatch, StreamStats, WallClock)
+from drivers.serial_port import SerialPortDriver
 from drivers.timebase import TimeBase
 
 COLUMN_NAMES = ("t", "counter", "ax", "ay", "az", "gx", "gy", "gz", "temp", "status", "-")
@@ -53,7 +54,7 @@ def nmea_checksum(body: bytes) -> int:
     return x
 
 
-class LineSerialImu(ImuDriver):
+class LineSerialImu(SerialPortDriver, ImuDriver):
     """A line-based serial IMU on ``port`` (a device path, a pty, ``socket://``...) at ``baudrate`` (8N1). The
     board's settings are the keyword arguments (module docstring); ``serial`` and ``model`` are reported as the
     device's identity (a text stream carries none); ``timeout_s``: bound of every wait, s on ``clock``."""
@@ -154,19 +155,6 @@ class LineSerialImu(ImuDriver):
         except BaseException:
             self.close()
             raise
-
-    def close(self) -> None:
-        ser, self._ser = self._ser, None
-        if ser is not None:
-            try:
-                ser.close()
-            except (serial.SerialException, OSError):
-                pass
-
-    def _require_open(self):
-        if self._ser is None:
-            raise DriverError(f"{self.port}: the IMU port is not open (call open() first)")
-        return self._ser
 
     def _write(self, text: str) -> None:
         try:

@@ -33,6 +33,7 @@ import serial
 from drivers import xbus
 from drivers.base import (Deadline, DeviceError, DeviceInfo, Disconnected, DriverError, DriverTimeout, ImuDriver,
                           ImuSample, ProtocolError, SampleBatch, StreamStats, WallClock)
+from drivers.serial_port import SerialPortDriver
 from drivers.timebase import TimeBase
 from drivers.xbus_stream import Mtdata2Samples, XbusStreamParser
 from drivers.xbus import Mid, Xdi
@@ -61,7 +62,7 @@ class PortBusy(DriverError):
 
 
 
-class XsensSerialImu(ImuDriver):
+class XsensSerialImu(SerialPortDriver, ImuDriver):
     """An Xsens MTi on ``port`` at ``baudrate`` (8N1; None: found at open, see the module docstring).
 
     ``timeout_s``: bound of every wait for the device (s on ``clock``); ``precision``: number format asked for
@@ -240,19 +241,6 @@ class XsensSerialImu(ImuDriver):
             raise DriverError(text)
         raise DriverTimeout(f"{self.port}: after SetBaudrate({target}) and Reset the IMU answers neither at {target} "
                             f"nor at {old} baud ({self._wire_summary()}); power-cycle it (it keeps its baud rate)")
-
-    def close(self) -> None:
-        ser, self._ser = self._ser, None
-        if ser is not None:
-            try:
-                ser.close()
-            except (serial.SerialException, OSError):
-                pass
-
-    def _require_open(self):
-        if self._ser is None:
-            raise DriverError(f"{self.port}: the IMU port is not open (call open() first)")
-        return self._ser
 
     def _write(self, frame: bytes) -> None:
         ser = self._require_open()
