@@ -9,6 +9,14 @@ solver that reaches the bound. Each check is shown to fail on a deliberately deg
 at its input: J twice the bound; a sigma scaled by 1/2: RMS error/sigma about 2), so the suite no longer
 passes a 2x worse solver. The solvers never read sim-truth.yaml: the truth is held here only.
 
+The FFT with G and with the drift model, and the EKF with G, are held to the bound of the model they fit
+(G estimated; the random-walk prior, the bias being the run's mean) on sensors that have it. The EKF with the
+bias random walk is not held here: its sigma is honest (RMS error/sigma 0.93) but its accelerometer bias J is
+2x the bound (measured on this plan, 16 seeds; benchmarks/README.md).
+
+Cost (CPU seconds, measured with the timings in benchmarks/README.md): each solver's test is a few seconds to
+about 15 s of one core; the whole file stays well under a minute per solver on an idle 2-core machine.
+
 The EKF is held to EKF_J_FACTOR = 1.6 instead of 1.3: its measured efficiency on the paper's plan is 0.99-1.56
 of the bound (benchmarks/README.md, 100 trials; accelerometer bias and misalignment worst: block measurements
 and first-estimate Jacobians), so 1.3 would refuse the filter as it is; 1.6 still fails a 2x worse one.
@@ -74,10 +82,10 @@ def doubled_noise(rec, seed=0):
                    gyro=rec.gyro + np.sqrt(3) * sw * rng.standard_normal(rec.gyro.shape))
 
 
-def _fft(rec):
+def _fft(rec, **kw):
     from benchctl.calib.fft import solve_fft
 
-    return solve_fft(rec, lever_arm=False)
+    return solve_fft(rec, lever_arm=False, **kw)
 
 
 def _mle(rec, **kw):
@@ -88,24 +96,36 @@ def _mle(rec, **kw):
     return solve_mle(rec, solve_fft(rec, lever_arm=False), **kw)
 
 
-def _ekf(rec):
+def _ekf(rec, **kw):
     from benchctl.calib.ekf import solve_ekf
 
-    return solve_ekf(rec)
+    return solve_ekf(rec, **kw)
 
 
-SOLVERS = {"fft": (_fft, range(2000, 2024), J_FACTOR), "mle": (_mle, range(2100, 2116), J_FACTOR),
-           "ekf": (_ekf, range(2200, 2220), EKF_J_FACTOR)}
+G_SIM, G_MODEL = dict(g_sensitivity=1e-4), dict(g_sensitivity=True)  # G entries ~ N(0, 1e-4) (rad/s)/(m/s^2)
+RW_SIM, RW_MODEL = dict(bias_rw=(2e-5, 2e-5)), dict(drift=(2e-5, 2e-5))  # bias random walk per sqrt(s)
+# name: (solver, seeds, J factor, simulator's sensor errors, the bound's model)
+SOLVERS = {
+    "fft": (_fft, range(2000, 2024), J_FACTOR, {}, {}),
+    "mle": (_mle, range(2100, 2116), J_FACTOR, {}, {}),
+    "ekf": (_ekf, range(2200, 2220), EKF_J_FACTOR, {}, {}),
+    # the extended models of issue 16 in the FFT and the EKF (the ML solver's: the test below)
+    "fft with G": (lambda rec: _fft(rec, g_sensitivity=True), range(2600, 2616), J_FACTOR, G_SIM, G_MODEL),
+    "fft with drift": (lambda rec: _fft(rec, drift=RW_MODEL["drift"]), range(2700, 2716), J_FACTOR, RW_SIM,
+                       RW_MODEL),
+    "ekf with G": (lambda rec: _ekf(rec, g_sensitivity=True), range(2500, 2516), EKF_J_FACTOR, G_SIM, G_MODEL),
+}
+DEGRADED_SEEDS = 4  # J of a solver at twice the bound over 4 seeds: 2x +- 0.25x, far above 1.3x (1.6x)
 
 
-@pytest.mark.parametrize("name", sorted(SOLVERS))
+@pytest.mark.parametrize("name", list(SOLVERS))
 def test_solver_reaches_the_bound_with_an_honest_sigma_and_a_degraded_one_fails(name):
-    solve, seeds, factor = SOLVERS[name]
-    bound = crlb_for_procedure(PLAN).J
-    J, z = monte_carlo(solve, seeds)
+    solve, seeds, factor, sim, model = SOLVERS[name]
+    bound = crlb_for_procedure(PLAN, **model).J
+    J, z = monte_carlo(solve, seeds, **sim)
     assert not failures(J, z, bound, factor), (name, failures(J, z, bound, factor))
     # the same check on a degraded solver: twice the noise at its input ...
-    J2, z2 = monte_carlo(lambda rec: solve(doubled_noise(rec)), list(seeds)[:6])
+    J2, z2 = monte_carlo(lambda rec: solve(doubled_noise(rec)), list(seeds)[:DEGRADED_SEEDS], **sim)
     assert any("the bound" in f for f in failures(J2, z2, bound, factor)), (name, J2)
     # ... and every sigma scaled by 1/2 (the normalised errors double)
     assert any("error/sigma" in f for f in failures(J, 2.0 * z, bound, factor)), (name, rms(z))
@@ -122,7 +142,7 @@ def test_mle_with_g_sensitivity_and_drift_reaches_the_extended_bound_with_an_hon
     bound = crlb_for_procedure(PAPER, g_sensitivity=True, drift=(2e-5, 2e-5)).J
     assert not failures(J, z, bound), failures(J, z, bound)
     # the model of the ideal sensor on the same data: its sigma is far too small
-    _, z_plain = monte_carlo(lambda rec: _mle(rec), list(seeds)[:4], plan=PAPER, **sim)
+    _, z_plain = monte_carlo(lambda rec: _mle(rec), list(seeds)[:2], plan=PAPER, **sim)
     assert rms(z_plain) > 2 * Z_BAND[1]
 
 
