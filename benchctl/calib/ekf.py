@@ -946,16 +946,7 @@ class _Filter:
 
     def labels(self) -> list[str]:
         """Names of theta's entries (the estimate history)."""
-        f = [f"S_f[{i}{j}]" for i, j in ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))]
-        names = (f + [f"b_f[{a}]" for a in "xyz"] + [f"S_w[{i}{j}]" for i in range(3) for j in range(3)]
-                 + [f"b_w[{a}]" for a in "xyz"])
-        if self.gsens:
-            names += [f"G[{i}{j}]" for i in range(3) for j in range(3)]
-        if self.lever:
-            names += [f"r[{a}]" for a in "xyz"]
-        if self.drifting:
-            names += [f"mean b_f[{a}]" for a in "xyz"] + [f"mean b_w[{a}]" for a in "xyz"]
-        return names
+        return parameter_labels(self.gsens, self.lever, self.drifting)
 
     def walk(self, duration_s: float, mean_weight: float) -> None:
         """The biases' random walk over ``duration_s`` outside the blocks (the remount gap), then the samples
@@ -1051,11 +1042,23 @@ class EstimateHistory:
     def names(self) -> list[str]:
         if self.labels:  # set by the filter (G, lever arm and the running mean bias in its layout)
             return list(self.labels)
-        f = [f"S_f[{i}{j}]" for i, j in ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))]
-        names = (f + [f"b_f[{a}]" for a in "xyz"] + [f"S_w[{i}{j}]" for i in range(3) for j in range(3)]
-                 + [f"b_w[{a}]" for a in "xyz"])
         n = 0 if self.theta is None else self.theta.shape[1]
-        return names + [f"r[{a}]" for a in "xyz"][:max(0, n - len(names))]
+        return parameter_labels(lever=n > 21)
+
+
+def parameter_labels(gsens: bool = False, lever: bool = False, drifting: bool = False) -> list[str]:
+    """Names of the filter's parameter vector (theta) in its order: S_f's gauge entries, b_f, S_w, b_w [, G]
+    [, r] [, the running mean biases]."""
+    f = [f"S_f[{i}{j}]" for i, j in ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))]
+    names = (f + [f"b_f[{a}]" for a in "xyz"] + [f"S_w[{i}{j}]" for i in range(3) for j in range(3)]
+             + [f"b_w[{a}]" for a in "xyz"])
+    if gsens:
+        names += [f"G[{i}{j}]" for i in range(3) for j in range(3)]
+    if lever:
+        names += [f"r[{a}]" for a in "xyz"]
+    if drifting:
+        names += [f"mean b_f[{a}]" for a in "xyz"] + [f"mean b_w[{a}]" for a in "xyz"]
+    return names
 
 
 # ----------------------------------------------------------------------------------------------- driver
