@@ -156,10 +156,8 @@ def _assert_agrees_with_truth(cal, truth, n_sigma=5.0):
 # ------------------------------------------------------------------------------------------ end to end
 def test_paper_T40_end_to_end_agrees_with_sim_truth(tmp_path):
     procedure = load_procedure(ROOT / "procedures" / "paper-T40.yaml")
-    t0 = time.monotonic()
+    # its speed is a figure of benchmarks/cli_speed.py, not a timed assertion (the host's load decides wall time)
     result, snapshot, hook = _run(procedure, tmp_path / "run", seed=1)
-    wall = time.monotonic() - t0
-    assert wall < 60.0
     assert result.exit_code == EXIT_PASS and result.verdict == "PASS", result.message
     assert snapshot.idle and snapshot.rate_rad_s == 0.0
 
