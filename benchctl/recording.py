@@ -571,7 +571,7 @@ class RecordingWriter:
         self._journal = open(self.run_dir / "journal.jsonl", "a", encoding="utf-8")
         self._whole["journal.jsonl"] = self._journal.tell()
         if not _reopen:
-            _fsync_dir(self.run_dir.parent)  # the run directory itself survives a power cut
+            fsync_dir(self.run_dir.parent)  # the run directory itself survives a power cut
         self._write_yaml()
 
     # ------------------------------------------------------------------ reopen (resume)
@@ -788,7 +788,7 @@ class RecordingWriter:
                 tmp.unlink()  # the disk is full (say): run.yaml stays the previous whole version
             raise
         if publish or durable_rename or not self._dir_synced:
-            _fsync_dir(self.run_dir)
+            fsync_dir(self.run_dir)
             self._dir_synced = True
 
     # ------------------------------------------------------------------ lifetime
@@ -859,10 +859,10 @@ def fsync_path(path: str | os.PathLike) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
-    _fsync_dir(Path(path).parent)
+    fsync_dir(Path(path).parent)
 
 
-def _fsync_dir(path: Path) -> None:
+def fsync_dir(path: Path) -> None:
     """fsync a directory: a file created or renamed in it survives a power cut."""
     fd = os.open(path, os.O_RDONLY)
     try:

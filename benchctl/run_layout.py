@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from benchctl.recording import (TABLE_COLUMNS, RecordingError, _format_rows, _fsync_dir, _last_value, _lock_run_dir,
+from benchctl.recording import (TABLE_COLUMNS, RecordingError, _format_rows, fsync_dir, _last_value, _lock_run_dir,
                                 _plain, utc_now_iso)
 from benchctl.recording_repair import repair_append_only
 
@@ -57,7 +57,7 @@ class RunIndexWriter:
             self._table.flush()
         self._journal = open(self.run_dir / "journal.jsonl", "a", encoding="utf-8")
         if not _reopen:
-            _fsync_dir(self.run_dir.parent)  # the run directory itself survives a power cut
+            fsync_dir(self.run_dir.parent)  # the run directory itself survives a power cut
         self._write_yaml()
 
     @classmethod
@@ -100,7 +100,7 @@ class RunIndexWriter:
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, self.run_dir / "run.yaml")
-        _fsync_dir(self.run_dir)
+        fsync_dir(self.run_dir)
 
     def close(self) -> None:
         if self.closed:

@@ -26,6 +26,7 @@ from benchctl.interrupts import Interrupts
 from benchctl.operators import AutoOperator, ScriptedOperator, load_answers
 from benchctl.runner import ResumeState, Runner, resume_info
 from benchctl.station import build_station, simulated_station_config
+from fast_runs import wait_at_rest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -97,18 +98,8 @@ def _run(procedure, run_dir, *, seed=3, hook=None, operator=None, interrupts=Non
         runner = Runner(procedure, station, run_dir, operator=operator or AutoOperator(), reporter=hook,
                         interrupts=interrupts or Interrupts(), operator_name="test", resume=resume)
         result = runner.run()
-        snapshot = _wait_at_rest(station)
+        snapshot = wait_at_rest(station)
     return result, snapshot, hook
-
-
-def _wait_at_rest(station, virtual_s=30.0):
-    """The emulated drive's state once the shaft is at rest (coasting takes a few virtual seconds)."""
-    deadline = station.clock.now() + virtual_s
-    snap = station.drive_emulator.snapshot()
-    while station.clock.now() < deadline and snap.rate_rad_s != 0.0:
-        time.sleep(0.01)
-        snap = station.drive_emulator.snapshot()
-    return snap
 
 
 def _journal(run_dir):

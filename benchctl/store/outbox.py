@@ -13,6 +13,8 @@ import json
 import os
 from pathlib import Path
 
+from benchctl.recording import fsync_dir
+
 
 class Outbox:
     def __init__(self, directory: str | os.PathLike):
@@ -29,7 +31,7 @@ class Outbox:
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
-        _fsync_dir(self.dir)
+        fsync_dir(self.dir)
         return path
 
     def pending(self) -> list[Path]:
@@ -55,11 +57,3 @@ class Outbox:
                 delivered[record["uid"]] = store.add_record(record)
                 path.unlink(missing_ok=True)
         return delivered
-
-
-def _fsync_dir(directory: Path) -> None:
-    fd = os.open(directory, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
